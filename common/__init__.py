@@ -1,0 +1,66 @@
+"""clarkeflow's library: the Clarke-coordinate math (pure numpy, no I/O).
+
+Array rule: the **last axis holds one object**. ``(..., n)`` arrays are joint values
+``[rho_1, ..., rho_n]`` of one segment (m, positive = shortening), ``(..., 2)`` arrays are Clarke
+coordinates ``[rho_Re, rho_Im]`` (m). Leading axes are batch axes and broadcast; a single object
+is a 1-D array (batch rank 0). Functions return new float64 arrays and raise ``ValueError`` with
+the quantity, index, value and bound in the message on invalid input (wrong shapes, n < 3,
+rank-deficient layouts, NaN/inf, negative limits).
+
+Modules: :mod:`~common.clarke` (layouts, encoder/decoder, transcoding), :mod:`~common.kinematics`
+(arc parameters, frames), :mod:`~common.sampling`, :mod:`~common.trajectory`,
+:mod:`~common.control`, :mod:`~common.actuator`. This package deliberately imports no middleware
+(zenoh, msgpack, rerun); ``common.bus``, ``common.messages`` and ``common.config`` are imported
+explicitly by the services that need them.
+"""
+
+from .actuator import PT1, UniformNoise
+from .clarke import (LAYOUT_RANK_TOL, ON_MANIFOLD_TOL_M, SYMMETRY_TOL, JointLayout, residual,
+                     transcode, validate_clarke, validate_joints, validate_scalar)
+from .control import ClarkeController
+from .kinematics import backbone, bending, clarke_from_bending, segment_transform, to_crvis
+from .sampling import FEASIBILITY_TOL_RAD, as_generator, is_feasible, sample_clarke
+from .trajectory import (HEPTIC_PEAK_ACCELERATION, HEPTIC_PEAK_VELOCITY,
+                         HEPTIC_TAU_PEAK_ACCELERATION, LIMIT_REL_TOL, PointToPoint, duration,
+                         heptic, manifold_limits, max_joint_rates, plan, segment_durations)
+
+__all__ = [
+    # clarke
+    "ON_MANIFOLD_TOL_M",
+    "LAYOUT_RANK_TOL",
+    "SYMMETRY_TOL",
+    "JointLayout",
+    "transcode",
+    "residual",
+    "validate_joints",
+    "validate_clarke",
+    "validate_scalar",
+    # kinematics
+    "bending",
+    "clarke_from_bending",
+    "segment_transform",
+    "backbone",
+    "to_crvis",
+    # sampling
+    "FEASIBILITY_TOL_RAD",
+    "sample_clarke",
+    "is_feasible",
+    "as_generator",
+    # trajectory
+    "HEPTIC_PEAK_VELOCITY",
+    "HEPTIC_PEAK_ACCELERATION",
+    "HEPTIC_TAU_PEAK_ACCELERATION",
+    "LIMIT_REL_TOL",
+    "heptic",
+    "duration",
+    "manifold_limits",
+    "PointToPoint",
+    "segment_durations",
+    "plan",
+    "max_joint_rates",
+    # control
+    "ClarkeController",
+    # actuator
+    "PT1",
+    "UniformNoise",
+]

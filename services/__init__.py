@@ -1,0 +1,1 @@
+"""clarkeflow services: one module per service, each runnable on its own (``clarkeflow <service>``)."""

@@ -1,0 +1,306 @@
+"""``clarkeflow up``: start every service of a launch descriptor as its own OS process, supervised.
+
+Reads the launch descriptor (``deploy/launch.toml``: which services, how many encoders and
+controllers, which endpoints they connect to, restart policy), starts the entries placed on
+``--host``, waits until each one's liveliness token is up, restarts crashed processes with
+exponential back-off, and on SIGINT/SIGTERM stops them all (SIGTERM, then SIGKILL after a grace
+period). Children also get SIGTERM from the kernel if the launcher itself dies, so no orphans.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import os
+import signal
+import subprocess
+import sys
+import time
+import tomllib
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Sequence
+
+from common.bus import BusSettings, Node, alive_services, service_id
+from common.config import ConfigError
+from services.base import load, service_parser
+
+SERVICES = ("sim", "encoder", "controller", "trajectory", "planner", "logger")
+PER_SEGMENT = ("encoder", "controller")
+RESTART_POLICIES = ("never", "on-failure", "always")
+STOP_GRACE_S = 5.0
+MAX_BACKOFF_S = 8.0
+DEFAULTS = {"host": "local", "restart": "on-failure", "max_restarts": 5, "backoff_s": 0.5, "connect": []}
+ENTRY_KEYS = {"name", "segments", "args", "external", *DEFAULTS}
+
+
+def default_launch_path() -> Path:
+    return Path(__file__).resolve().parent.parent / "deploy" / "launch.toml"
+
+
+@dataclass(frozen=True)
+class ProcessSpec:
+    """One OS process to run: ``clarkeflow <service> [--segment k] <args>``."""
+
+    service: str
+    segment: int | None
+    args: tuple[str, ...] = ()
+    connect: tuple[str, ...] = ()
+    host: str = "local"
+    restart: str = "on-failure"
+    max_restarts: int = 5
+    backoff_s: float = 0.5
+
+    @property
+    def name(self) -> str:
+        return service_id(self.service, self.segment)
+
+    @property
+    def alive_name(self) -> str:
+        """Name under ``@alive`` (the external encoder registers as ``external``)."""
+        if self.service == "encoder" and "--external" in self.args:
+            return service_id("external", self.segment)
+        return self.name
+
+    def command(self, config_path: str, robot: str | None) -> list[str]:
+        cmd = [sys.executable, "-m", "services.cli", self.service, "--config", config_path]
+        if self.segment is not None:
+            cmd += ["--segment", str(self.segment)]
+        for endpoint in self.connect:
+            cmd += ["--connect", endpoint]
+        if robot:
+            cmd += ["--robot", robot]
+        return cmd + list(self.args)
+
+
+def parse_launch(raw: dict, K: int, path: str = "<launch>") -> list[ProcessSpec]:
+    """Validate a launch descriptor against a robot of K segments; one spec per process."""
+    unknown = set(raw) - {"defaults", "service"}
+    if unknown:
+        raise ConfigError(f"{path}: unknown table(s) {sorted(unknown)}; known: ['defaults', 'service']")
+    defaults = dict(DEFAULTS)
+    given = raw.get("defaults", {})
+    extra = set(given) - set(DEFAULTS)
+    if extra:
+        raise ConfigError(f"{path}: [defaults] unknown key(s) {sorted(extra)}; known: {sorted(DEFAULTS)}")
+    defaults.update(given)
+    specs = []
+    for i, entry in enumerate(raw.get("service", [])):
+        where = f"{path}: [[service]] #{i + 1}"
+        extra = set(entry) - ENTRY_KEYS
+        if extra:
+            raise ConfigError(f"{where} unknown key(s) {sorted(extra)}; known: {sorted(ENTRY_KEYS)}")
+        name = entry.get("name")
+        if name not in SERVICES:
+            raise ConfigError(f"{where} name: {name!r} is not one of {list(SERVICES)}")
+        e = {**defaults, **entry}
+        if e["restart"] not in RESTART_POLICIES:
+            raise ConfigError(f"{where} restart: {e['restart']!r} is not one of {list(RESTART_POLICIES)}")
+        if not isinstance(e["max_restarts"], int) or e["max_restarts"] < 0:
+            raise ConfigError(f"{where} max_restarts: expected an int >= 0, got {e['max_restarts']!r}")
+        if not isinstance(e["backoff_s"], (int, float)) or e["backoff_s"] < 0:
+            raise ConfigError(f"{where} backoff_s: expected a number >= 0, got {e['backoff_s']!r}")
+        args = list(e.get("args", []))
+        if not all(isinstance(a, str) for a in args) or not all(isinstance(c, str) for c in e["connect"]):
+            raise ConfigError(f"{where} args and connect must be lists of strings")
+        if e.get("external"):
+            args.append("--external")
+        segs = e.get("segments", "all" if name in PER_SEGMENT else None)
+        if name in PER_SEGMENT:
+            if segs == "all":
+                segs = list(range(K))
+            if not isinstance(segs, list) or not all(isinstance(k, int) and 0 <= k < K for k in segs):
+                raise ConfigError(f"{where} segments: expected \"all\" or a list of indices in 0..{K - 1}, got {segs!r}")
+        elif segs is not None:
+            raise ConfigError(f"{where} segments: {name} is one process for the whole robot")
+        for k in (segs if segs is not None else [None]):
+            specs.append(ProcessSpec(service=name, segment=k, args=tuple(args), connect=tuple(e["connect"]),
+                                     host=e["host"], restart=e["restart"], max_restarts=e["max_restarts"],
+                                     backoff_s=float(e["backoff_s"])))
+    names = [s.alive_name for s in specs]
+    dup = {n for n in names if names.count(n) > 1}
+    if dup:
+        raise ConfigError(f"{path}: service(s) {sorted(dup)} listed twice")
+    return specs
+
+
+def load_launch(path: str | Path, K: int) -> list[ProcessSpec]:
+    p = Path(path)
+    try:
+        raw = tomllib.loads(p.read_text())
+    except FileNotFoundError:
+        raise ConfigError(f"{p}: no such launch descriptor") from None
+    except tomllib.TOMLDecodeError as e:
+        raise ConfigError(f"{p}: not valid TOML: {e}") from None
+    return parse_launch(raw, K, str(p))
+
+
+def _die_with_parent() -> None:
+    """preexec: SIGTERM this child when the launcher dies (Linux prctl PR_SET_PDEATHSIG)."""
+    try:
+        ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGTERM)
+    except OSError:
+        pass
+
+
+@dataclass
+class Proc:
+    """A supervised process and its history."""
+
+    spec: ProcessSpec
+    popen: subprocess.Popen | None = None
+    restarts: int = 0
+    next_start: float = 0.0
+    exits: list[int] = field(default_factory=list)
+    pids: list[int] = field(default_factory=list)
+    given_up: bool = False
+
+
+class Supervisor:
+    """Starts, watches, restarts and stops a set of service processes."""
+
+    def __init__(self, specs: Sequence[ProcessSpec], config_path: str, robot: str | None = None,
+                 log=None, env: dict[str, str] | None = None, stdout=None) -> None:
+        self.procs = [Proc(s) for s in specs]
+        self.config_path, self.robot = config_path, robot
+        self.log = log or (lambda text: print(f"[up] {text}", file=sys.stderr, flush=True))
+        self.env = {**os.environ, **(env or {})}
+        self.stdout = stdout
+        self.stopping = False
+
+    def start(self, proc: Proc) -> None:
+        cmd = proc.spec.command(self.config_path, self.robot)
+        proc.popen = subprocess.Popen(cmd, env=self.env, preexec_fn=_die_with_parent, stdin=subprocess.DEVNULL,
+                                      stdout=self.stdout, stderr=self.stdout)
+        proc.pids.append(proc.popen.pid)
+
+    def start_all(self) -> None:
+        for proc in self.procs:
+            self.start(proc)
+        self.log(f"started {len(self.procs)} processes: {', '.join(p.spec.name for p in self.procs)}")
+
+    def wait_alive(self, node: Node, timeout: float) -> set[str]:
+        """Wait until every process's liveliness token is up; the names still missing."""
+        wanted = {p.spec.alive_name for p in self.procs}
+        deadline = time.monotonic() + timeout
+        missing = wanted
+        while time.monotonic() < deadline and not self.stopping:
+            missing = wanted - alive_services(node.session, node.keys, timeout=0.5)
+            if not missing:
+                break
+            self.poll()
+            time.sleep(0.05)
+        return missing
+
+    def poll(self) -> list[str]:
+        """Reap exits, schedule and perform restarts; returns event lines."""
+        events = []
+        now = time.monotonic()
+        for proc in self.procs:
+            p = proc.popen
+            if p is not None and p.poll() is not None:
+                code = p.returncode
+                proc.exits.append(code)
+                proc.popen = None
+                if self.stopping:
+                    continue
+                failed = code != 0
+                wants = proc.spec.restart == "always" or (proc.spec.restart == "on-failure" and failed)
+                if wants and proc.restarts < proc.spec.max_restarts:
+                    delay = min(MAX_BACKOFF_S, proc.spec.backoff_s * 2 ** proc.restarts)
+                    proc.next_start = now + delay
+                    events.append(f"{proc.spec.name} (pid {p.pid}) exited with {code}; restart in {delay:.2f} s")
+                else:
+                    proc.given_up = True
+                    events.append(f"{proc.spec.name} (pid {p.pid}) exited with {code}; not restarted")
+            elif p is None and not proc.given_up and not self.stopping and proc.next_start and now >= proc.next_start:
+                proc.restarts += 1
+                proc.next_start = 0.0
+                self.start(proc)
+                events.append(f"restarted {proc.spec.name} (pid {proc.popen.pid}, restart {proc.restarts})")
+        for e in events:
+            self.log(e)
+        return events
+
+    def running(self) -> list[Proc]:
+        return [p for p in self.procs if p.popen is not None]
+
+    def stop_all(self, grace_s: float = STOP_GRACE_S, order: Sequence[str] = ()) -> None:
+        """SIGTERM every process (those named in ``order`` first), SIGKILL what is left after ``grace_s``."""
+        self.stopping = True
+        first = [p for p in self.procs if p.spec.service in order]
+        rest = [p for p in self.procs if p.spec.service not in order]
+        for group in (first, rest):
+            for proc in group:
+                if proc.popen is not None and proc.popen.poll() is None:
+                    proc.popen.send_signal(signal.SIGTERM)
+            if group is first and first:
+                self._wait(first, grace_s)
+        self._wait(self.procs, grace_s)
+        for proc in self.procs:
+            if proc.popen is not None and proc.popen.poll() is None:
+                self.log(f"{proc.spec.name} (pid {proc.popen.pid}) ignored SIGTERM for {grace_s} s: SIGKILL")
+                proc.popen.kill()
+                proc.popen.wait()
+        self.poll()
+
+    def _wait(self, procs: Sequence[Proc], grace_s: float) -> None:
+        deadline = time.monotonic() + grace_s
+        for proc in procs:
+            if proc.popen is not None:
+                try:
+                    proc.popen.wait(max(0.0, deadline - time.monotonic()))
+                except subprocess.TimeoutExpired:
+                    pass
+
+    def report(self) -> list[dict]:
+        """One row per OS process that ran: service, segment, pid, exit code."""
+        rows = []
+        for proc in self.procs:
+            for i, pid in enumerate(proc.pids):
+                code = proc.exits[i] if i < len(proc.exits) else None
+                rows.append({"service": proc.spec.service, "segment": proc.spec.segment, "pid": pid,
+                             "exit": code, "restart": i})
+        return rows
+
+
+def main(argv: list[str], prog: str = "clarkeflow up") -> int:
+    p = service_parser(prog, __doc__.splitlines()[0])
+    p.add_argument("--launch", default=str(default_launch_path()), help="launch descriptor (deploy/launch.toml)")
+    p.add_argument("--host", default="local", help="start the entries placed on this host")
+    p.add_argument("--check", action="store_true", help="validate the config and descriptor, start nothing")
+    p.add_argument("--lockstep", action="store_true", help="start the sim in lockstep mode")
+    args, config, settings = load(p, argv)
+    try:
+        specs = [s for s in load_launch(args.launch, config.K) if s.host == args.host]
+    except ConfigError as e:
+        p.exit(2, f"{prog}: {e}\n")
+    connect = tuple(args.connect or ())
+    specs = [_with(s, connect, args.lockstep) for s in specs]
+    if args.check:
+        for s in specs:
+            print(" ".join(s.command(args.config, args.robot)[2:]))
+        return 0
+    sup = Supervisor(specs, args.config, args.robot)
+    with Node("launcher", settings) as node:
+        sup.start_all()
+        missing = sup.wait_alive(node, timeout=30.0)
+        if missing:
+            sup.log(f"not alive after 30 s: {sorted(missing)}")
+        else:
+            sup.log("all services alive")
+        node.set_state("running")
+        while node.running:
+            sup.poll()
+            node.detail["processes"] = [{"name": pr.spec.name, "pid": pr.popen.pid if pr.popen else None,
+                                         "restarts": pr.restarts} for pr in sup.procs]
+            node.stop_event.wait(0.1)
+        sup.log("stopping")
+        sup.stop_all(order=("planner", "trajectory"))
+    bad = [r for r in sup.report() if r["exit"] not in (0, None)]
+    return 1 if bad else 0
+
+
+def _with(spec: ProcessSpec, connect: tuple[str, ...], lockstep: bool) -> ProcessSpec:
+    from dataclasses import replace
+    args = spec.args + (("--lockstep",) if lockstep and spec.service == "sim" else ())
+    return replace(spec, connect=spec.connect or connect, args=args)

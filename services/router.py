@@ -1,0 +1,51 @@
+"""``clarkeflow router``: an embedded Zenoh router (eclipse-zenoh in router mode).
+
+It forwards pub/sub, queries and liveliness between the services' sessions, and gossips the
+peers' locators so that peers on one host link directly. On several machines use ``zenohd``
+with ``deploy/zenoh-router.json5`` or this command with ``--connect`` to the other routers.
+"""
+
+from __future__ import annotations
+
+import argparse
+import signal
+import sys
+import threading
+
+import zenoh
+
+from common.bus import BusSettings, zenoh_config
+from common.config import ConfigError, default_config_path, load_config
+
+
+def main(argv: list[str], prog: str = "clarkeflow router") -> int:
+    p = argparse.ArgumentParser(prog=prog, description=__doc__.splitlines()[0])
+    p.add_argument("--config", default=str(default_config_path()), help="system configuration TOML")
+    p.add_argument("--listen", action="append", metavar="ENDPOINT",
+                   help="endpoint to listen on (repeatable; default [zenoh] router_listen)")
+    p.add_argument("--connect", action="append", metavar="ENDPOINT", help="other routers (repeatable)")
+    p.add_argument("--zenoh-config", metavar="JSON5", help="Zenoh config file; flags override it")
+    p.add_argument("--robot", help="ignored (accepted like every service)")
+    args = p.parse_args(argv)
+    try:
+        config = load_config(args.config)
+    except ConfigError as e:
+        p.exit(2, f"{prog}: {e}\n")
+    listen = tuple(args.listen or config.zenoh.router_listen)
+    settings = BusSettings(mode="router", connect=tuple(args.connect or ()), listen=listen,
+                           config_file=args.zenoh_config)
+    stop = threading.Event()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda *_: stop.set())
+    try:
+        session = zenoh.open(zenoh_config(settings))
+    except zenoh.ZError as e:
+        print(f"[router] cannot open router on {list(listen)}: {e}", file=sys.stderr)
+        return 1
+    try:
+        print(f"[router] listening on {', '.join(listen)} (zid {session.info.zid()})", file=sys.stderr, flush=True)
+        while not stop.wait(0.5):
+            pass
+    finally:
+        session.close()
+    return 0

@@ -1,0 +1,114 @@
+"""The demo's summary: figures and checks computed from the recorded messages of one run.
+
+Definitions (all in SI units; joint values from decoding Clarke setpoints with the segment layout):
+
+- ``max_joint_vel_desired`` / ``max_joint_acc_desired``: max over ticks and joints of
+  |M_P^-1 rho_dot_d| and |M_P^-1 rho_ddot_d| of the trajectory setpoints.
+- ``final_error_clarke``: |mean over the last ``FINAL_WINDOW`` ticks of (rho_d - rho_m)| (m); averaging
+  over 0.1 s removes the zero-mean measurement noise, so this is the tracking error, not the noise.
+- ``final_error_joint``: the same in joint space, inf-norm over joints (m).
+- ``rmse_tracking_clarke``: RMS over all ticks of |rho_d - rho_m| (m), noise included.
+- ``max_constraint_residual``: max over every joint command of its distance from the manifold (m).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from common.clarke import residual
+from common.config import Config
+
+FINAL_WINDOW = 10
+CONSTRAINT_TOL_M = 1e-9
+MISSED_FRACTION_REALTIME = 0.01
+
+
+def _by_seq(messages) -> dict[int, object]:
+    return {m.seq: m for m in messages}
+
+
+def segment_figures(rec, config: Config, k: int) -> dict:
+    layout = config.segments[k].layout()
+    setpoints = _by_seq(rec.get("setpoint", k))
+    measured = _by_seq(rec.get("measured", k))
+    jmeasured = _by_seq(rec.get("joints/measured", k))
+    commands = rec.get("joints/command", k)
+    plans = rec.get("plan")
+    ticks = sorted(set(setpoints) & set(measured))
+    out = {"segment": k, "n": layout.n, "ticks": len(ticks)}
+    if not ticks:
+        return {**out, "T": None, "max_joint_vel_desired": None, "max_joint_acc_desired": None,
+                "final_error_clarke": None, "final_error_joint": None, "rmse_tracking_clarke": None,
+                "max_constraint_residual": None}
+    vel = np.array([setpoints[i].rho_dot for i in ticks])
+    acc = np.array([setpoints[i].rho_ddot for i in ticks])
+    rho_d = np.array([setpoints[i].rho for i in ticks])
+    rho_m = np.array([measured[i].rho for i in ticks])
+    err = rho_d - rho_m
+    tail = ticks[-FINAL_WINDOW:]
+    final_err = np.mean(np.array([setpoints[i].rho for i in tail]) - np.array([measured[i].rho for i in tail]), axis=0)
+    joint_tail = [i for i in tail if i in jmeasured]
+    if joint_tail:
+        q_err = np.mean(layout.decode(np.array([setpoints[i].rho for i in joint_tail]))
+                        - np.array([jmeasured[i].q for i in joint_tail]), axis=0)
+        final_joint = float(np.max(np.abs(q_err)))
+    else:
+        final_joint = None
+    res = residual(np.array([c.q for c in commands]), layout) if commands else np.zeros(1)
+    return {**out,
+            "T": plans[-1].T if plans else 0.0,
+            "T_own": plans[-1].segments[k].T_own if plans and k < len(plans[-1].segments) else None,
+            "max_joint_vel_desired": float(np.max(np.abs(layout.decode(vel)))),
+            "max_joint_acc_desired": float(np.max(np.abs(layout.decode(acc)))),
+            "final_error_clarke": float(np.hypot(*final_err)),
+            "final_error_joint": final_joint,
+            "rmse_tracking_clarke": float(np.sqrt(np.mean(np.sum(err ** 2, axis=1)))),
+            "max_constraint_residual": float(np.max(res))}
+
+
+def summarize(rec, config: Config, *, mode: str, seed: int, moves: int, wall_time_s: float,
+              processes: list[dict], missed: int) -> dict:
+    """The ``summary.json`` document (see README, "The demo")."""
+    per = [segment_figures(rec, config, k) for k in range(config.K)]
+    clock = rec.get("clock")
+    ticks = len({m.seq for m in clock})
+    sim_time = max((m.t for m in clock), default=0.0)
+    plans = rec.get("plan")
+    lim = config.limits
+    tol = 1e-9
+    noise = config.sim.noise
+    Ts = [p["T"] for p in per]
+    checks = {
+        "moves_completed": len({p.goal_seq for p in plans}) >= moves if moves else bool(plans),
+        "desired_joint_velocity_within_v_max": all(p["max_joint_vel_desired"] is not None and
+                                                   p["max_joint_vel_desired"] <= lim.v_max * (1 + tol) for p in per),
+        "desired_joint_acceleration_within_a_max": all(p["max_joint_acc_desired"] is not None and
+                                                       p["max_joint_acc_desired"] <= lim.a_max * (1 + tol) for p in per),
+        "synchronised_end": len(set(Ts)) == 1 and Ts[0] is not None,
+        "final_error_below_noise": all(p["final_error_clarke"] is not None and
+                                       p["final_error_clarke"] < max(noise, 1e-6) for p in per),
+        "commands_on_manifold": all(p["max_constraint_residual"] is not None and
+                                    p["max_constraint_residual"] <= CONSTRAINT_TOL_M for p in per),
+        "deadlines": missed == 0 if mode == "lockstep" else missed <= MISSED_FRACTION_REALTIME * max(ticks, 1) * config.K,
+        "processes_exited_0": all(r["exit"] == 0 for r in processes),
+        "published_messages_valid": not rec.invalid,
+    }
+    return {
+        "ok": all(checks.values()),
+        "checks": checks,
+        "mode": mode,
+        "segments": config.K,
+        "n": [s.n for s in config.segments] if len({s.n for s in config.segments}) > 1 else config.segments[0].n,
+        "moves": moves,
+        "seed": seed,
+        "sim_time_s": round(sim_time, 6),
+        "wall_time_s": round(wall_time_s, 3),
+        "ticks": ticks,
+        "missed_deadlines": missed,
+        "v_max": lim.v_max,
+        "a_max": lim.a_max,
+        "max_constraint_residual": max((p["max_constraint_residual"] or 0.0) for p in per),
+        "invalid_messages": len(rec.invalid),
+        "processes": processes,
+        "per_segment": per,
+    }

@@ -1,0 +1,157 @@
+"""``clarkeflow trajectory``: synchronised heptic point-to-point trajectories on the manifold.
+
+Collects one goal per segment (``seg/<k>/goal``, a set shares its ``seq``), plans from the
+current setpoints with ``common.trajectory.plan`` (mode ``[trajectory] mode``: the paper's
+manifold limits by default) synchronised to the longest duration, publishes the ``plan``
+(latched: late joiners get it) and, on every clock tick, one ``setpoint`` per segment.
+
+Moves are rest-to-rest: a goal set is planned from where the setpoints are at that tick. A
+restarted trajectory generator adopts the latched plan and continues it, so the setpoints do
+not jump and the move still ends at its goal.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from common import messages as msg
+from common.bus import Node, clarke
+from common.config import Config
+from common.trajectory import PointToPoint, plan, segment_durations
+from services.base import load, service_parser
+
+GOAL_TOL = 1e-9
+"""Relative slack when checking a goal against phi_max and theta_max."""
+
+
+def goal_error(rho: tuple[float, float], d_ref: float, phi_max: float, theta_max: float) -> str | None:
+    """Why a goal lies outside the sampled workspace (|rho| <= d phi_max, |theta| <= theta_max), or None."""
+    phi = math.hypot(*rho) / d_ref
+    if phi > phi_max * (1 + GOAL_TOL):
+        return f"rho: bending angle phi = {phi:.4f} rad exceeds phi_max = {phi_max:.4f} rad"
+    theta = math.atan2(rho[1], rho[0])
+    if phi > 0 and abs(theta) > theta_max * (1 + GOAL_TOL):
+        return f"rho: bending plane theta = {theta:.4f} rad outside [-{theta_max:.4f}, {theta_max:.4f}] rad"
+    return None
+
+
+class TrajectoryCore:
+    """Goal collection, planning and sampling, without Zenoh."""
+
+    def __init__(self, config: Config) -> None:
+        self.K = config.K
+        self.layouts = config.layouts()
+        self.v_max, self.a_max = config.limits.v_max, config.limits.a_max
+        self.mode, self.t_user = config.trajectory.mode, config.trajectory.t_user
+        self.phi_max, self.theta_max = config.planner.phi_max, config.planner.theta_max
+        self.trajs = [PointToPoint(np.asarray(s.start), np.asarray(s.start), 0.0) for s in config.segments]
+        self.goals: dict[int, dict[int, tuple[float, float]]] = {}
+        self.goal_seq = 0
+        self.plan_seq = 0
+        self.plan_msg: msg.Plan | None = None
+
+    def add_goal(self, k: int, goal: msg.Clarke) -> str | None:
+        """Store a goal of segment k; returns a reason when it is rejected."""
+        if not 0 <= k < self.K:
+            return f"no segment {k} in this robot (0..{self.K - 1})"
+        if goal.seq <= self.goal_seq:
+            return None  # already planned (a latched replay or a duplicate)
+        why = goal_error(goal.rho, self.layouts[k].d_ref, self.phi_max, self.theta_max)
+        if why:
+            return why
+        self.goals.setdefault(goal.seq, {})[k] = goal.rho
+        return None
+
+    def adopt(self, p: msg.Plan) -> bool:
+        """Continue a plan published before (restart); False if it is not newer than ours."""
+        if len(p.segments) != self.K or p.goal_seq < self.goal_seq or p.seq <= self.plan_seq:
+            return False
+        self.trajs = [PointToPoint(np.asarray(s.start), np.asarray(s.goal), p.T, t0=p.t0) for s in p.segments]
+        self.goal_seq, self.plan_seq, self.plan_msg = p.goal_seq, p.seq, p
+        self.goals = {g: v for g, v in self.goals.items() if g > p.goal_seq}
+        return True
+
+    def setpoints_at(self, t: float) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
+        return [traj.sample(t) for traj in self.trajs]
+
+    def maybe_plan(self, t: float) -> msg.Plan | None:
+        """Plan the newest complete goal set from the setpoints at ``t``; the Plan message or None."""
+        complete = [g for g, v in self.goals.items() if len(v) == self.K and g > self.goal_seq]
+        if not complete:
+            return None
+        g = max(complete)
+        starts = np.array([pos for pos, _, _ in self.setpoints_at(t)])
+        goals = np.array([self.goals[g][k] for k in range(self.K)])
+        T, self.trajs = plan(starts, goals, self.layouts, self.v_max, self.a_max, t_user=self.t_user,
+                             mode=self.mode, t0=t)
+        own = segment_durations(starts, goals, self.layouts, self.v_max, self.a_max, t_user=self.t_user,
+                                mode=self.mode)
+        self.goal_seq = g
+        self.plan_seq += 1
+        self.goals = {s: v for s, v in self.goals.items() if s > g}
+        self.plan_msg = msg.Plan(
+            seq=self.plan_seq, t=t, stamp_ns=msg.now_ns(), t0=t, T=float(T), mode=self.mode, goal_seq=g,
+            segments=tuple(msg.PlanSegment(start=clarke(s), goal=clarke(e), T_own=float(T_own))
+                           for s, e, T_own in zip(starts, goals, own)))
+        return self.plan_msg
+
+
+def run(node: Node, config: Config) -> None:
+    keys = node.keys
+    core = TrajectoryCore(config)
+    plan_pub = node.publisher(keys.plan, msg.Plan, realtime=False, latched=True)
+    setpoint_pubs = [node.publisher(keys.setpoint(k), msg.Setpoint) for k in range(core.K)]
+    node.subscribe(keys.plan, "plan", depth=4, latched=True)
+    node.subscribe(keys.goal("*"), "goal", depth=4 * core.K, latched=True)
+    node.subscribe(keys.clock, "clock", depth=8)
+    node.set_state("catching-up")
+    node.wait_latched()
+    node.set_state("running")
+    last_tick = -1
+    cached: list[bytes] = []
+    while node.running:
+        for ev in node.events(timeout=0.2):
+            if ev.tag == "plan":
+                p = node.decode(ev, msg.Plan)
+                if p is not None and core.adopt(p):
+                    plan_pub.put_raw(ev.payload)  # keep serving it to late joiners
+                    node.log(f"continuing plan {p.seq} (goal set {p.goal_seq}, ends at t = {p.t_end:.2f} s)")
+            elif ev.tag == "goal":
+                g = node.decode(ev, msg.Clarke)
+                if g is not None:
+                    k = keys.segment_of(ev.key)
+                    why = core.add_goal(-1 if k is None else k, g)
+                    if why:
+                        node.reject(ev.key, why, g.seq)
+            elif ev.tag == "clock":
+                tick = node.decode(ev, msg.Tick)
+                if tick is None or tick.seq < last_tick:
+                    continue
+                if tick.seq == last_tick:  # the sim re-sent the tick: same setpoints again
+                    for pub, payload in zip(setpoint_pubs, cached):
+                        pub.put_raw(payload)
+                    continue
+                new_plan = core.maybe_plan(tick.t)
+                if new_plan is not None:
+                    plan_pub.put(new_plan)
+                    node.log(f"plan {new_plan.seq}: goal set {new_plan.goal_seq}, T = {new_plan.T:.3f} s "
+                             f"from t = {new_plan.t0:.2f} s")
+                stamp = msg.now_ns()
+                cached = []
+                for pub, (pos, vel, acc) in zip(setpoint_pubs, core.setpoints_at(tick.t)):
+                    cached.append(pub.put(msg.Setpoint(seq=tick.seq, t=tick.t, stamp_ns=stamp, rho=clarke(pos),
+                                                       rho_dot=clarke(vel), rho_ddot=clarke(acc))))
+                last_tick = tick.seq
+                node.sim_time = tick.t
+                node.rate.mark()
+        node.detail["plan"] = core.plan_seq
+
+
+def main(argv: list[str], prog: str = "clarkeflow trajectory") -> int:
+    p = service_parser(prog, __doc__.splitlines()[0])
+    args, config, settings = load(p, argv)
+    with Node("trajectory", settings) as node:
+        run(node, config)
+    return 0
