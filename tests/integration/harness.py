@@ -1,0 +1,150 @@
+"""Fixtures for multi-process tests: a real router on a free loopback port, real service processes.
+
+Every process is started with the same command line a user types (``python -m services.cli
+<service> --config ... --connect <endpoint>``), multicast scouting is off (``common.bus``), and
+teardown stops every process with SIGTERM and checks that it exited 0 (no process is left behind).
+"""
+
+from __future__ import annotations
+
+import json
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+import zenoh
+
+from common.bus import BusSettings, Keys, zenoh_config
+from services.demo import free_port, wait_port
+from services.monitor import Recorder
+
+ROOT = Path(__file__).resolve().parents[2]
+DEMO_CONFIG = ROOT / "deploy" / "demo.toml"
+STOP_TIMEOUT_S = 10.0
+
+pytestmark = pytest.mark.integration
+
+
+class Services:
+    """Starts service processes against one router; stops them all at teardown."""
+
+    def __init__(self, endpoint: str, log_dir: Path, config: Path = DEMO_CONFIG) -> None:
+        self.endpoint, self.log_dir, self.config = endpoint, log_dir, config
+        self.procs: list[tuple[str, subprocess.Popen]] = []
+
+    def start(self, service: str, *args: str, segment: int | None = None, config: Path | None = None) -> subprocess.Popen:
+        cmd = [sys.executable, "-m", "services.cli", service, "--config", str(config or self.config),
+               "--connect", self.endpoint]
+        if segment is not None:
+            cmd += ["--segment", str(segment)]
+        cmd += list(args)
+        name = service if segment is None else f"{service}-{segment}"
+        log = open(self.log_dir / f"{name}-{len(self.procs)}.log", "w")
+        p = subprocess.Popen(cmd, cwd=ROOT, stdin=subprocess.DEVNULL, stdout=log, stderr=subprocess.STDOUT)
+        log.close()
+        self.procs.append((name, p))
+        return p
+
+    def start_system(self, *, lockstep: bool = True, segments: int = 4, planner_args: tuple[str, ...] = (),
+                     sim_args: tuple[str, ...] = (), config: Path | None = None) -> None:
+        """sim, one encoder and controller per segment, trajectory and planner."""
+        self.start("sim", *(("--lockstep",) if lockstep else ()), *sim_args, config=config)
+        for k in range(segments):
+            self.start("encoder", segment=k, config=config)
+            self.start("controller", segment=k, config=config)
+        self.start("trajectory", config=config)
+        self.start("planner", *planner_args, config=config)
+
+    def stop(self, p: subprocess.Popen, sig: int | None = signal.SIGTERM) -> int:
+        """Signal ``p`` once (a second SIGTERM during interpreter shutdown would kill it) and reap it."""
+        if sig is not None and p.poll() is None:
+            p.send_signal(sig)
+        try:
+            return p.wait(STOP_TIMEOUT_S)
+        except subprocess.TimeoutExpired:
+            p.kill()
+            p.wait()
+            return -9
+
+    def stop_all(self) -> dict[str, int]:
+        for _, p in self.procs:
+            if p.poll() is None:
+                p.send_signal(signal.SIGTERM)
+        return {f"{name}#{i}": self.stop(p, None) for i, (name, p) in enumerate(self.procs)}
+
+    def log(self, name_prefix: str) -> str:
+        return "\n".join(f.read_text() for f in sorted(self.log_dir.glob(f"{name_prefix}*.log")))
+
+
+@pytest.fixture
+def endpoint(tmp_path: Path):
+    """A real ``clarkeflow router`` on a free loopback port; yields its endpoint."""
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    log = open(tmp_path / "router.log", "w")
+    p = subprocess.Popen([sys.executable, "-m", "services.cli", "router", "--config", str(DEMO_CONFIG),
+                          "--listen", ep], cwd=ROOT, stdin=subprocess.DEVNULL, stdout=log, stderr=subprocess.STDOUT)
+    log.close()
+    assert wait_port(ep), (tmp_path / "router.log").read_text()
+    yield ep
+    p.terminate()
+    try:
+        assert p.wait(STOP_TIMEOUT_S) == 0
+    except subprocess.TimeoutExpired:
+        p.kill()
+        p.wait()
+        raise
+
+
+@pytest.fixture
+def services(endpoint: str, tmp_path: Path):
+    """Start service processes with ``services.start(...)``; all are stopped and must exit 0."""
+    s = Services(endpoint, tmp_path)
+    yield s
+    codes = s.stop_all()
+    bad = {name: code for name, code in codes.items() if code != 0}
+    assert not bad, f"processes did not exit 0: {bad}\n" + "\n".join(
+        f"--- {f.name}\n{f.read_text()[-2000:]}" for f in sorted(tmp_path.glob("*.log")))
+
+
+@pytest.fixture
+def recorder(endpoint: str):
+    """A :class:`services.monitor.Recorder` on the router (decodes everything it sees)."""
+    with Recorder(endpoint) as rec:
+        yield rec
+
+
+@pytest.fixture
+def session(endpoint: str):
+    """A raw Zenoh client session on the router, for publishing test input."""
+    s = zenoh.open(zenoh_config(BusSettings(mode="client", connect=(endpoint,))))
+    yield s
+    s.close()
+
+
+@pytest.fixture
+def keys() -> Keys:
+    return Keys("demo")
+
+
+def wait_until(predicate, timeout: float, poll: float = 0.05, what: str = "condition"):
+    """Poll until ``predicate()`` is truthy; fail the test with ``what`` after ``timeout`` s."""
+    deadline = time.monotonic() + timeout
+    while True:
+        value = predicate()
+        if value:
+            return value
+        if time.monotonic() > deadline:
+            pytest.fail(f"timed out after {timeout} s waiting for {what}")
+        time.sleep(poll)
+
+
+def planner_done(rec: Recorder) -> bool:
+    st = rec.latest_status("planner")
+    return st is not None and st.state == "done"
+
+
+def dump(obj) -> str:
+    return json.dumps(obj, indent=1, default=str)
