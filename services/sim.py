@@ -152,9 +152,24 @@ class Sim:
                 self.republish()
                 sent = time.monotonic()
 
-    def run_realtime(self) -> None:
-        start = time.monotonic()
+    def handshake(self) -> bool:
+        """Publish tick 0 (again every ``resend_s``) until every segment has answered it."""
         self.publish_tick()
+        sent = time.monotonic()
+        while self.node.running:
+            self.take_commands(self.node.events(timeout=self.config.sim.resend_s / 5))
+            if self.commands_complete():
+                return True
+            if time.monotonic() - sent > self.config.sim.resend_s:
+                self.republish()
+                sent = time.monotonic()
+        return False
+
+    def run_realtime(self) -> None:
+        """Tick on wall time, starting once the whole chain has answered tick 0."""
+        if not self.handshake():
+            return
+        start = time.monotonic()
         while self.node.running and not self.done():
             deadline = start + (self.tick + 1) * self.dt
             while self.node.running:
