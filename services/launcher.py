@@ -16,7 +16,7 @@ import subprocess
 import sys
 import time
 import tomllib
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Sequence
 
@@ -275,7 +275,7 @@ def main(argv: list[str], prog: str = "clarkeflow up") -> int:
     except ConfigError as e:
         p.exit(2, f"{prog}: {e}\n")
     connect = tuple(args.connect or ())
-    specs = [_with(s, connect, args.lockstep) for s in specs]
+    specs = [_with(s, connect, args.lockstep, args.mode) for s in specs]
     if args.check:
         for s in specs:
             print(" ".join(s.command(args.config, args.robot)[2:]))
@@ -300,7 +300,8 @@ def main(argv: list[str], prog: str = "clarkeflow up") -> int:
     return 1 if bad else 0
 
 
-def _with(spec: ProcessSpec, connect: tuple[str, ...], lockstep: bool) -> ProcessSpec:
-    from dataclasses import replace
+def _with(spec: ProcessSpec, connect: tuple[str, ...], lockstep: bool, mode: str | None) -> ProcessSpec:
+    """The spec with the launcher's own --connect/--mode/--lockstep passed on."""
     args = spec.args + (("--lockstep",) if lockstep and spec.service == "sim" else ())
+    args += ("--mode", mode) if mode else ()
     return replace(spec, connect=spec.connect or connect, args=args)
