@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .clarke import _raise_nonfinite, _shape_error, validate_scalar
+from .clarke import _check_finite, _raise_nonfinite, _shape_error, validate_scalar
 from .sampling import as_generator
 
 __all__ = ["PT1", "UniformNoise"]
@@ -98,9 +98,8 @@ class PT1:
                 u = np.broadcast_to(u, self._shape)
             except ValueError:
                 raise _shape_error("u", u, f"{self._shape} (the state's shape)") from None
+        _check_finite("u", u)
         x = u + (self.x - u) * self.alpha
-        if not (np.isfinite(x).all()):
-            _raise_nonfinite("u", u)
         self.x = x
         return x
 
@@ -119,8 +118,8 @@ class UniformNoise:
     rng : numpy.random.Generator, int or None
         Random source (seed it for reproducible runs).
 
-    Calling conventions
-    -------------------
+    Notes
+    -----
     ``noise.sample(shape)`` and ``noise(shape)`` with an int or a tuple of ints return samples of
     that shape; ``noise(x)`` with an array (or list, or float) returns samples shaped like ``x``
     (not ``x`` plus noise); ``noise.apply(x)`` returns ``x + noise``.

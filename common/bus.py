@@ -26,6 +26,7 @@ import msgpack
 import zenoh
 
 from common import messages as msg
+from common.health import HEARTBEAT_TIMEOUT_S, HealthEvent, PeerHealth
 
 ENCODING = "application/msgpack"
 DEFAULT_ROBOT = "demo"
@@ -47,6 +48,10 @@ class BusSettings:
     listen: tuple[str, ...] = ()
     robot: str = DEFAULT_ROBOT
     config_file: str | None = None
+    heartbeat_timeout_s: float = HEARTBEAT_TIMEOUT_S
+    explicit: frozenset[str] = frozenset()
+    """Which of ``mode``, ``connect``, ``listen`` were given on the command line: only those
+    override a Zenoh config file; the others just fill in what the file leaves unset."""
 
 
 def add_bus_arguments(parser: argparse.ArgumentParser) -> None:
@@ -72,23 +77,32 @@ def bus_settings_from_args(args: argparse.Namespace, defaults: BusSettings | Non
         listen=tuple(args.listen) if args.listen else d.listen,
         robot=args.robot or d.robot,
         config_file=args.zenoh_config or d.config_file or os.environ.get("ZENOH_CONFIG"),
+        heartbeat_timeout_s=d.heartbeat_timeout_s,
+        explicit=frozenset(name for name in ("mode", "connect", "listen") if getattr(args, name))
+        | d.explicit,
     )
 
 
 def zenoh_config(settings: BusSettings) -> zenoh.Config:
-    """Build the Zenoh config: file (if any), then mode/endpoints; multicast scouting off by default."""
-    if settings.config_file:
-        conf = zenoh.Config.from_file(settings.config_file)
-        multicast = conf.get_json("scouting/multicast/enabled")
-    else:
-        conf = zenoh.Config()
-        multicast = "null"
-    if multicast in ("null", None) or not settings.config_file:
+    """Build the Zenoh config; multicast scouting is off unless a config file turns it on.
+
+    Precedence for mode and endpoints: command-line flags (``settings.explicit``), then the Zenoh
+    config file (``--zenoh-config`` or ``$ZENOH_CONFIG``), then the TOML values in ``settings``.
+    """
+    file = settings.config_file
+    conf = zenoh.Config.from_file(file) if file else zenoh.Config()
+    if not file or conf.get_json("scouting/multicast/enabled") in ("null", None):
         conf.insert_json5("scouting/multicast/enabled", "false")
-    conf.insert_json5("mode", json.dumps(settings.mode))
-    if settings.connect:
+    unset = zenoh.Config()
+
+    def ours(name: str, key: str) -> bool:
+        return not file or name in settings.explicit or conf.get_json(key) == unset.get_json(key)
+
+    if ours("mode", "mode"):
+        conf.insert_json5("mode", json.dumps(settings.mode))
+    if settings.connect and ours("connect", "connect/endpoints"):
         conf.insert_json5("connect/endpoints", json.dumps(list(settings.connect)))
-    if settings.listen:
+    if settings.listen and ours("listen", "listen/endpoints"):
         conf.insert_json5("listen/endpoints", json.dumps(list(settings.listen)))
     elif settings.mode == "peer" and not settings.config_file:
         # rmw_zenoh layout: peers listen on an ephemeral loopback port and, told of each other by the
@@ -179,12 +193,16 @@ def service_id(service: str, segment: int | None) -> str:
 
 @dataclass(frozen=True, slots=True)
 class Event:
-    """One received sample: the subscription ``tag``, its key, raw payload and arrival order."""
+    """One received sample: the subscription ``tag``, its key, raw payload and arrival order.
+
+    ``at`` is the arrival time (``time.perf_counter()``, s), for latency figures.
+    """
 
     order: int
     tag: str
     key: str
     payload: bytes
+    at: float = 0.0
 
 
 class Inbox:
@@ -208,7 +226,7 @@ class Inbox:
             q = self._queues[tag]
             if len(q) == q.maxlen:
                 self.dropped += 1
-            q.append(Event(next(self._order), tag, key, payload))
+            q.append(Event(next(self._order), tag, key, payload, time.perf_counter()))
             self._cv.notify()
 
     def wake(self) -> None:
@@ -298,10 +316,12 @@ class Node:
     service : the service name (``sim``, ``controller``, ...).
     settings : where to connect; ``settings.robot`` names the key tree.
     segment : the segment index for per-segment services, else None.
+    watch_peers : run a :class:`common.health.PeerHealth` watcher; dead and frozen peers then
+        appear in this node's Status ``detail["peers"]`` (published at once on every change).
     """
 
     def __init__(self, service: str, settings: BusSettings, segment: int | None = None,
-                 status_hz: float = STATUS_HZ, handle_signals: bool = True) -> None:
+                 status_hz: float = STATUS_HZ, handle_signals: bool = True, watch_peers: bool = True) -> None:
         self.service = service
         self.segment = segment
         self.name = service_id(service, segment)
@@ -334,6 +354,11 @@ class Node:
                                     realtime=False, latched=False)
         self._token = self.session.liveliness().declare_token(self.keys.alive(service, segment))
         self._heartbeat_period = 1.0 / status_hz
+        self.rejected = 0
+        self.health: PeerHealth | None = None
+        if watch_peers:
+            self.health = PeerHealth(self.session, self.keys.root, self.name,
+                                     settings.heartbeat_timeout_s, self._on_peer_change)
         self._start_thread(self._heartbeat, "heartbeat")
 
     # ---- lifecycle
@@ -361,6 +386,8 @@ class Node:
         self.stop()
         for t in self._threads:
             t.join(timeout=2.0)
+        if self.health is not None:
+            self.health.close()
         try:
             if self._state not in ("failed",):
                 self._state = "stopped"
@@ -392,6 +419,11 @@ class Node:
             self._state = state
             self.publish_status()
 
+    def set_last_error(self, text: str) -> None:
+        """Set the ``last_error`` of the next Status (e.g. why the service halted)."""
+        with self._lock:
+            self._last_error = text
+
     def publish_status(self) -> None:
         with self._lock:
             self._status_seq += 1
@@ -400,6 +432,8 @@ class Node:
                 detail["inbox_dropped"] = self.inbox.dropped
             if self.errors_suppressed:
                 detail["errors_suppressed"] = self.errors_suppressed
+            if self.rejected:
+                detail["rejected"] = self.rejected
             status = msg.Status(seq=self._status_seq, t=self.sim_time, stamp_ns=msg.now_ns(),
                                 service=self.service, segment=self.segment, state=self._state,
                                 rate_hz=round(self.rate.hz, 3), missed=self.missed,
@@ -408,6 +442,15 @@ class Node:
                 self._status_pub.put(status)
             except zenoh.ZError:
                 pass
+
+    def _on_peer_change(self, event: HealthEvent) -> None:
+        """A peer died, froze, came back: say so in the log and in a Status published at once."""
+        if event.kind != "joined":
+            silent = f" (silent for {event.silent_s:.3f} s)" if event.kind == "frozen" else ""
+            self.log(f"peer {event.peer} {event.kind}{silent}")
+        if self.health is not None and not self.session.is_closed():
+            self.detail["peers"] = self.health.detail()
+            self.publish_status()
 
     def _heartbeat(self) -> None:
         while not self.stop_event.wait(self._heartbeat_period):
@@ -420,6 +463,7 @@ class Node:
             self._error_budget = min(ERRORS_PER_S, self._error_budget + (now - self._error_budget_at) * ERRORS_PER_S)
             self._error_budget_at = now
             self._last_error = f"{key}: {reason}"
+            self.rejected += 1
             if self._error_budget < 1.0:
                 self.errors_suppressed += 1
                 return

@@ -2,7 +2,7 @@
 
 Array rule (for the whole of :mod:`common`): the last axis holds one object. Joint values are
 ``(..., n)`` arrays ``[rho_1, ..., rho_n]`` in metres, Clarke coordinates are ``(..., 2)`` arrays
-``[rho_Re, rho_Im]`` in metres. Leading axes are batch axes and broadcast. Every function returns
+``[rho_Re, rho_Im]`` in metres (paper eq. ``eq:rho_clarke``). Leading axes are batch axes and broadcast. Every function returns
 new float64 arrays and raises :class:`ValueError` on invalid input; the message names the
 quantity, the index, the value and the bound.
 
@@ -57,6 +57,11 @@ _TWO_PI = 2.0 * math.pi
 
 def _raise_nonfinite(name: str, x: np.ndarray) -> None:
     """Raise the ValueError for the first non-finite entry of ``x`` (slow path only)."""
+    x = np.asarray(x)
+    if x.ndim == 0:
+        if not np.isfinite(x):
+            raise ValueError(f"{name} = {float(x)!r} is not finite (bound: a finite float)")
+        return
     bad = np.argwhere(~np.isfinite(x))
     if bad.size == 0:  # finite after all (an overflow in the fast check): nothing to report
         return
@@ -409,9 +414,10 @@ class JointLayout:
         return x.dot(self._encoder_T)
 
     def decode(self, rho_bar) -> np.ndarray:
-        """Clarke coordinates to joint values, ``rho = M_P^-1 rho_bar`` (eqs. ``eq:inverse``, ``eq:rho``).
+        """Clarke coordinates to joint values, ``rho = M_P^-1 rho_bar``.
 
-        Every output lies on the manifold (for symmetric layouts it satisfies ``eq:sum_rho``).
+        Paper eqs. ``eq:inverse`` and ``eq:rho``. Every output lies on the manifold (for
+        symmetric layouts it satisfies ``eq:sum_rho``).
 
         Parameters
         ----------

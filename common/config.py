@@ -17,6 +17,7 @@ from pathlib import Path
 from typing import Any, Callable
 
 from common.bus import DEFAULT_ENDPOINT, BusSettings
+from common.health import HEARTBEAT_TIMEOUT_S
 
 
 class ConfigError(ValueError):
@@ -29,6 +30,10 @@ def _positive(x: float) -> bool:
 
 def _non_negative(x: float) -> bool:
     return x >= 0
+
+
+def _numbers(xs: list) -> bool:
+    return all(isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x) for x in xs)
 
 
 # table -> key -> (type, default, check, description). ``float`` accepts ints.
@@ -47,6 +52,8 @@ SCHEMA: dict[str, dict[str, tuple[type, Any, Check, str]]] = {
         "connect": (list, [DEFAULT_ENDPOINT], None, "endpoints every service connects to"),
         "listen": (list, [], None, "endpoints every service listens on ([] = ephemeral loopback for peers)"),
         "router_listen": (list, [DEFAULT_ENDPOINT], None, "endpoints `clarkeflow router` listens on"),
+        "heartbeat_timeout_s": (float, HEARTBEAT_TIMEOUT_S, _positive,
+                                "a live peer without a Status heartbeat for this long is frozen, s"),
     },
     "sim": {
         "dt": (float, 0.01, _positive, "sampling time, s"),
@@ -69,6 +76,8 @@ SCHEMA: dict[str, dict[str, tuple[type, Any, Check, str]]] = {
                             "realtime: wait this long for the tick's setpoint, then extrapolate, s"),
         "stale_s": (float, 0.5, _positive, "an input older than this (sim time) is stale: hold, s"),
         "external_timeout_s": (float, 0.5, _positive, "external stream silent this long (wall): hold, s"),
+        "external_extrapolate_s": (float, 0.05, _non_negative,
+                                   "extrapolate the newest external setpoint by its age up to this; later: brake, s"),
     },
     "trajectory": {
         "mode": (str, "paper", lambda m: m in ("paper", "exact"), "manifold limits: paper or exact"),
@@ -86,6 +95,11 @@ SCHEMA: dict[str, dict[str, tuple[type, Any, Check, str]]] = {
         "tolerance_m": (float, 1e-4, _positive, "off-manifold residual tolerated before projecting, m"),
         "d_ref": (float, 0.0, _non_negative, "reference distance of external layouts, m (0 = from the layout)"),
         "switch_time_s": (float, 0.0, _non_negative, "minimum blend time when switching source, s (0 = from limits)"),
+        "psi": (list, [], _numbers, "joint angles of the external design, rad ([] = every message carries its layout)"),
+        "d": (list, [], _numbers, "joint distance(s) of the external design, m: one value or one per psi"),
+        "phi_max": (float, 2 * math.pi / 3, _positive, "external inputs bending further are rejected, rad"),
+        "velocity_window_s": (float, 0.05, _positive,
+                              "setpoint velocity/acceleration: least-squares fit over this much of the stream, s"),
     },
 }
 SEGMENT_KEYS: dict[str, tuple[type, str]] = {
@@ -143,7 +157,7 @@ class Config:
     def bus(self) -> BusSettings:
         z = self.tables["zenoh"]
         return BusSettings(mode=z["mode"], connect=tuple(z["connect"]), listen=tuple(z["listen"]),
-                           robot=self.robot)
+                           robot=self.robot, heartbeat_timeout_s=z["heartbeat_timeout_s"])
 
     def layouts(self) -> list:
         return [s.layout() for s in self.segments]

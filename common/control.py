@@ -21,11 +21,9 @@ command from the same inputs, so it resumes without a jump. Array rule: see :mod
 
 from __future__ import annotations
 
-import math
-
 import numpy as np
 
-from .clarke import _raise_nonfinite, _shape_error, validate_scalar
+from .clarke import _check_finite, _raise_nonfinite, _shape_error, validate_scalar
 
 __all__ = ["ClarkeController"]
 
@@ -85,7 +83,8 @@ class ClarkeController:
     def __repr__(self) -> str:
         kp = self.kp if self._kp_m is None else self._kp_m.tolist()
         kd = self.kd if self._kd_m is None else self._kd_m.tolist()
-        return f"ClarkeController(kp={kp!r}, kd={kd!r}, tau_ff={self.tau_ff!r}, r_max={self.r_max!r})"
+        return (f"ClarkeController(kp={kp!r}, kd={kd!r}, tau_ff={self.tau_ff!r}, "
+                f"r_max={self.r_max!r})")
 
     def update(self, rho_d, rho_dot_d, rho_m, rho_dot_m=None):
         """Compute the Clarke command for one (or a batch of) control step(s).
@@ -115,10 +114,12 @@ class ClarkeController:
         rd = np.asarray(rho_d, dtype=np.float64)
         vd = np.asarray(rho_dot_d, dtype=np.float64)
         rm = np.asarray(rho_m, dtype=np.float64)
-        if rd.shape[-1:] != (2,) or vd.shape[-1:] != (2,) or rm.shape[-1:] != (2,):
-            for name, x in (("rho_d", rd), ("rho_dot_d", vd), ("rho_m", rm)):
+        vm = None if rho_dot_m is None else np.asarray(rho_dot_m, dtype=np.float64)
+        for name, x in (("rho_d", rd), ("rho_dot_d", vd), ("rho_m", rm), ("rho_dot_m", vm)):
+            if x is not None:
                 if x.shape[-1:] != (2,):
                     raise _shape_error(name, x, "(..., 2) (last axis = [re, im])")
+                _check_finite(name, x)
         try:
             err = rd - rm
             if self._kp_m is None:
@@ -126,35 +127,18 @@ class ClarkeController:
             else:
                 k = self._kp_m
                 u = rd + self.tau_ff * vd + (err[..., 0:1] * k[:, 0] + err[..., 1:2] * k[:, 1])
-            if rho_dot_m is not None:
-                vm = np.asarray(rho_dot_m, dtype=np.float64)
-                if vm.shape[-1:] != (2,):
-                    raise _shape_error("rho_dot_m", vm, "(..., 2) (last axis = [re, im])")
+            if vm is not None:
                 derr = vd - vm
                 if self._kd_m is None:
                     u = u + self._kd_s * derr
                 else:
                     k = self._kd_m
                     u = u + (derr[..., 0:1] * k[:, 0] + derr[..., 1:2] * k[:, 1])
-        except ValueError as exc:
-            if "has shape" in str(exc):
-                raise
-            raise ValueError(f"rho_d {rd.shape}, rho_dot_d {vd.shape}, rho_m {rm.shape}"
-                             f"{'' if rho_dot_m is None else f', rho_dot_m {np.shape(rho_dot_m)}'}"
-                             f" do not broadcast") from None
-        # Non-finite inputs always reach u (x * 0 = nan for x = inf), so one check suffices.
-        if not (math.isfinite(u.dot(u)) if u.ndim == 1 else np.isfinite(u).all()):
-            self._diagnose(rd, vd, rm, rho_dot_m, u)
+        except ValueError:
+            shapes = [np.shape(x) for x in (rd, vd, rm, vm) if x is not None]
+            raise ValueError(f"rho_d, rho_dot_d, rho_m[, rho_dot_m] with shapes {shapes} do not "
+                             f"broadcast") from None
         if self.r_max is not None:
             norm = np.hypot(u[..., 0], u[..., 1])
             u = u * (self.r_max / np.maximum(norm, self.r_max))[..., None]
         return u
-
-    @staticmethod
-    def _diagnose(rd, vd, rm, rho_dot_m, u):
-        for name, x in (("rho_d", rd), ("rho_dot_d", vd), ("rho_m", rm)):
-            _raise_nonfinite(name, x)
-        if rho_dot_m is not None:
-            _raise_nonfinite("rho_dot_m", np.asarray(rho_dot_m, dtype=np.float64))
-        if not np.isfinite(u).all():
-            raise ValueError("command u overflowed to a non-finite value (bound: a finite float)")

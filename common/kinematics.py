@@ -6,8 +6,9 @@ joint with the largest (shortening-positive) joint value, by the bending angle
 ``phi = |rho_bar| / d`` (the tip orientation relative to the base). Frames are torsion-free:
 ``R = Rz(theta) Ry(phi) Rz(-theta)``.
 
-Names follow the paper, **not** Webster & Jones (2010): here ``theta`` is the bending-plane angle and
-``phi`` the bending angle (``phi = l * kappa``); Webster & Jones call the bending-plane angle phi.
+Names follow the paper, **not** Webster & Jones (2010): here ``theta`` is the bending-plane angle
+and ``phi`` the bending angle (``phi = l * kappa``); Webster & Jones call the bending-plane angle
+phi.
 Array rule: see :mod:`common.clarke`.
 """
 
@@ -26,8 +27,9 @@ _INV_TWO_PI = 0.5 / np.pi
 def bending(rho_bar, d):
     """Bending angle and bending-plane angle from Clarke coordinates.
 
-    Implements eqs. ``eq:rho_clarke_modulus_alt`` (``|rho_bar| = d phi``) and
-    ``eq:rho_clarke_argument`` (``arg rho_bar = theta``).
+    Implements eqs. ``eq:rho_clarke_modulus_alt`` (``|rho_bar| = d phi``; with constant
+    curvature ``eq:rho_clarke_modulus``, ``|rho_bar| = d l kappa``) and ``eq:rho_clarke_argument``
+    (``arg rho_bar = theta``).
 
     Parameters
     ----------

@@ -99,7 +99,7 @@ class Message:
             raise MessageError(f"{cls.TYPE}: expected a msgpack map, got {type(m).__name__}")
         if "v" not in m:
             raise MessageError(f"{cls.TYPE}: missing field 'v' (schema version)")
-        if m["v"] != SCHEMA_VERSION:
+        if type(m["v"]) is not int or m["v"] != SCHEMA_VERSION:  # 1.0 and True are not versions
             raise MessageError(f"{cls.TYPE}: schema version v={m['v']!r}, expected {SCHEMA_VERSION}")
         for name in cls.required():
             if name not in m:
@@ -126,12 +126,12 @@ def _opt(default: Any = None) -> Any:
 
 
 def _plain(value: Any) -> Any:
-    if isinstance(value, tuple):
+    if isinstance(value, (tuple, list)):
         return [_plain(v) for v in value]
     if isinstance(value, dict):
         return {k: _plain(v) for k, v in value.items()}
-    if hasattr(value, "item") and not isinstance(value, (list, str, bytes)):
-        return value.item()  # numpy scalar
+    if hasattr(value, "tolist") and not isinstance(value, (str, bytes)):
+        return value.tolist()  # numpy scalar or array -> Python float / list of floats
     return value
 
 
@@ -148,7 +148,10 @@ class Tick(Message):
         dt = _finite("dt", m["dt"])
         if dt <= 0:
             raise MessageError(f"dt: {dt} must be > 0")
-        return {"dt": dt, "lockstep": bool(m.get("lockstep", False))}
+        lockstep = m.get("lockstep", False)
+        if not isinstance(lockstep, bool):
+            raise MessageError(f"lockstep: expected a bool, got {type(lockstep).__name__} {lockstep!r:.40}")
+        return {"dt": dt, "lockstep": lockstep}
 
 
 @dataclass(frozen=True, slots=True)

@@ -1,80 +1,254 @@
-"""Rate-limited hand-over of a Clarke setpoint from one source to another (the paper's switch).
+"""Joint-exact second-order rate limiter for Clarke setpoints (the paper's source switch).
 
-When a controller switches its setpoint source (trajectory <-> external), the new source is
-generally somewhere else and moving differently. :class:`SetpointBlend` carries the setpoint from
-where it was to the new source with a second-order rate limiter: the setpoint velocity stays within
-``v_lim`` and changes by at most ``a_lim * dt`` per tick, with a braking curve sqrt(2 a |e|) so it
-arrives without overshoot, then hands over to the source unchanged.
+A controller's setpoint can become discontinuous: it switches its source (trajectory <->
+external), a source starts or stops being held, or an external stream jumps or is faster than the
+robot. :class:`SetpointLimiter` sits between the source and the control law. While the source is
+a feasible continuation of what was last commanded it passes the source through **unchanged**
+(``locked``); otherwise it steers its own state toward the source with a discrete time-optimal
+tracking law and locks on again once it has caught up.
 
-Joint-space bound: a decoded joint velocity is rho_dot_i = row_i(M_P^-1) . rho_bar_dot, and
-|row_i| = d_i / d_ref, so limiting |rho_bar_dot| <= v_max * d_ref / max_i d_i keeps every joint
-within v_max (likewise for the acceleration). :func:`clarke_limits` gives these bounds.
+Limits are enforced **in joint space, exactly**: with the segment's decoder rows
+``r_i = row_i(M_P^-1)`` (shape (n, 2)) the decoded joint velocity is ``r_i . rho_bar_dot``, so the
+limiter keeps ``||M_P^-1 rho_bar_dot||_inf <= v_max`` and ``||M_P^-1 Delta rho_bar_dot||_inf <=
+a_max dt`` on every tick (radial scaling into the feasible polygon keeps the direction). The
+joint semi-norm ``jnorm(x) = max_i |r_i . x|`` is a norm for every valid (rank-2) layout, so the
+triangle inequality holds and a budget can be split between the target's own acceleration and
+the approach.
+
+Tracking law (derived; Han's discrete time-optimal "fhan" in vector form, see
+``tests/test_switching.py`` for the checks). In the frame moving with the target, the gap before
+the step is ``g = (p_target - p_prev) - v_target dt``. The approach speed toward it is the largest
+speed from which the limiter still stops on the target with braking ``A`` per tick under the
+semi-implicit update ``v += dv; p += v dt``::
+
+    s(|g|) = min(|g| / dt, (sqrt((A dt)^2 + 8 A |g|) - A dt) / 2)
+
+(the braking curve ``|g| = A dt^2 m (m + 1) / 2`` at speed ``m A dt``; the first branch lands on
+the target in one step), and the commanded velocity is ``v_target + s g/|g|``, clipped to
+``v_max`` and to ``a_max dt`` of change. ``A`` is the acceleration left after the target's own
+acceleration, in the direction of ``g``. A constant-velocity feasible target is reached exactly,
+without overshoot, in finite time.
 """
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
-CONVERGED_M = 1e-7
-"""The blend hands over once the setpoint is within this distance (m) of the source."""
+__all__ = ["SetpointLimiter", "clarke_limits", "joint_norm", "GUARD_REL_TOL", "LOCK_M"]
+
+GUARD_REL_TOL = 1e-6
+"""Relative slack on v_max / a_max when checking that a source is a feasible continuation."""
+
+LOCK_M = 1e-9
+"""The limiter locks on (passes the source through) once within this distance (m) of it."""
+
+BRAKE_FLOOR = 0.1
+"""Smallest fraction of the acceleration budget kept for the approach when the target itself
+accelerates hard (an infeasible target is then tracked with the clips doing the rest)."""
 
 
 def clarke_limits(layout, v_max: float, a_max: float) -> tuple[float, float]:
-    """Norm bounds (m/s, m/s^2) on Clarke velocity/acceleration that keep every joint within limits."""
+    """Direction-independent norm bounds on Clarke velocity (m/s) and acceleration (m/s^2).
+
+    ``|rho_bar_dot|_2 <= v_max / max_i |row_i(M_P^-1)|`` keeps every joint within ``v_max`` in any
+    direction (likewise for the acceleration). Conservative by up to the ratio of the largest row
+    norm to the direction's joint norm; :class:`SetpointLimiter` uses the exact joint norm instead.
+    """
     gain = float(np.max(np.linalg.norm(layout.decoder, axis=1)))
     return v_max / gain, a_max / gain
 
 
-class SetpointBlend:
-    """Second-order rate limiter from the current setpoint to a moving target (Clarke, m).
+def joint_norm(decoder, x) -> float:
+    """``max_i |row_i(decoder) . x|``: the largest decoded joint magnitude of a Clarke 2-vector.
 
     Parameters
     ----------
-    v_lim, a_lim : bounds on |rho_bar_dot| (m/s) and |rho_bar_ddot| (m/s^2).
-    dt : tick (s).
+    decoder : array_like, shape (n, 2)
+        ``M_P^-1`` of the segment.
+    x : array_like, shape (2,)
+        A Clarke vector (m, m/s or m/s^2).
+
+    Returns
+    -------
+    float
+        In the unit of ``x``.
+
+    Examples
+    --------
+    >>> joint_norm([[1.0, 0.0], [0.0, 1.0], [-1.0, 0.0]], [0.3, -0.4])
+    0.4
+    """
+    rows = np.asarray(decoder, dtype=np.float64)
+    return float(np.max(np.abs(rows @ np.asarray(x, dtype=np.float64))))
+
+
+def _hyp(x: float, y: float) -> float:
+    return math.hypot(x, y)
+
+
+class SetpointLimiter:
+    """Second-order, joint-exact rate limiter from the commanded setpoint to a moving source.
+
+    Parameters
+    ----------
+    decoder : array_like, shape (n, 2)
+        The segment's decoder ``M_P^-1`` (``layout.decoder``).
+    v_max : float
+        Joint velocity limit, m/s, > 0.
+    a_max : float
+        Joint acceleration limit, m/s^2, > 0.
+    dt : float
+        Tick, s, > 0.
+    pos : array_like, shape (2,)
+        Initial Clarke position (m), at rest.
+
+    Attributes
+    ----------
+    pos, vel : numpy.ndarray, shape (2,)
+        The last output (m, m/s).
+    locked : bool
+        True while the output equals the source (pass-through).
+    limited : bool
+        True if the last step clipped the velocity or the acceleration.
+
+    Examples
+    --------
+    >>> lim = SetpointLimiter([[1.0, 0.0], [-0.5, 0.866], [-0.5, -0.866]], 0.01, 0.01, 0.01)
+    >>> lim.start()                              # hand over to a source 1 mm away
+    >>> for _ in range(200):
+    ...     pos, vel, acc = lim.step((0.001, 0.0), (0.0, 0.0))
+    >>> lim.locked, pos.tolist()
+    (True, [0.001, 0.0])
     """
 
-    def __init__(self, v_lim: float, a_lim: float, dt: float) -> None:
-        if v_lim <= 0 or a_lim <= 0 or dt <= 0:
-            raise ValueError(f"SetpointBlend: v_lim={v_lim}, a_lim={a_lim}, dt={dt} must all be > 0")
-        self.v_lim, self.a_lim, self.dt = v_lim, a_lim, dt
-        self.active = False
-        self.pos = np.zeros(2)
+    def __init__(self, decoder, v_max: float, a_max: float, dt: float, pos=(0.0, 0.0)) -> None:
+        if not (v_max > 0 and a_max > 0 and dt > 0):
+            raise ValueError(f"SetpointLimiter: v_max = {v_max!r}, a_max = {a_max!r}, dt = {dt!r}; "
+                             f"bound: all > 0")
+        rows = np.asarray(decoder, dtype=np.float64)
+        if rows.ndim != 2 or rows.shape[1] != 2:
+            raise ValueError(f"decoder has shape {rows.shape}; expected (n, 2)")
+        self._rows = [(float(a), float(b)) for a, b in rows]
+        self.v_max, self.a_max, self.dt = float(v_max), float(a_max), float(dt)
+        self.pos = np.array(pos, dtype=np.float64)
         self.vel = np.zeros(2)
+        self.locked = True
+        self.limited = False
+        self._a_hand = self.a_max
+        self._min_time_s = 0.0
 
-    def start(self, pos: np.ndarray, vel: np.ndarray) -> None:
-        """Begin a hand-over from the setpoint currently in use (position m, velocity m/s)."""
-        self.pos = np.array(pos, dtype=float)
-        self.vel = np.array(vel, dtype=float)
-        speed = np.linalg.norm(self.vel)
-        if speed > self.v_lim:
-            self.vel *= self.v_lim / speed
-        self.active = True
+    # ------------------------------------------------------------------ helpers
+    def jnorm(self, x: float, y: float) -> float:
+        """Joint norm of the Clarke vector (x, y): largest decoded joint magnitude."""
+        return max(abs(a * x + b * y) for a, b in self._rows)
 
-    def follow(self, target_pos: np.ndarray, target_vel: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """One tick toward the target; returns (pos, vel, acc). Passes the target through once done."""
-        target_pos = np.asarray(target_pos, dtype=float)
-        target_vel = np.asarray(target_vel, dtype=float)
-        if not self.active:
-            return target_pos, target_vel, np.zeros(2)
-        e = target_pos - self.pos
-        dist = float(np.hypot(*e))
-        # approach speed from the braking curve, one tick of braking margin for the discrete step
-        approach = max(0.0, np.sqrt(2.0 * self.a_lim * dist) - self.a_lim * self.dt)
-        approach = min(approach, dist / self.dt)
-        v_des = target_vel + (e / dist * approach if dist > 0 else 0.0)
-        speed = float(np.hypot(*v_des))
-        if speed > self.v_lim:
-            v_des = v_des * (self.v_lim / speed)
-        dv = v_des - self.vel
-        dv_norm = float(np.hypot(*dv))
-        if dv_norm > self.a_lim * self.dt:
-            dv = dv * (self.a_lim * self.dt / dv_norm)
-        acc = dv / self.dt
-        self.vel = self.vel + dv
-        self.pos = self.pos + self.vel * self.dt
-        rel_v = float(np.hypot(*(target_vel - self.vel)))
-        if float(np.hypot(*(target_pos - self.pos))) < CONVERGED_M and rel_v <= self.a_lim * self.dt:
-            self.active = False
-            return target_pos, target_vel, acc
+    def stopping_point(self) -> np.ndarray:
+        """Where the output comes to rest braking at a_max along its velocity (m, Clarke).
+
+        ``pos + vel * jnorm(vel) / (2 a_max)``: the continuous stopping distance
+        ``|v|^2 / (2 A)`` with the direction's Clarke acceleration ``A = a_max / jnorm(v_hat)``.
+        """
+        vx, vy = self.vel
+        return self.pos + self.vel * (self.jnorm(vx, vy) / (2.0 * self.a_max))
+
+    def feasible(self, target_pos, target_vel) -> bool:
+        """True if (target_pos, target_vel) may follow the last output within v_max and a_max."""
+        tol = 1.0 + GUARD_REL_TOL
+        px, py = float(target_pos[0]), float(target_pos[1])
+        vx, vy = float(target_vel[0]), float(target_vel[1])
+        p0x, p0y = self.pos
+        v0x, v0y = self.vel
+        return (self.jnorm(vx, vy) <= self.v_max * tol
+                and self.jnorm(px - p0x, py - p0y) <= self.v_max * self.dt * tol
+                and self.jnorm(vx - v0x, vy - v0y) <= self._a_hand * self.dt * tol)
+
+    # ------------------------------------------------------------------ control
+    def reset(self, pos, vel=(0.0, 0.0)) -> None:
+        """Put the output at ``pos``/``vel`` (m, m/s) and lock (no limiting until the source jumps)."""
+        self.pos = np.array(pos, dtype=np.float64)
+        self.vel = np.array(vel, dtype=np.float64)
+        self.locked = True
+        self._a_hand = self.a_max
+
+    def start(self, min_time_s: float = 0.0) -> None:
+        """Begin a hand-over from the current output (the source changed).
+
+        Parameters
+        ----------
+        min_time_s : float
+            ``[external] switch_time_s``: if > 0, the hand-over acceleration is lowered to
+            ``max(4 |gap| / T^2, 0.1 a_max, 2 jnorm(a_target))`` (at most a_max), so that a
+            rest-to-rest hand-over over the first step's gap takes about T or longer.
+        """
+        self.locked = False
+        self._a_hand = self.a_max
+        self._min_time_s = float(min_time_s)
+
+    def step(self, target_pos, target_vel, target_acc=(0.0, 0.0)) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """One tick toward the source; returns the output ``(pos, vel, acc)`` (m, m/s, m/s^2).
+
+        Parameters
+        ----------
+        target_pos, target_vel, target_acc : array_like, shape (2,)
+            The source's setpoint for this tick (Clarke, m, m/s, m/s^2).
+
+        Returns
+        -------
+        pos, vel, acc : numpy.ndarray, shape (2,)
+            New arrays. While locked they equal the source; otherwise ``pos = pos_prev + vel dt``,
+            ``jnorm(vel) <= v_max`` and ``jnorm(acc) <= a_max``.
+        """
+        tp = np.array(target_pos, dtype=np.float64)
+        tv = np.array(target_vel, dtype=np.float64)
+        ta = np.array(target_acc, dtype=np.float64)
+        self.limited = False
+        if self.locked:
+            if self.feasible(tp, tv):
+                self.pos, self.vel = tp, tv
+                return tp.copy(), tv.copy(), ta
+            self.locked = False
+            self._a_hand = self.a_max
+            self._min_time_s = 0.0
+        dt = self.dt
+        p0x, p0y = float(self.pos[0]), float(self.pos[1])
+        v0x, v0y = float(self.vel[0]), float(self.vel[1])
+        tvx, tvy = float(tv[0]), float(tv[1])
+        a_t = self.jnorm(float(ta[0]), float(ta[1]))
+        gx = float(tp[0]) - p0x - tvx * dt
+        gy = float(tp[1]) - p0y - tvy * dt
+        g = _hyp(gx, gy)
+        if self._min_time_s > 0.0:  # first step of a slowed hand-over: size the acceleration
+            T = self._min_time_s
+            self._a_hand = min(self.a_max, max(4.0 * g / (T * T), BRAKE_FLOOR * self.a_max, 2.0 * a_t))
+            self._min_time_s = 0.0
+        a_hand = self._a_hand
+        ux, uy = tvx, tvy
+        if g > 0.0:
+            nx, ny = gx / g, gy / g
+            budget = max(a_hand - a_t, BRAKE_FLOOR * a_hand)
+            A = budget / self.jnorm(nx, ny)  # Clarke acceleration available along the gap
+            s = min(g / dt, 0.5 * (math.sqrt((A * dt) ** 2 + 8.0 * A * g) - A * dt))
+            ux += nx * s
+            uy += ny * s
+        speed = self.jnorm(ux, uy)
+        if speed > self.v_max:
+            ux, uy = ux * (self.v_max / speed), uy * (self.v_max / speed)
+            self.limited = True
+        dvx, dvy = ux - v0x, uy - v0y
+        dv = self.jnorm(dvx, dvy)
+        if dv > a_hand * dt:
+            dvx, dvy = dvx * (a_hand * dt / dv), dvy * (a_hand * dt / dv)
+            self.limited = True
+        vx, vy = v0x + dvx, v0y + dvy
+        px, py = p0x + vx * dt, p0y + vy * dt
+        acc = np.array([dvx / dt, dvy / dt])
+        if _hyp(float(tp[0]) - px, float(tp[1]) - py) <= LOCK_M and self.feasible(tp, tv):
+            self.locked = True  # caught up: the source itself is a feasible next output
+            self._a_hand = self.a_max
+            self.pos, self.vel = tp, tv
+            return tp.copy(), tv.copy(), ta
+        self.pos = np.array([px, py])
+        self.vel = np.array([vx, vy])
         return self.pos.copy(), self.vel.copy(), acc

@@ -10,13 +10,14 @@ Two duration modes for :func:`plan`:
     ``Delta_bar = ||rho_bar_goal - rho_bar_start||_inf`` (eq. ``eq:rhoclarke_Linf``) and the
     manifold limits of eqs. ``eq:kinematic_constraints_relation_vmax`` /
     ``eq:kinematic_constraints_relation_amax`` (:func:`manifold_limits`). A conservative bound:
-    the decoded joint trajectory never exceeds v_max / a_max, and for n > 2 it usually stays
-    below them (by up to ``sqrt(n/2)`` in velocity).
+    the decoded joint trajectory never exceeds v_max / a_max; for a velocity-bound move of a
+    symmetric layout its peak joint velocity is at most ``sqrt(2/n) v_max``.
 ``"exact"``
     Decode the Clarke step with the segment's layout, ``Delta rho = M_P^-1 Delta rho_bar``, and use
-    the joint-space eq. ``eq:duration`` with ``Delta rho = ||Delta rho||_inf`` (eq. ``eq:rho_infty``)
-    and the joint limits themselves. The shortest heptic duration that respects the joint limits;
-    never longer than ``"paper"``; one joint reaches a limit when t_user does not dominate.
+    the joint-space eq. ``eq:duration`` with ``Delta rho = ||Delta rho||_inf``
+    (eq. ``eq:rho_infty``) and the joint limits themselves. The shortest heptic duration that
+    respects the joint limits, never longer than ``"paper"``; one joint reaches a limit unless
+    t_user dominates.
 
 Both keep the path a straight line on the manifold (eq. ``eq:trajectory_clarke``), so the decoded
 trajectory is the joint-space straight line of eq. ``eq:trajectory`` and stays on the manifold.
@@ -152,8 +153,9 @@ def manifold_limits(rho_bar_start, rho_bar_goal, n, v_max, a_max):
         v_bar = sqrt(2/n) * ||Delta rho_bar||_inf / ||Delta rho_bar||_2 * v_max
         a_bar = sqrt(2/n) * ||Delta rho_bar||_inf / ||Delta rho_bar||_2 * a_max
 
-    A lower bound of the exact ratio ``v_max ||Delta rho_bar||_inf / ||Delta rho||_inf``, hence
-    conservative. For a zero step (direction undefined) the direction-independent bound
+    The factor ``sqrt(2/n)`` comes from eq. ``eq:rho_clarke_modulus_rho``
+    (``||Delta rho||_inf <= ||Delta rho||_2 = sqrt(n/2) |Delta rho_bar|``). A lower bound of the
+    exact ratio ``v_max ||Delta rho_bar||_inf / ||Delta rho||_inf``, hence conservative. For a zero step (direction undefined) the direction-independent bound
     ``||x||_inf/||x||_2 >= 1/sqrt 2`` is used, i.e. ``v_bar = v_max/sqrt(n)``.
 
     Generalisation (derived, for arbitrary layouts): pass a :class:`~common.clarke.JointLayout`

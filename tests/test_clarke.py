@@ -18,7 +18,7 @@ from common.clarke import (LAYOUT_RANK_TOL, ON_MANIFOLD_TOL_M, JointLayout, resi
                            validate_clarke, validate_joints, validate_scalar)
 from common.kinematics import bending, clarke_from_bending
 
-PROPERTY = settings(max_examples=40, deadline=None)
+PROPERTY = settings(max_examples=100, deadline=None)
 #: Round-trip tolerance in m per metre of magnitude and per unit of condition number.
 ROUND_TRIP_REL_TOL = 1e-13
 
@@ -180,11 +180,11 @@ def test_eq_rho_decode_elementwise_and_batch_ranks(batch):
     # batch against a loop over single vectors
     flat_bar = rho_bar.reshape(-1, 2)
     looped = np.array([layout.decode(v) for v in flat_bar]).reshape(batch + (5,))
-    np.testing.assert_allclose(rho, looped, rtol=0, atol=1e-18)  # BLAS may fuse differently
+    np.testing.assert_allclose(rho, looped, rtol=1e-15, atol=1e-18)  # BLAS may round differently
     enc = layout.encode(rho)
     assert enc.shape == batch + (2,)
     looped_enc = np.array([layout.encode(v) for v in rho.reshape(-1, 5)]).reshape(batch + (2,))
-    np.testing.assert_allclose(enc, looped_enc, rtol=0, atol=1e-18)
+    np.testing.assert_allclose(enc, looped_enc, rtol=1e-15, atol=1e-18)
 
 
 def test_lists_and_ints_are_accepted_and_float64_returned():
@@ -260,21 +260,22 @@ def test_arbitrary_layout_decodes_physical_joint_values(phi, theta, layout):
 
 def test_project_is_the_orthogonal_least_squares_projection():
     rng = np.random.default_rng(102)
+    tol = 1e-14 * 1e-3  # relative rounding on 1 mm inputs
     for layout in (JointLayout.symmetric(6, 0.01),
                    JointLayout([0.1, 1.4, 2.0, 3.9, 5.0], [0.01, 0.012, 0.008, 0.01, 0.015])):
         x = rng.normal(0, 1e-3, (50, layout.n))
         p = layout.project(x)
-        np.testing.assert_allclose(layout.project(p), p, rtol=0, atol=1e-18)  # idempotent
+        np.testing.assert_allclose(layout.project(p), p, rtol=0, atol=tol)  # idempotent
         # residual orthogonal to the manifold (to both decoder columns)
-        np.testing.assert_allclose((x - p) @ layout.decoder, 0.0, atol=1e-18)
+        np.testing.assert_allclose((x - p) @ layout.decoder, 0.0, atol=tol)
         np.testing.assert_allclose(residual(x, layout), np.linalg.norm(x - p, axis=-1),
                                    rtol=1e-12)
         # least squares: no on-manifold vector is closer (compare with lstsq)
         a = layout.decoder
         coef, *_ = np.linalg.lstsq(a, x.T, rcond=None)
-        np.testing.assert_allclose(p, (a @ coef).T, rtol=0, atol=1e-17)
+        np.testing.assert_allclose(p, (a @ coef).T, rtol=0, atol=tol)
         # encoding a noisy vector is encoding its projection
-        np.testing.assert_allclose(layout.encode(x), layout.encode(p), rtol=0, atol=1e-18)
+        np.testing.assert_allclose(layout.encode(x), layout.encode(p), rtol=0, atol=tol)
 
 
 def test_residual_three_joints_is_displacement_constraint():
@@ -441,7 +442,8 @@ def test_encode_decode_reject_invalid_input():
 
 def test_huge_but_finite_values_are_not_rejected():
     layout = JointLayout.symmetric(3, 0.01)
-    out = layout.encode([1e200, -1e200, 0.0])  # fast check overflows; exact check passes
+    with np.errstate(over="ignore"):
+        out = layout.encode([1e200, -1e200, 0.0])  # fast check overflows; exact check passes
     assert np.isfinite(out).all()
 
 

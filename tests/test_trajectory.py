@@ -1,0 +1,414 @@
+"""Tests for common.trajectory.
+
+Paper equations: the heptic primitive of section V-A, eq:trajectory, eq:rho_infty, eq:duration,
+eq:trajectory_clarke, eq:rhoclarke_Linf, eq:kinematic_constraints_relation_vmax,
+eq:kinematic_constraints_relation_amax, eq:sum_rho along trajectories; synchronisation of
+section VII.
+"""
+
+import doctest
+import math
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+import common.trajectory as trajectory_module
+from common.clarke import JointLayout
+from common.sampling import sample_clarke
+from common.trajectory import (HEPTIC_PEAK_ACCELERATION, HEPTIC_PEAK_VELOCITY,
+                               HEPTIC_TAU_PEAK_ACCELERATION, LIMIT_REL_TOL, PointToPoint,
+                               duration, heptic, manifold_limits, max_joint_rates, plan,
+                               segment_durations)
+
+PROPERTY = settings(max_examples=60, deadline=None)
+V_MAX = A_MAX = 0.01  # Table I
+PHI_MAX = 2 * math.pi / 3
+#: Points of the dense time grid on which joint limits are checked.
+GRID_POINTS = 2001
+
+
+def test_doctests_of_trajectory_module():
+    result = doctest.testmod(trajectory_module)
+    assert result.attempted > 0 and result.failed == 0
+
+
+# ---------------------------------------------------------------- heptic primitive
+
+
+def test_heptic_boundary_conditions_and_clipping():
+    s, ds, dds = heptic(np.array([-1.0, 0.0, 1.0, 2.0]))
+    np.testing.assert_array_equal(s, [0.0, 0.0, 1.0, 1.0])
+    np.testing.assert_array_equal(ds, 0.0)
+    np.testing.assert_array_equal(np.abs(dds), 0.0)
+    # C^3: the jerk s''' vanishes at both ends too (polynomial derivative)
+    jerk = np.polyder(np.poly1d([-20, 70, -84, 35, 0, 0, 0, 0]), 3)
+    assert jerk(0.0) == 0.0 and jerk(1.0) == 0.0
+    s, ds, dds = heptic(0.3)
+    assert np.ndim(s) == 0
+
+
+def test_heptic_matches_the_papers_expanded_polynomials():
+    """Section V-A: s, s' = -140t^6+420t^5-420t^4+140t^3, s'' = -840t^5+2100t^4-1680t^3+420t^2."""
+    tau = np.linspace(0.0, 1.0, 1001)
+    s, ds, dds = heptic(tau)
+    np.testing.assert_allclose(s, np.polyval([-20, 70, -84, 35, 0, 0, 0, 0], tau), atol=1e-14)
+    np.testing.assert_allclose(ds, np.polyval([-140, 420, -420, 140, 0, 0, 0], tau), atol=1e-12)
+    np.testing.assert_allclose(dds, np.polyval([-840, 2100, -1680, 420, 0, 0], tau), atol=1e-11)
+    assert np.all(np.diff(s) >= 0)  # monotone path parameter
+    # derivatives are consistent with finite differences of s
+    h = 1e-6
+    mid = tau[1:-1]
+    np.testing.assert_allclose((heptic(mid + h)[0] - heptic(mid - h)[0]) / (2 * h),
+                               heptic(mid)[1], atol=1e-7)
+
+
+def _golden_max(f, lo, hi, iterations=200):
+    g = (math.sqrt(5) - 1) / 2
+    a, b = lo, hi
+    for _ in range(iterations):
+        c, d = b - g * (b - a), a + g * (b - a)
+        if f(c) > f(d):
+            b = d
+        else:
+            a = c
+    return (a + b) / 2
+
+
+def test_heptic_peak_factors_numerically():
+    """35/16 at tau = 1/2 and 84/(5 sqrt 5) at tau = 1/2 -+ sqrt(5)/10 (section V-C)."""
+    tau = np.linspace(0.0, 1.0, 1_000_001)
+    _, ds, dds = heptic(tau)
+    assert ds.max() == pytest.approx(35 / 16, rel=1e-12)
+    assert np.abs(dds).max() == pytest.approx(84 / (5 * math.sqrt(5)), rel=1e-10)
+    t_v = _golden_max(lambda t: float(heptic(t)[1]), 0.0, 1.0)
+    t_a = _golden_max(lambda t: float(heptic(t)[2]), 0.0, 0.5)
+    t_d = _golden_max(lambda t: -float(heptic(t)[2]), 0.5, 1.0)
+    assert t_v == pytest.approx(0.5, abs=1e-7)
+    assert t_a == pytest.approx(0.5 - math.sqrt(5) / 10, abs=1e-7)
+    assert t_d == pytest.approx(0.5 + math.sqrt(5) / 10, abs=1e-7)
+    assert float(heptic(t_a)[2]) == pytest.approx(84 / (5 * math.sqrt(5)), rel=1e-12)
+    assert HEPTIC_PEAK_VELOCITY == 35 / 16
+    assert HEPTIC_PEAK_ACCELERATION == pytest.approx(84 / (5 * math.sqrt(5)), rel=1e-16)
+    assert HEPTIC_TAU_PEAK_ACCELERATION == pytest.approx(t_a, abs=1e-7)
+
+
+# ---------------------------------------------------------------- duration and limits
+
+
+def test_eq_duration_branches():
+    """eq:duration: T = max{35 D/(16 v), sqrt(84 D/(5 sqrt5 a)), T_user}."""
+    delta = 0.02
+    t_v = 35 * delta / (16 * 0.01)
+    t_a = math.sqrt(84 * delta / (5 * math.sqrt(5) * 0.01))
+    assert duration(delta, 0.01, 0.01) == pytest.approx(max(t_v, t_a), rel=1e-15)
+    assert duration(delta, 0.01, 0.01) == pytest.approx(t_v, rel=1e-15)  # velocity-bound
+    assert duration(delta, 1.0, 1e-4) == pytest.approx(
+        math.sqrt(84 * delta / (5 * math.sqrt(5) * 1e-4)), rel=1e-15)  # acceleration-bound
+    assert duration(delta, 0.01, 0.01, t_user=100.0) == 100.0
+    assert duration(0.0, 0.01, 0.01) == 0.0
+    out = duration(np.array([[0.0, 0.01], [0.02, 0.03]]), 0.01, 0.01)
+    assert out.shape == (2, 2)
+    np.testing.assert_allclose(out[1, 1], duration(0.03, 0.01, 0.01), rtol=1e-15)
+
+
+@pytest.mark.parametrize("delta, v_max, a_max", [(0.02, 0.01, 0.01), (0.001, 0.01, 0.01),
+                                                  (0.02, 1.0, 1e-4)])
+def test_eq_duration_reaches_one_constraint_exactly(delta, v_max, a_max):
+    """eq:duration with T_user = 0: the eq:trajectory motion reaches one limit and respects both."""
+    T = duration(delta, v_max, a_max)
+    traj = PointToPoint([0.0], [delta], T)
+    _, vel, acc = traj.sample(np.linspace(0, T, 200_001))
+    v_peak, a_peak = np.abs(vel).max(), np.abs(acc).max()
+    assert v_peak <= v_max * (1 + LIMIT_REL_TOL) and a_peak <= a_max * (1 + LIMIT_REL_TOL)
+    assert max(v_peak / v_max, a_peak / a_max) == pytest.approx(1.0, rel=1e-9)
+
+
+@pytest.mark.parametrize("args, match", [
+    ((-0.1, 0.01, 0.01), r"delta = -0.1 violates the bound delta >= 0.0"),
+    ((0.1, 0.0, 0.01), r"v_max = 0.0 violates the bound v_max > 0.0"),
+    ((0.1, 0.01, -1.0), r"a_max = -1.0 violates the bound a_max > 0.0"),
+    ((0.1, 0.01, 0.01, -1.0), r"t_user = -1.0 violates the bound t_user >= 0.0"),
+    ((np.nan, 0.01, 0.01), r"delta = nan is not finite"),
+    ((0.1, np.inf, 0.01), r"v_max = inf is not finite"),
+])
+def test_duration_rejects_invalid_input(args, match):
+    with pytest.raises(ValueError, match=match):
+        duration(*args)
+
+
+def test_eq_kinematic_constraints_relation_vmax_amax_formula():
+    """eq:kinematic_constraints_relation_vmax/amax: sqrt(2/n) ||D||_inf/||D||_2 * limit."""
+    start, goal = np.array([0.001, -0.002]), np.array([0.004, 0.002])
+    step = goal - start
+    ratio = np.abs(step).max() / np.linalg.norm(step)
+    for n in (3, 5, 64):
+        v_bar, a_bar = manifold_limits(start, goal, n, 0.01, 0.02)
+        assert v_bar == pytest.approx(math.sqrt(2 / n) * ratio * 0.01, rel=1e-15)
+        assert a_bar == pytest.approx(math.sqrt(2 / n) * ratio * 0.02, rel=1e-15)
+        assert v_bar >= math.sqrt(2) / n * 0.01  # the paper's lower bound
+        # a symmetric layout as n gives the same numbers
+        layout_v, _ = manifold_limits(start, goal, JointLayout.symmetric(n, 0.01), 0.01, 0.02)
+        assert layout_v == pytest.approx(v_bar, rel=1e-14)
+    # zero step: the direction-independent bound v_max/sqrt(n)
+    v0, a0 = manifold_limits(start, start, 8, 0.01, 0.02)
+    assert v0 == pytest.approx(0.01 / math.sqrt(8), rel=1e-15)
+    assert a0 == pytest.approx(0.02 / math.sqrt(8), rel=1e-15)
+    # batch
+    v_b, _ = manifold_limits(np.zeros((3, 4, 2)), np.ones((3, 4, 2)), 5, 0.01, 0.01)
+    assert v_b.shape == (3, 4)
+    with pytest.raises(ValueError, match=r"n = 2; bound: an int >= 3 or a JointLayout"):
+        manifold_limits(start, goal, 2, 0.01, 0.01)
+
+
+@given(n=st.integers(3, 64), seed=st.integers(0, 2**32 - 1))
+@PROPERTY
+def test_manifold_limits_are_a_lower_bound_of_the_exact_ratio(n, seed):
+    """Derived (clarke_math.md section 8): v_bar <= v_max ||D rho_bar||_inf / ||D rho||_inf."""
+    rng = np.random.default_rng(seed)
+    layout = JointLayout.symmetric(n, 0.01, offset=rng.uniform(-math.pi, math.pi))
+    start, goal = rng.uniform(-0.02, 0.02, (2, 2))
+    v_bar, _ = manifold_limits(start, goal, n, V_MAX, A_MAX)
+    exact = V_MAX * np.abs(goal - start).max() / np.abs(layout.decode(goal - start)).max()
+    assert v_bar <= exact * (1 + 1e-12)
+
+
+# ---------------------------------------------------------------- trajectories
+
+
+def test_point_to_point_attributes_and_hold():
+    traj = PointToPoint([0.0, 0.001], [0.01, -0.002], T=3.0, t0=1.5)
+    assert traj.t0 == 1.5 and traj.T == 3.0 and traj.t_end == 4.5
+    np.testing.assert_array_equal(traj.start, [0.0, 0.001])
+    np.testing.assert_array_equal(traj.goal, [0.01, -0.002])
+    assert not traj.start.flags.writeable
+    for t, expected in ((0.0, traj.start), (1.5, traj.start), (4.5, traj.goal), (99.0, traj.goal)):
+        pos, vel, acc = traj.sample(t)
+        np.testing.assert_allclose(pos, expected, rtol=0, atol=1e-18)
+        np.testing.assert_array_equal(np.abs(vel), 0.0)
+        np.testing.assert_array_equal(np.abs(acc), 0.0)
+    hold = PointToPoint([0.002, 0.003], [0.002, 0.003], T=0.0, t0=2.0)
+    pos, vel, acc = hold.sample(np.array([0.0, 2.0, 5.0]))
+    np.testing.assert_array_equal(pos, [[0.002, 0.003]] * 3)
+    np.testing.assert_array_equal(vel, 0.0)
+    np.testing.assert_array_equal(acc, 0.0)
+    assert hold.t_end == 2.0
+
+
+@pytest.mark.parametrize("t_shape", [(), (7,), (3, 4)])
+def test_point_to_point_sample_shapes_and_derivatives(t_shape):
+    rng = np.random.default_rng(401)
+    start, goal = rng.uniform(-0.01, 0.01, (2, 5))
+    traj = PointToPoint(start, goal, T=2.5, t0=0.5)
+    t = rng.uniform(0.0, 3.5, t_shape)
+    pos, vel, acc = traj.sample(t)
+    assert pos.shape == vel.shape == acc.shape == t_shape + (5,)
+    # eq:trajectory: start + (goal - start) s(t)
+    s, ds, dds = heptic((t - 0.5) / 2.5)
+    # (t - t0)/T is computed as (t - t0) * (1/T): agreement to a few ulp
+    np.testing.assert_allclose(pos, start + (goal - start) * s[..., None], rtol=1e-13, atol=1e-17)
+    np.testing.assert_allclose(vel, (goal - start) * ds[..., None] / 2.5, rtol=1e-13, atol=1e-17)
+    np.testing.assert_allclose(acc, (goal - start) * dds[..., None] / 2.5**2, rtol=1e-13,
+                               atol=1e-17)
+    # finite differences in time
+    h = 1e-6
+    np.testing.assert_allclose((traj.sample(t + h)[0] - traj.sample(t - h)[0]) / (2 * h), vel,
+                               rtol=0, atol=1e-9)
+    np.testing.assert_allclose((traj.sample(t + h)[1] - traj.sample(t - h)[1]) / (2 * h), acc,
+                               rtol=0, atol=1e-8)
+
+
+def test_scalar_fast_path_equals_array_path():
+    traj = PointToPoint([0.001, 0.002], [0.01, -0.004], T=1.7, t0=0.2)
+    for t in (-1.0, 0.2, 0.5, 1.0, 1.9, 3.0, np.float64(0.77), 1):
+        fast = traj.sample(t)
+        slow = traj.sample(np.array(t, dtype=float))
+        for a, b in zip(fast, slow):
+            np.testing.assert_allclose(a, b, rtol=1e-15, atol=1e-19)
+    with pytest.raises(ValueError, match=r"t = nan is not finite"):
+        traj.sample(float("nan"))
+    with pytest.raises(ValueError, match=r"tau\[1\] = nan is not finite"):
+        traj.sample(np.array([0.0, np.nan]))
+
+
+@pytest.mark.parametrize("args, match", [
+    (([0.0, 0.0], [0.01, 0.0], -1.0), r"T = -1.0 violates the bound T >= 0.0"),
+    (([0.0, 0.0], [0.01, 0.0], 0.0), r"T = 0.0 with start != goal"),
+    (([0.0, 0.0], [0.01, 0.0, 0.0], 1.0), r"goal has shape \(3,\); expected \(2,\)"),
+    (([[0.0, 0.0]], [[0.01, 0.0]], 1.0), r"start has shape \(1, 2\)"),
+    (([0.0, np.nan], [0.01, 0.0], 1.0), r"start\[1\] = nan is not finite"),
+    (([0.0, 0.0], [0.01, 0.0], np.inf), r"T = inf is not finite"),
+])
+def test_point_to_point_rejects_invalid_input(args, match):
+    with pytest.raises(ValueError, match=match):
+        PointToPoint(*args)
+
+
+@given(n=st.integers(3, 64), seed=st.integers(0, 2**32 - 1))
+@PROPERTY
+def test_eq_trajectory_clarke_is_the_encoded_eq_trajectory(n, seed):
+    """eq:trajectory_clarke = M_P applied to eq:trajectory; decoded path obeys eq:sum_rho."""
+    rng = np.random.default_rng(seed)
+    layout = JointLayout.symmetric(n, 0.01)
+    start_bar, goal_bar = sample_clarke(2, 0.01, PHI_MAX, math.pi, rng=rng)
+    T = float(rng.uniform(0.5, 5.0))
+    clarke = PointToPoint(start_bar, goal_bar, T)
+    joints = PointToPoint(layout.decode(start_bar), layout.decode(goal_bar), T)
+    t = np.linspace(-0.5, T + 0.5, 101)
+    for q, c in zip(joints.sample(t), clarke.sample(t)):
+        np.testing.assert_allclose(layout.encode(q), c, rtol=0, atol=1e-15)
+        np.testing.assert_allclose(layout.decode(c), q, rtol=0, atol=1e-15)
+    assert np.abs(layout.decode(clarke.sample(t)[0]).sum(axis=-1)).max() < 1e-15 * n
+
+
+# ---------------------------------------------------------------- planning
+
+
+@st.composite
+def plan_cases(draw):
+    k_seg = draw(st.integers(1, 4))
+    seed = draw(st.integers(0, 2**32 - 1))
+    rng = np.random.default_rng(seed)
+    layouts = []
+    for _ in range(k_seg):
+        n = int(rng.integers(3, 65))
+        if rng.random() < 0.5:
+            layouts.append(JointLayout.symmetric(n, rng.uniform(0.003, 0.03),
+                                                 offset=rng.uniform(-3, 3)))
+        else:
+            while True:
+                try:
+                    layout = JointLayout(rng.uniform(-np.pi, np.pi, n), rng.uniform(0.003, 0.03, n))
+                except ValueError:
+                    continue
+                if layout.condition_number < 1e3:
+                    break
+            layouts.append(layout)
+    starts = np.array([sample_clarke(1, lay.d_ref, PHI_MAX, np.pi, rng=rng)[0] for lay in layouts])
+    goals = np.array([sample_clarke(1, lay.d_ref, PHI_MAX, np.pi, rng=rng)[0] for lay in layouts])
+    if draw(st.booleans()):  # sometimes a segment holds still
+        goals[0] = starts[0]
+    v_max = draw(st.floats(1e-3, 0.1))
+    a_max = draw(st.floats(1e-3, 0.1))
+    t_user = draw(st.sampled_from([0.0, 0.0, 1.0, 20.0]))
+    return starts, goals, layouts, v_max, a_max, t_user
+
+
+def _joint_peaks_on_grid(traj, layout):
+    t = np.linspace(traj.t0, traj.t_end, GRID_POINTS)
+    _, vel, acc = traj.sample(t)
+    return np.abs(layout.decode(vel)).max(), np.abs(layout.decode(acc)).max()
+
+
+@given(case=plan_cases())
+@PROPERTY
+def test_planned_trajectories_respect_joint_limits_in_both_modes(case):
+    """Both modes: one synchronised duration; decoded joint velocity and acceleration within
+    v_max / a_max on a dense time grid; exact never longer than paper; exact reaches a limit."""
+    starts, goals, layouts, v_max, a_max, t_user = case
+    results = {}
+    for mode in ("paper", "exact"):
+        t_sync, trajs = plan(starts, goals, layouts, v_max, a_max, t_user=t_user, mode=mode)
+        own = segment_durations(starts, goals, layouts, v_max, a_max, t_user, mode)
+        assert t_sync == pytest.approx(own.max(), rel=1e-15) and t_sync >= t_user
+        assert len(trajs) == len(layouts)
+        for k, (traj, layout) in enumerate(zip(trajs, layouts)):
+            assert traj.T == t_sync and traj.t0 == 0.0
+            np.testing.assert_array_equal(traj.start, starts[k])
+            np.testing.assert_array_equal(traj.goal, goals[k])
+            v_grid, a_grid = _joint_peaks_on_grid(traj, layout)
+            v_peak, a_peak = max_joint_rates(traj, layout)
+            assert v_grid <= v_max * (1 + LIMIT_REL_TOL), (mode, k)
+            assert a_grid <= a_max * (1 + LIMIT_REL_TOL), (mode, k)
+            assert v_peak.max() <= v_max * (1 + LIMIT_REL_TOL)
+            assert a_peak.max() <= a_max * (1 + LIMIT_REL_TOL)
+            # the analytic peaks are the grid peaks (grid contains tau = 1/2)
+            assert v_grid == pytest.approx(v_peak.max(), rel=1e-9, abs=1e-18)
+            assert a_grid <= a_peak.max() * (1 + 1e-9) + 1e-18
+        results[mode] = (t_sync, own)
+    assert results["exact"][0] <= results["paper"][0] * (1 + 1e-12)
+    assert np.all(results["exact"][1] <= results["paper"][1] * (1 + 1e-12))
+    # exact mode is tight: the segment defining T_sync reaches a joint limit (unless t_user wins)
+    t_exact, own_exact = results["exact"]
+    if t_exact > t_user * (1 + 1e-9):
+        k = int(np.argmax(own_exact))
+        traj = plan(starts, goals, layouts, v_max, a_max, t_user=t_user, mode="exact")[1][k]
+        v_peak, a_peak = max_joint_rates(traj, layouts[k])
+        assert max(v_peak.max() / v_max, a_peak.max() / a_max) == pytest.approx(1.0, rel=1e-9)
+
+
+def test_eq_rhoclarke_Linf_and_eq_rho_infty_in_plan_durations():
+    """eq:duration on the manifold with eq:rhoclarke_Linf and the manifold limits."""
+    rng = np.random.default_rng(402)
+    layouts = [JointLayout.symmetric(5, 0.01) for _ in range(4)]
+    starts = sample_clarke(4, 0.01, PHI_MAX, np.pi, rng=rng)
+    goals = sample_clarke(4, 0.01, PHI_MAX, np.pi, rng=rng)
+    own = segment_durations(starts, goals, layouts, V_MAX, A_MAX)
+    for k in range(4):
+        delta_bar = np.abs(goals[k] - starts[k]).max()  # eq:rhoclarke_Linf
+        v_bar, a_bar = manifold_limits(starts[k], goals[k], 5, V_MAX, A_MAX)
+        assert own[k] == pytest.approx(float(duration(delta_bar, v_bar, a_bar)), rel=1e-14)
+    t_sync, trajs = plan(starts, goals, layouts, V_MAX, A_MAX)
+    assert t_sync == pytest.approx(own.max(), rel=1e-15)
+    # exact mode: eq:duration in joint space with eq:rho_infty of the decoded step
+    own_exact = segment_durations(starts, goals, layouts, V_MAX, A_MAX, mode="exact")
+    for k in range(4):
+        delta = np.abs(layouts[k].decode(goals[k]) - layouts[k].decode(starts[k])).max()
+        assert own_exact[k] == pytest.approx(float(duration(delta, V_MAX, A_MAX)), rel=1e-14)
+
+
+def test_plan_all_holds_and_t0():
+    layouts = [JointLayout.symmetric(5, 0.01)] * 2
+    starts = np.array([[0.001, 0.0], [0.0, -0.002]])
+    t_sync, trajs = plan(starts, starts, layouts, V_MAX, A_MAX)
+    assert t_sync == 0.0 and all(tr.T == 0.0 for tr in trajs)
+    np.testing.assert_array_equal(trajs[1].sample(5.0)[0], starts[1])
+    t_sync, trajs = plan(starts, -starts, layouts, V_MAX, A_MAX, t0=10.0, mode="exact")
+    assert all(tr.t0 == 10.0 and tr.t_end == 10.0 + t_sync for tr in trajs)
+
+
+def test_max_joint_rates_joint_space_and_hold():
+    traj = PointToPoint([0.0, 0.0, 0.0], [0.01, -0.02, 0.0], T=2.0)
+    v, a = max_joint_rates(traj)
+    np.testing.assert_allclose(v, np.array([0.01, 0.02, 0.0]) * 35 / 16 / 2.0, rtol=1e-15)
+    np.testing.assert_allclose(a, np.array([0.01, 0.02, 0.0]) * 84 / (5 * math.sqrt(5)) / 4.0,
+                               rtol=1e-15)
+    v, a = max_joint_rates(PointToPoint([0.0, 0.0], [0.0, 0.0], 0.0), JointLayout.symmetric(4, 1))
+    np.testing.assert_array_equal(v, 0.0)
+    np.testing.assert_array_equal(a, 0.0)
+    with pytest.raises(ValueError, match=r"expected a PointToPoint"):
+        max_joint_rates("traj")
+
+
+@pytest.mark.parametrize("kwargs, match", [
+    ({"mode": "fast"}, r"mode = 'fast'; expected one of \('paper', 'exact'\)"),
+    ({"v_max": -0.01}, r"v_max = -0.01 violates the bound v_max > 0.0"),
+    ({"a_max": 0.0}, r"a_max = 0.0 violates the bound a_max > 0.0"),
+    ({"t_user": -1.0}, r"t_user = -1.0 violates the bound t_user >= 0.0"),
+    ({"layouts": [JointLayout.symmetric(5, 0.01)]}, r"layouts has 1 entries; expected K = 2"),
+    ({"layouts": [JointLayout.symmetric(5, 0.01), 5]}, r"layouts\[1\] is a int"),
+    ({"goals": np.zeros((3, 2))}, r"goals has shape \(3, 2\); expected \(2, 2\)"),
+    ({"starts": np.zeros(2), "goals": np.zeros(2)}, r"starts has shape \(2,\)"),
+    ({"goals": [[0.0, np.inf], [0.0, 0.0]]}, r"goals\[0, 1\] = inf is not finite"),
+])
+def test_plan_rejects_invalid_input(kwargs, match):
+    args = {"starts": np.zeros((2, 2)), "goals": np.ones((2, 2)) * 1e-3,
+            "layouts": [JointLayout.symmetric(5, 0.01)] * 2, "v_max": V_MAX, "a_max": A_MAX}
+    args.update(kwargs)
+    with pytest.raises(ValueError, match=match):
+        plan(**args)
+
+
+def test_table_one_four_segments_exact_is_faster():
+    """Table I, four segments: exact mode is strictly shorter for n = 5. Velocity-bound ratio
+    sqrt(n/2) ||D||_2 / ||M_P^-1 D||_inf lies in [sqrt(5/2), sqrt(5/2)/cos(pi/10)] for n = 5."""
+    rng = np.random.default_rng(403)
+    layouts = [JointLayout.symmetric(5, 0.01)] * 4
+    starts = sample_clarke(4, 0.01, PHI_MAX, np.pi, rng=rng)
+    goals = sample_clarke(4, 0.01, PHI_MAX, np.pi, rng=rng)
+    assert np.abs(goals - starts).max() > 1e-3  # this seed gives real moves
+    t_paper, _ = plan(starts, goals, layouts, V_MAX, A_MAX)
+    t_exact, _ = plan(starts, goals, layouts, V_MAX, A_MAX, mode="exact")
+    assert t_exact < t_paper
+    assert t_paper / t_exact <= math.sqrt(5 / 2) / math.cos(math.pi / 10) * (1 + 1e-12)
