@@ -289,3 +289,27 @@ def default_config_path() -> Path:
 
 __all__ = ["Config", "ConfigError", "SCHEMA", "SEGMENT_KEYS", "SegmentConfig", "load_config",
            "parse_config", "default_config_path"]
+
+
+def reference_table() -> str:
+    """The README's configuration reference, generated from :data:`SCHEMA` (``python -m common.config``)."""
+    named = {2 * math.pi / 3: "2π/3", math.pi: "π"}
+    rows = ["| Table | Key | Type | Default | Description |", "|---|---|---|---|---|"]
+    for table, spec in SCHEMA.items():
+        for key, (typ, default, _check, doc) in spec.items():
+            if isinstance(default, bool):
+                shown = str(default).lower()
+            elif isinstance(default, float):
+                shown = named.get(default, f"{default:g}")
+            elif isinstance(default, str):
+                shown = f'"{default}"'
+            else:
+                shown = str(default).replace("'", '"')
+            rows.append(f"| `[{table}]` | `{key}` | {typ.__name__} | `{shown}` | {doc} |")
+    for key, (typ, doc) in SEGMENT_KEYS.items():
+        rows.append(f"| `[segments.<k>]` | `{key}` | {typ.__name__} | from `[robot]` | {doc} |")
+    return "\n".join(rows)
+
+
+if __name__ == "__main__":
+    print(reference_table())

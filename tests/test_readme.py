@@ -5,7 +5,7 @@ import re
 from pathlib import Path
 
 from common import messages
-from common.config import SCHEMA, SEGMENT_KEYS
+from common.config import SCHEMA, SEGMENT_KEYS, reference_table
 from services.cli import COMMANDS
 from services.launcher import DEFAULTS, ENTRY_KEYS
 
@@ -17,6 +17,11 @@ def test_quick_start_has_the_two_commands_and_ci_runs_the_test_one():
     assert "make demo" in README and "make test" in README
     ci = (ROOT / ".ci" / "run").read_text()
     assert "README" in ci and re.search(r"^make test$", ci, re.M)
+
+
+def test_config_reference_is_generated_from_the_schema():
+    """Regenerate the table with ``python -m common.config`` when the schema changes."""
+    assert reference_table() in README
 
 
 def test_every_config_key_is_in_the_reference_table():
