@@ -35,6 +35,22 @@ STATUS_HZ = 10.0
 ERRORS_PER_S = 20.0
 INBOX_DEPTH = 64
 LATCH_QUERY_TIMEOUT_S = 2.0
+STOPPED_GRACE_S = 0.05
+"""Pause between the final Status and the token's removal, so watchers see a clean stop, s."""
+LATCH_RETRY_S = 0.3
+"""A latched query without replies is asked once more after this, s (late route discovery)."""
+TRANSPORT_DEFAULTS = {
+    # Zenoh's default tx queue holds 2 batches per priority and drops a message after waiting 1 ms
+    # for room (CongestionControl.DROP). Express real-time messages are one batch each, so on two
+    # loaded cores a lockstep burst lost ticks on the way to the logger. 16 batches (Zenoh's maximum)
+    # absorb the bursts; the 1 ms bound on how long a publisher may block stays.
+    "transport/link/tx/queue/size": json.dumps({p: 16 for p in (
+        "control", "real_time", "interactive_high", "interactive_low", "data_high", "data", "data_low",
+        "background")}),
+    # Reconnect quickly after the router restarts (peers and clients retry their connect endpoints).
+    "connect/retry": json.dumps({"period_init_ms": 100, "period_max_ms": 1000, "period_increase_factor": 2}),
+}
+"""Transport settings applied unless a Zenoh config file sets them (README, "Faults and recovery")."""
 
 
 # --------------------------------------------------------------------------- configuration
@@ -108,6 +124,9 @@ def zenoh_config(settings: BusSettings) -> zenoh.Config:
         # rmw_zenoh layout: peers listen on an ephemeral loopback port and, told of each other by the
         # router's gossip, link directly; the router then only brokers discovery.
         conf.insert_json5("listen/endpoints", json.dumps(["tcp/127.0.0.1:0"]))
+    for key, value in TRANSPORT_DEFAULTS.items():
+        if not file or conf.get_json(key) == unset.get_json(key):
+            conf.insert_json5(key, value)
     return conf
 
 
@@ -355,6 +374,7 @@ class Node:
         self._token = self.session.liveliness().declare_token(self.keys.alive(service, segment))
         self._heartbeat_period = 1.0 / status_hz
         self.rejected = 0
+        self._status_now = threading.Event()
         self.health: PeerHealth | None = None
         if watch_peers:
             self.health = PeerHealth(self.session, self.keys.root, self.name,
@@ -373,6 +393,7 @@ class Node:
 
     def stop(self) -> None:
         self.stop_event.set()
+        self._status_now.set()
         self.inbox.wake()
 
     @property
@@ -392,6 +413,7 @@ class Node:
             if self._state not in ("failed",):
                 self._state = "stopped"
             self.publish_status()
+            time.sleep(STOPPED_GRACE_S)  # let the final "stopped" Status overtake the token's DELETE
             self._token.undeclare()
             for p in self._pubs + [self._status_pub, self._error_pub]:
                 p.undeclare()
@@ -448,12 +470,22 @@ class Node:
         if event.kind != "joined":
             silent = f" (silent for {event.silent_s:.3f} s)" if event.kind == "frozen" else ""
             self.log(f"peer {event.peer} {event.kind}{silent}")
-        if self.health is not None and not self.session.is_closed():
-            self.detail["peers"] = self.health.detail()
-            self.publish_status()
+        self._status_now.set()  # the heartbeat thread publishes it: no Zenoh put from a Zenoh callback
 
     def _heartbeat(self) -> None:
-        while not self.stop_event.wait(self._heartbeat_period):
+        next_at = time.monotonic() + self._heartbeat_period
+        while self.running:
+            self._status_now.wait(max(0.0, next_at - time.monotonic()))
+            if not self.running:
+                break
+            if self._status_now.is_set():
+                self._status_now.clear()
+                if self.health is not None:
+                    self.detail["peers"] = self.health.detail()
+            else:
+                next_at += self._heartbeat_period
+                if next_at < time.monotonic():
+                    next_at = time.monotonic() + self._heartbeat_period
             self.publish_status()
 
     def reject(self, key: str, reason: str, input_seq: int = -1) -> None:
@@ -502,10 +534,20 @@ class Node:
             self._start_thread(lambda: self._fetch_latched(key, tag, done), f"fetch:{tag}")
 
     def _fetch_latched(self, key: str, tag: str, done: threading.Event) -> None:
+        """Query the latched publishers of ``key``. A query sent before this fresh session has
+        learnt the remote queryables gets no reply (a restarted service then found no Plan), so
+        wait until the session is linked, and ask again once if nobody answered."""
         try:
-            for reply in self.session.get(key, timeout=LATCH_QUERY_TIMEOUT_S):
-                if reply.ok is not None:
-                    self.inbox.put(tag, str(reply.ok.key_expr), reply.ok.payload.to_bytes())
+            wait_for(lambda: bool(list(self.session.info.routers_zid()) or list(self.session.info.peers_zid())),
+                     LATCH_QUERY_TIMEOUT_S)
+            for attempt in range(2):
+                got = 0
+                for reply in self.session.get(key, timeout=LATCH_QUERY_TIMEOUT_S):
+                    if reply.ok is not None:
+                        got += 1
+                        self.inbox.put(tag, str(reply.ok.key_expr), reply.ok.payload.to_bytes())
+                if got or self.stop_event.wait(LATCH_RETRY_S):
+                    break
         except zenoh.ZError:
             pass  # session closed while querying
         finally:

@@ -76,7 +76,7 @@ SCHEMA: dict[str, dict[str, tuple[type, Any, Check, str]]] = {
                             "realtime: wait this long for the tick's setpoint, then extrapolate, s"),
         "stale_s": (float, 0.5, _positive, "an input older than this (sim time) is stale: hold, s"),
         "external_timeout_s": (float, 0.5, _positive, "external stream silent this long (wall): hold, s"),
-        "external_extrapolate_s": (float, 0.05, _non_negative,
+        "external_extrapolate_s": (float, 0.2, _non_negative,
                                    "extrapolate the newest external setpoint by its age up to this; later: brake, s"),
     },
     "trajectory": {

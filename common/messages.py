@@ -46,6 +46,9 @@ def _finite(name: str, value: Any) -> float:
     return value
 
 
+_FLOAT_ONLY = frozenset((float,))
+
+
 def _vector(name: str, value: Any, length: int | None = None) -> tuple[float, ...]:
     if not isinstance(value, (list, tuple)):
         raise MessageError(f"{name}: expected a list of floats, got {type(value).__name__}")
@@ -53,6 +56,11 @@ def _vector(name: str, value: Any, length: int | None = None) -> tuple[float, ..
         raise MessageError(f"{name}: expected {length} values, got {len(value)}")
     if len(value) > MAX_JOINTS:
         raise MessageError(f"{name}: {len(value)} values exceed the bound {MAX_JOINTS}")
+    # Fast path (what every well-formed message takes): only plain floats and a finite sum, so no
+    # NaN/inf. Anything else (ints, bools, strings, a NaN, a sum that overflows) goes through the
+    # element-wise check, which names the first bad index; the result is the same either way.
+    if _FLOAT_ONLY.issuperset(map(type, value)) and math.isfinite(sum(value)):
+        return tuple(value)
     return tuple(_finite(f"{name}[{i}]", x) for i, x in enumerate(value))
 
 
@@ -84,9 +92,8 @@ class Message:
 
     def to_wire(self) -> dict[str, Any]:
         wire = {"v": SCHEMA_VERSION}
-        for f in fields(self):
-            value = getattr(self, f.name)
-            wire[f.name] = _plain(value)
+        for name in _field_names(type(self)):
+            wire[name] = _plain(getattr(self, name))
         return wire
 
     @classmethod
@@ -101,7 +108,10 @@ class Message:
             raise MessageError(f"{cls.TYPE}: missing field 'v' (schema version)")
         if type(m["v"]) is not int or m["v"] != SCHEMA_VERSION:  # 1.0 and True are not versions
             raise MessageError(f"{cls.TYPE}: schema version v={m['v']!r}, expected {SCHEMA_VERSION}")
-        for name in cls.required():
+        required = _REQUIRED.get(cls)
+        if required is None:
+            required = _REQUIRED[cls] = cls.required()
+        for name in required:
             if name not in m:
                 raise MessageError(f"{cls.TYPE}: missing field {name!r}")
         header = dict(
@@ -117,6 +127,19 @@ class Message:
         return tuple(f.name for f in fields(cls) if f.name != "stamp_ns" and not _optional(f))
 
 
+_REQUIRED: dict[type, tuple[str, ...]] = {}
+"""``cls.required()`` per message class, computed once (it only depends on the class)."""
+_FIELD_NAMES: dict[type, tuple[str, ...]] = {}
+
+
+def _field_names(cls: type) -> tuple[str, ...]:
+    """The dataclass field names of ``cls`` in order, computed once per class."""
+    names = _FIELD_NAMES.get(cls)
+    if names is None:
+        names = _FIELD_NAMES[cls] = tuple(f.name for f in fields(cls))
+    return names
+
+
 def _optional(f: Any) -> bool:
     return f.metadata.get("optional", False)
 
@@ -126,6 +149,11 @@ def _opt(default: Any = None) -> Any:
 
 
 def _plain(value: Any) -> Any:
+    kind = type(value)
+    if kind is float or kind is int or kind is str or value is None:
+        return value  # the common case, before the general checks below
+    if kind is tuple and _FLOAT_ONLY.issuperset(map(type, value)):
+        return list(value)
     if isinstance(value, (tuple, list)):
         return [_plain(v) for v in value]
     if isinstance(value, dict):

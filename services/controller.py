@@ -5,12 +5,25 @@ the selected source, computes u = rho_d + tau_ff rho_dot_d + K_P (rho_d - rho_m)
 (``common.control.ClarkeController``), decodes u with the segment's layout and publishes
 ``joints/command`` and ``command``. Decoded commands lie on the manifold by construction.
 
-Setpoint source (``source`` key, ``{"source": "trajectory"|"external"}``): ``trajectory`` uses the
-setpoint of the same tick (lockstep waits for it; realtime waits ``setpoint_wait_s`` and then
-extrapolates the newest one); ``external`` uses the newest external setpoint, held when the stream
-is silent for ``external_timeout_s``. Switching hands over through ``common.switching.SetpointBlend``,
-so joint velocity and acceleration of the setpoint stay within v_max/a_max. A setpoint older than
-``stale_s`` (sim time) is held instead of extrapolated.
+Setpoint source (``source`` key, ``{"source": "trajectory"|"external"}``):
+
+* ``trajectory`` uses the setpoint of the same tick (lockstep waits for it; realtime waits
+  ``[controller] setpoint_wait_s`` and then extrapolates the newest one, for at most ``stale_s``
+  of sim time; beyond that the source is held).
+* ``external`` uses the newest ``external/setpoint`` extrapolated by its wall-clock age since
+  arrival (dead reckoning over jitter) for at most ``[controller] external_extrapolate_s``. A
+  later stream is braked to a stop; silent for ``external_timeout_s`` it is *holding*, reported
+  on Status (``detail.holding``) and logged once.
+
+Every desired setpoint goes through ``common.switching.SetpointLimiter``: a switch in either
+direction, the start or end of a hold, or a source that jumps or is faster than the robot is
+rate-limited so the decoded desired joint velocity and acceleration stay within ``[limits]
+v_max/a_max`` (joint-exact); a source that is a feasible continuation passes unchanged. A hold
+brings the setpoint to rest at its stopping point (never backwards) and keeps it there.
+
+Besides the contract fields, every ``command`` message carries what the controller tracked:
+``desired: {rho, rho_dot, rho_ddot}`` (Clarke, after the limiter), ``source``, ``locked`` (the
+limiter passes the source through) and ``held`` (the source is held).
 """
 
 from __future__ import annotations
@@ -18,6 +31,7 @@ from __future__ import annotations
 import time
 from dataclasses import dataclass
 
+import msgpack
 import numpy as np
 
 from common import messages as msg
@@ -25,15 +39,16 @@ from common.bus import Node, clarke
 from common.clarke import JointLayout
 from common.config import Config
 from common.control import ClarkeController
-from common.switching import SetpointBlend, clarke_limits
+from common.switching import SetpointLimiter
 from services.base import load, service_parser
 
 SETPOINT_CACHE = 8
+_ZERO = np.zeros(2)
 
 
 @dataclass
 class Desired:
-    """A setpoint in use: position (m), velocity (m/s), acceleration (m/s^2), all Clarke."""
+    """A setpoint: position (m), velocity (m/s), acceleration (m/s^2), all Clarke; ``held`` flag."""
 
     rho: np.ndarray
     rho_dot: np.ndarray
@@ -41,36 +56,44 @@ class Desired:
     held: bool = False
 
 
-def extrapolate(sp: msg.Setpoint, t: float, horizon_s: float) -> Desired:
-    """The setpoint ``sp`` carried to sim time ``t`` (Taylor, 2nd order); held if older than the horizon."""
-    rho, v, a = (np.asarray(x) for x in (sp.rho, sp.rho_dot, sp.rho_ddot))
+def extrapolate(sp: msg.Setpoint, t: float) -> Desired:
+    """The setpoint ``sp`` carried to sim time ``t`` (Taylor, 2nd order; ``t <= sp.t``: as is)."""
+    rho, v, a = (np.asarray(x, dtype=float) for x in (sp.rho, sp.rho_dot, sp.rho_ddot))
     dt = t - sp.t
     if dt <= 0:
         return Desired(rho, v, a)
-    if dt > horizon_s:
-        return Desired(rho, np.zeros(2), np.zeros(2), held=True)
     return Desired(rho + v * dt + 0.5 * a * dt * dt, v + a * dt, a)
 
 
 class ControllerCore:
-    """Everything the controller decides, without Zenoh: setpoint selection, switching, control."""
+    """Everything the controller decides, without Zenoh: source selection, holds, limiting, control.
+
+    Time inputs: ``t`` is sim time (s) of the tick, ``now`` a monotonic wall clock (s) used only for
+    the age of external setpoints (external streams are wall-clock streams).
+    """
 
     def __init__(self, config: Config, k: int) -> None:
         c = config.controller
         self.layout: JointLayout = config.segments[k].layout()
         self.law = ClarkeController(kp=c.kp, kd=c.kd, tau_ff=c.tau_ff, r_max=c.r_max or None)
-        v_lim, a_lim = clarke_limits(self.layout, config.limits.v_max, config.limits.a_max)
-        self.blend = SetpointBlend(v_lim, a_lim, config.sim.dt)
+        start = np.asarray(config.segments[k].start, dtype=float)
+        self.limiter = SetpointLimiter(self.layout.decoder, config.limits.v_max, config.limits.a_max,
+                                       config.sim.dt, start)
+        self.switch_time_s = config.external.switch_time_s
         self.stale_s = c.stale_s
         self.external_timeout_s = c.external_timeout_s
+        self.external_extrapolate_s = c.external_extrapolate_s
         self.source = "trajectory"
         self.setpoints: dict[int, msg.Setpoint] = {}
         self.newest: msg.Setpoint | None = None
         self.external: msg.Setpoint | None = None
         self.external_at = 0.0
-        self.last: Desired = Desired(np.asarray(config.segments[k].start, dtype=float), np.zeros(2), np.zeros(2))
+        self.last = Desired(start, _ZERO.copy(), _ZERO.copy())
+        self.hold_at: np.ndarray | None = None
         self.holding = ""
+        self.limited_ticks = 0
 
+    # ---- inputs
     def add_setpoint(self, sp: msg.Setpoint) -> None:
         self.setpoints[sp.seq] = sp
         if len(self.setpoints) > SETPOINT_CACHE:
@@ -79,54 +102,83 @@ class ControllerCore:
             self.newest = sp
 
     def add_external(self, sp: msg.Setpoint, now: float) -> None:
-        if self.external is None or sp.seq > self.external.seq or sp.t > self.external.t:
-            self.external = sp
-            self.external_at = now
+        """The newest external setpoint (arrival order: one encoder, Zenoh keeps its order)."""
+        self.external = sp
+        self.external_at = now
 
     def set_source(self, source: str) -> bool:
         """Select the setpoint source; starts a rate-limited hand-over. True if it changed."""
         if source == self.source:
             return False
         self.source = source
-        self.blend.start(self.last.rho, self.last.rho_dot)
+        self.hold_at = None
+        self.limiter.start(self.switch_time_s)
         return True
 
     def ready(self, tick: int) -> bool:
         """True when the setpoint for ``tick`` is known (always true on the external source)."""
         return self.source == "external" or tick in self.setpoints
 
-    def desired(self, tick: int, t: float, now: float) -> Desired:
-        """The target of the selected source at tick ``tick`` / sim time ``t``."""
-        if self.source == "external":
-            if self.external is None:
-                self.holding = "no external setpoint yet"
-                return Desired(self.last.rho, np.zeros(2), np.zeros(2), held=True)
-            if now - self.external_at > self.external_timeout_s:
-                self.holding = f"external stream silent for {now - self.external_at:.2f} s"
-                return Desired(np.asarray(self.external.rho), np.zeros(2), np.zeros(2), held=True)
-            self.holding = ""
-            sp = self.external
-            return Desired(np.asarray(sp.rho), np.asarray(sp.rho_dot), np.asarray(sp.rho_ddot))
-        sp = self.setpoints.get(tick)
-        if sp is not None:
-            self.holding = ""
-            return Desired(np.asarray(sp.rho), np.asarray(sp.rho_dot), np.asarray(sp.rho_ddot))
-        if self.newest is None:
-            self.holding = "no setpoint yet"
-            return Desired(self.last.rho, np.zeros(2), np.zeros(2), held=True)
-        d = extrapolate(self.newest, t, self.stale_s)
-        self.holding = f"setpoint stale since t = {self.newest.t:.2f} s" if d.held else ""
+    # ---- selection
+    def _hold(self, reason: str) -> Desired:
+        """Hold: the setpoint comes to rest at its stopping point (fixed when the hold begins)."""
+        if self.hold_at is None:
+            self.hold_at = self.limiter.stopping_point()
+        self.holding = reason
+        return Desired(self.hold_at, _ZERO, _ZERO, held=True)
+
+    def _live(self, d: Desired) -> Desired:
+        self.hold_at = None
+        self.holding = ""
         return d
 
+    def desired(self, tick: int, t: float, now: float) -> Desired:
+        """The target of the selected source at tick ``tick`` / sim time ``t`` / wall ``now``."""
+        if self.source == "external":
+            sp = self.external
+            if sp is None:
+                return self._hold("no external setpoint yet")
+            age = max(0.0, now - self.external_at)
+            if age > self.external_timeout_s:
+                return self._hold(f"external stream silent for {age:.2f} s "
+                                  f"(timeout {self.external_timeout_s:g} s)")
+            if age > self.external_extrapolate_s:
+                d = self._hold("")  # late: brake, but do not report a hold before the timeout
+                return d
+            rho, v, a = (np.asarray(x, dtype=float) for x in (sp.rho, sp.rho_dot, sp.rho_ddot))
+            return self._live(Desired(rho + v * age + 0.5 * a * age * age, v + a * age, a))
+        sp = self.setpoints.get(tick)
+        if sp is not None:
+            return self._live(Desired(*(np.asarray(x, dtype=float) for x in (sp.rho, sp.rho_dot, sp.rho_ddot))))
+        if self.newest is None:
+            return self._hold("no setpoint yet")
+        if t - self.newest.t > self.stale_s:
+            return self._hold(f"setpoint stale since t = {self.newest.t:.2f} s")
+        return self._live(extrapolate(self.newest, t))
+
     def command(self, tick: int, t: float, rho_m: np.ndarray, now: float) -> tuple[np.ndarray, np.ndarray]:
-        """Clarke command u (m) and decoded joint command q (m) for tick ``tick``."""
+        """Clarke command u (m) and decoded joint command q (m) for tick ``tick``.
+
+        ``self.last`` is the desired setpoint actually used (after the limiter).
+        """
         target = self.desired(tick, t, now)
-        pos, vel, acc = self.blend.follow(target.rho, target.rho_dot)
-        if self.blend.active or not np.array_equal(pos, target.rho):
-            target = Desired(pos, vel, acc, target.held)
-        self.last = target
-        u = self.law.update(target.rho, target.rho_dot, rho_m)
+        pos, vel, acc = self.limiter.step(target.rho, target.rho_dot, target.rho_ddot)
+        self.limited_ticks += self.limiter.limited
+        self.last = Desired(pos, vel, acc, target.held)
+        u = self.law.update(pos, vel, rho_m)
         return u, self.layout.decode(u)
+
+    def command_extras(self) -> dict:
+        """The extra fields of the ``command`` message (what the controller tracked)."""
+        d = self.last
+        return {"desired": {"rho": clarke(d.rho), "rho_dot": clarke(d.rho_dot), "rho_ddot": clarke(d.rho_ddot)},
+                "source": self.source, "locked": bool(self.limiter.locked), "held": bool(d.held)}
+
+    def status_detail(self, now: float) -> dict:
+        """Status detail: source, hold reason ("" = not holding), limiter state, external age (s)."""
+        age = round(now - self.external_at, 3) if self.external is not None else None
+        return {"source": self.source, "holding": self.holding, "locked": bool(self.limiter.locked),
+                "limited_ticks": self.limited_ticks, "external_age_s": age}
 
 
 class ControllerService:
@@ -180,6 +232,7 @@ class ControllerService:
             if src is not None and core.set_source(src.source):
                 node.log(f"setpoint source -> {src.source}")
                 node.detail["source"] = src.source
+                node.publish_status()
 
     def act(self) -> None:
         m = self.pending
@@ -194,20 +247,22 @@ class ControllerService:
         u, q = self.core.command(m.seq, m.t, np.asarray(m.rho), time.monotonic())
         stamp = msg.now_ns()
         jp = self.joints_pub.put(msg.Joints(seq=m.seq, t=m.t, stamp_ns=stamp, q=tuple(q.tolist())))
-        cp = self.command_pub.put(msg.Clarke(seq=m.seq, t=m.t, stamp_ns=stamp, rho=clarke(u)))
+        wire = msg.Clarke(seq=m.seq, t=m.t, stamp_ns=stamp, rho=clarke(u)).to_wire()
+        wire.update(self.core.command_extras())
+        cp = msgpack.packb(wire, use_bin_type=True)
+        self.command_pub.put_raw(cp)
         self.last_payloads = (jp, cp)
         self.last_tick = m.seq
         self.pending = None
         self.node.sim_time = m.t
         self.node.rate.mark()
         if self.core.holding != self.node.detail.get("holding", ""):
-            self.node.detail["holding"] = self.core.holding
-            if self.core.holding:
-                self.node.log(f"holding: {self.core.holding}")
+            self.node.log(f"holding: {self.core.holding}" if self.core.holding else "hold ended")
+        self.node.detail.update(self.core.status_detail(time.monotonic()))
 
     def run(self) -> None:
         node = self.node
-        node.detail["source"] = self.core.source
+        node.detail.update(self.core.status_detail(time.monotonic()))
         node.set_state("running")
         while node.running:
             timeout = 0.2

@@ -17,8 +17,9 @@ import subprocess
 import sys
 import time
 from pathlib import Path
+from typing import Callable
 
-from common.bus import BusSettings, Node
+from common.bus import BusSettings, Node, alive_services
 from common.config import ConfigError, default_config_path, load_config
 from services.launcher import ProcessSpec, Supervisor, default_launch_path, load_launch
 from services.monitor import Recorder
@@ -53,17 +54,54 @@ def wait_port(endpoint: str, timeout: float = 15.0) -> bool:
 
 
 def progress(rec: Recorder, config, t_start: float) -> str:
-    clock = rec.get("clock")
-    t = clock[-1].t if clock else 0.0
-    plans = rec.get("plan")
-    move = f"move {plans[-1].goal_seq}, T = {plans[-1].T:.2f} s" if plans else "waiting for the first plan"
+    clock = rec.latest("clock")
+    t = clock.t if clock else 0.0
+    plan = rec.latest("plan")
+    move = f"move {plan.goal_seq}, T = {plan.T:.2f} s" if plan else "waiting for the first plan"
     errs = []
     for k in range(config.K):
-        sp, me = rec.get("setpoint", k), rec.get("measured", k)
+        sp, me = rec.latest("setpoint", k), rec.latest("measured", k)
         if sp and me:
-            errs.append(((sp[-1].rho[0] - me[-1].rho[0]) ** 2 + (sp[-1].rho[1] - me[-1].rho[1]) ** 2) ** 0.5)
+            errs.append(((sp.rho[0] - me.rho[0]) ** 2 + (sp.rho[1] - me.rho[1]) ** 2) ** 0.5)
     e = f"|e| max {max(errs) * 1e3:.3f} mm" if errs else ""
     return f"t = {t:6.2f} s  wall {time.monotonic() - t_start:5.1f} s  {move}  {e}"
+
+
+def start_logger_first(sup: Supervisor, node: Node, log_path: Path, timeout: float = 30.0,
+                       planner_ready: Callable[[], bool] | None = None) -> None:
+    """Start the logger, wait for its liveliness token, then every other process: the recording starts at tick 0.
+
+    With ``planner_ready``, the planner comes next and the rest only once ``planner_ready()`` holds
+    (its first goal set is out): the first move then starts at tick 0 whatever the start-up timing,
+    which makes a lockstep run a function of the config and the seed.
+    """
+    loggers = [p for p in sup.procs if p.spec.service == "logger"]
+    for p in loggers:
+        sup.start(p)
+    deadline = time.monotonic() + timeout
+    while loggers and "logger" not in alive_services(node.session, node.keys, timeout=0.5):
+        sup.poll()
+        if time.monotonic() > deadline:
+            raise RuntimeError(f"the logger is not alive after {timeout} s (see {log_path})")
+        time.sleep(0.05)
+    planners = [p for p in sup.procs if p.spec.service == "planner"] if planner_ready else []
+    for p in planners:
+        sup.start(p)
+    while planners and not planner_ready():
+        sup.poll()
+        if time.monotonic() > deadline:
+            raise RuntimeError(f"the planner issued no goals within {timeout} s (see {log_path})")
+        time.sleep(0.02)
+    for p in sup.procs:
+        if p not in loggers and p not in planners:
+            sup.start(p)
+    sup.log(f"started {len(sup.procs)} processes: {', '.join(p.spec.name for p in sup.procs)}")
+
+
+def first_goals_out(rec: Recorder) -> bool:
+    """The planner's Status says its first goal set is published (latched, so nobody can miss it)."""
+    status = rec.latest_status("planner")
+    return status is not None and status.detail.get("moves_issued", 0) >= 1
 
 
 def run_demo(config_path: str, out: Path, lockstep: bool, seed: int | None, moves: int | None,
@@ -102,7 +140,7 @@ def run_demo(config_path: str, out: Path, lockstep: bool, seed: int | None, move
         with Recorder(endpoint, config.robot) as rec, \
                 Node("demo", BusSettings(mode="client", connect=(endpoint,), robot=config.robot),
                      handle_signals=True) as node:
-            sup.start_all()
+            start_logger_first(sup, node, log_path, planner_ready=lambda: first_goals_out(rec))
             missing = sup.wait_alive(node, timeout=60.0)
             if missing:
                 raise RuntimeError(f"services not alive after 60 s: {sorted(missing)} (see {log_path})")

@@ -33,12 +33,12 @@ class MeasuredEncoder:
         """Clarke message for ``joints``; a str reason if invalid; None for a duplicate."""
         if len(joints.q) != self.layout.n:
             return f"q: expected {self.layout.n} joint values, got {len(joints.q)}"
-        if joints.seq < self.last_seq:
-            return f"seq: {joints.seq} is older than the last encoded {self.last_seq}"
         q = np.asarray(joints.q)
         r = float(residual(q, self.layout))
         if r > self.tol_m:
             return f"q: off the manifold by {r:.3e} m, tolerance {self.tol_m:.1e} m"
+        if joints.seq < self.last_seq:
+            return f"seq: {joints.seq} is older than the last encoded {self.last_seq}"
         self.last_seq = joints.seq
         return msg.Clarke(seq=joints.seq, t=joints.t, stamp_ns=joints.stamp_ns,
                           rho=clarke(self.layout.encode(q)))

@@ -10,7 +10,9 @@ period). Children also get SIGTERM from the kernel if the launcher itself dies, 
 from __future__ import annotations
 
 import ctypes
+import importlib.util
 import os
+import shlex
 import signal
 import subprocess
 import sys
@@ -28,6 +30,8 @@ SERVICES = ("sim", "encoder", "controller", "trajectory", "planner", "logger")
 PER_SEGMENT = ("encoder", "controller")
 RESTART_POLICIES = ("never", "on-failure", "always")
 STOP_GRACE_S = 5.0
+RESTART_ENV = "CLARKEFLOW_RESTART"
+"""Environment variable every started process gets: its restart count (0 = first start)."""
 MAX_BACKOFF_S = 8.0
 DEFAULTS = {"host": "local", "restart": "on-failure", "max_restarts": 5, "backoff_s": 0.5, "connect": []}
 ENTRY_KEYS = {"name", "segments", "args", "external", *DEFAULTS}
@@ -79,12 +83,17 @@ def parse_launch(raw: dict, K: int, path: str = "<launch>") -> list[ProcessSpec]
         raise ConfigError(f"{path}: unknown table(s) {sorted(unknown)}; known: ['defaults', 'service']")
     defaults = dict(DEFAULTS)
     given = raw.get("defaults", {})
+    if not isinstance(given, dict):
+        raise ConfigError(f"{path}: [defaults] must be a table, got {type(given).__name__}")
     extra = set(given) - set(DEFAULTS)
     if extra:
         raise ConfigError(f"{path}: [defaults] unknown key(s) {sorted(extra)}; known: {sorted(DEFAULTS)}")
     defaults.update(given)
     specs = []
-    for i, entry in enumerate(raw.get("service", [])):
+    entries = raw.get("service", [])
+    if not isinstance(entries, list) or not all(isinstance(entry, dict) for entry in entries):
+        raise ConfigError(f"{path}: service must be an array of tables ([[service]] entries)")
+    for i, entry in enumerate(entries):
         where = f"{path}: [[service]] #{i + 1}"
         extra = set(entry) - ENTRY_KEYS
         if extra:
@@ -95,20 +104,30 @@ def parse_launch(raw: dict, K: int, path: str = "<launch>") -> list[ProcessSpec]
         e = {**defaults, **entry}
         if e["restart"] not in RESTART_POLICIES:
             raise ConfigError(f"{where} restart: {e['restart']!r} is not one of {list(RESTART_POLICIES)}")
-        if not isinstance(e["max_restarts"], int) or e["max_restarts"] < 0:
+        if isinstance(e["max_restarts"], bool) or not isinstance(e["max_restarts"], int) or e["max_restarts"] < 0:
             raise ConfigError(f"{where} max_restarts: expected an int >= 0, got {e['max_restarts']!r}")
-        if not isinstance(e["backoff_s"], (int, float)) or e["backoff_s"] < 0:
+        if isinstance(e["backoff_s"], bool) or not isinstance(e["backoff_s"], (int, float)) \
+                or not 0 <= e["backoff_s"] < float("inf"):
             raise ConfigError(f"{where} backoff_s: expected a number >= 0, got {e['backoff_s']!r}")
+        if not isinstance(e["host"], str) or not e["host"]:
+            raise ConfigError(f"{where} host: expected a non-empty string, got {e['host']!r}")
+        for key in ("args", "connect"):
+            value = e.get(key, [])
+            if not isinstance(value, list) or not all(isinstance(a, str) for a in value):
+                raise ConfigError(f"{where} {key}: expected a list of strings, got {value!r}")
         args = list(e.get("args", []))
-        if not all(isinstance(a, str) for a in args) or not all(isinstance(c, str) for c in e["connect"]):
-            raise ConfigError(f"{where} args and connect must be lists of strings")
+        if not isinstance(e.get("external", False), bool):
+            raise ConfigError(f"{where} external: expected true or false, got {e['external']!r}")
         if e.get("external"):
+            if name != "encoder":
+                raise ConfigError(f"{where} external: only an encoder can be external, not {name}")
             args.append("--external")
         segs = e.get("segments", "all" if name in PER_SEGMENT else None)
         if name in PER_SEGMENT:
             if segs == "all":
                 segs = list(range(K))
-            if not isinstance(segs, list) or not all(isinstance(k, int) and 0 <= k < K for k in segs):
+            if not isinstance(segs, list) or not all(isinstance(k, int) and not isinstance(k, bool)
+                                                     and 0 <= k < K for k in segs):
                 raise ConfigError(f"{where} segments: expected \"all\" or a list of indices in 0..{K - 1}, got {segs!r}")
         elif segs is not None:
             raise ConfigError(f"{where} segments: {name} is one process for the whole robot")
@@ -168,8 +187,10 @@ class Supervisor:
         self.stopping = False
 
     def start(self, proc: Proc) -> None:
+        """Start ``proc``; its environment says how often it was restarted (``CLARKEFLOW_RESTART``)."""
         cmd = proc.spec.command(self.config_path, self.robot)
-        proc.popen = subprocess.Popen(cmd, env=self.env, preexec_fn=_die_with_parent, stdin=subprocess.DEVNULL,
+        env = {**self.env, RESTART_ENV: str(proc.restarts)}
+        proc.popen = subprocess.Popen(cmd, env=env, preexec_fn=_die_with_parent, stdin=subprocess.DEVNULL,
                                       stdout=self.stdout, stderr=self.stdout)
         proc.pids.append(proc.popen.pid)
 
@@ -276,9 +297,15 @@ def main(argv: list[str], prog: str = "clarkeflow up") -> int:
         p.exit(2, f"{prog}: {e}\n")
     connect = tuple(args.connect or ())
     specs = [_with(s, connect, args.lockstep, args.mode) for s in specs]
-    if args.check:
+    if args.check:  # one line per process, as a user would type it
+        from services.cli import COMMANDS
+        absent = sorted({s.service for s in specs if importlib.util.find_spec(COMMANDS[s.service][0]) is None})
+        if absent:
+            p.exit(2, f"{prog}: {args.launch}: service(s) {absent} are not installed\n")
         for s in specs:
-            print(" ".join(s.command(args.config, args.robot)[2:]))
+            print(shlex.join(["clarkeflow", *s.command(args.config, args.robot)[3:]]))
+        print(f"{prog}: {args.config} and {args.launch} are valid: {len(specs)} process(es) on host "
+              f"{args.host!r}", file=sys.stderr)
         return 0
     sup = Supervisor(specs, args.config, args.robot)
     with Node("launcher", settings) as node:

@@ -19,14 +19,22 @@ from common.bus import BusSettings, Keys, key_kind, message_type, zenoh_config
 
 
 class Recorder:
-    """Records decoded messages per (kind, segment); a context manager that closes its session."""
+    """Records messages per (kind, segment); a context manager that closes its session.
+
+    The Zenoh callback only stores the raw payload (Status is decoded at once, for
+    :meth:`latest_status`); everything else is decoded on first access. A light callback keeps
+    the recorder's GIL share small, so a busy lockstep run (about 10^4 messages/s) is recorded
+    without the transport dropping samples on the way to this session.
+    """
 
     def __init__(self, endpoint: str, robot: str = "demo", mode: str = "client") -> None:
         self.keys = Keys(robot)
         self.session = zenoh.open(zenoh_config(BusSettings(mode=mode, connect=(endpoint,), robot=robot)))
         self._lock = threading.Lock()
-        self.data: dict[tuple[str, int | None], list[msg.Message]] = collections.defaultdict(list)
-        self.invalid: list[tuple[str, str]] = []
+        self._raw: dict[tuple[str, int | None], list[tuple[str, bytes]]] = collections.defaultdict(list)
+        self._decoded: dict[tuple[str, int | None], list[msg.Message]] = collections.defaultdict(list)
+        self._done: dict[tuple[str, int | None], int] = collections.defaultdict(int)
+        self._invalid: list[tuple[str, str]] = []
         self.count = 0
         self.last_at = time.monotonic()
         self.status: dict[tuple[str, int | None], msg.Status] = {}
@@ -34,29 +42,71 @@ class Recorder:
                       for k in (f"{self.keys.root}/**", self.keys.status(), self.keys.errors())]
 
     def _on_sample(self, sample: zenoh.Sample) -> None:
+        if sample.kind != zenoh.SampleKind.PUT:
+            return
         key = str(sample.key_expr)
         kind, seg = key_kind(key)
-        typ = message_type(kind)
-        if typ is None or sample.kind != zenoh.SampleKind.PUT:
+        if message_type(kind) is None:
             return
         payload = sample.payload.to_bytes()
-        try:
-            m = msg.decode(typ, payload)
-        except msg.MessageError as e:
-            with self._lock:
-                self.invalid.append((key, str(e)))
-            return
+        status = None
+        if kind == "@status":
+            try:
+                status = msg.decode(msg.Status, payload)
+            except msg.MessageError:
+                pass
         with self._lock:
-            if kind == "@status":
-                seg = m.segment
-                self.status[(m.service, seg)] = m
-            self.data[(kind, seg)].append(m)
+            if status is not None:
+                self.status[(status.service, status.segment)] = status
+            self._raw[(kind, seg)].append((key, payload))
             self.count += 1
             self.last_at = time.monotonic()
 
+    def _decode_pending(self, where: tuple[str, int | None]) -> None:
+        """Decode what arrived for ``where`` since the last access (caller holds the lock)."""
+        raw, start = self._raw.get(where, ()), self._done[where]
+        if start == len(raw):
+            return
+        typ = message_type(where[0])
+        out = self._decoded[where]
+        for key, payload in raw[start:]:
+            try:
+                out.append(msg.decode(typ, payload))
+            except msg.MessageError as e:
+                self._invalid.append((key, str(e)))
+        self._done[where] = len(raw)
+
     def get(self, kind: str, segment: int | None = None) -> list[Any]:
+        """Every valid message recorded on ``kind`` (see :func:`common.bus.key_kind`) of ``segment``."""
         with self._lock:
-            return list(self.data.get((kind, segment), []))
+            self._decode_pending((kind, segment))
+            return list(self._decoded.get((kind, segment), []))
+
+    def latest(self, kind: str, segment: int | None = None) -> Any | None:
+        """The newest valid message on ``kind`` of ``segment`` (decodes only what it must), or None."""
+        with self._lock:
+            for key, payload in reversed(self._raw.get((kind, segment), [])):
+                try:
+                    return msg.decode(message_type(kind), payload)
+                except msg.MessageError:
+                    continue
+        return None
+
+    @property
+    def invalid(self) -> list[tuple[str, str]]:
+        """(key, reason) of every recorded payload that does not decode."""
+        with self._lock:
+            for where in list(self._raw):
+                self._decode_pending(where)
+            return list(self._invalid)
+
+    @property
+    def data(self) -> dict[tuple[str, int | None], list[msg.Message]]:
+        """Every valid message, by (kind, segment)."""
+        with self._lock:
+            for where in list(self._raw):
+                self._decode_pending(where)
+            return {k: list(v) for k, v in self._decoded.items()}
 
     def latest_status(self, service: str, segment: int | None = None) -> msg.Status | None:
         with self._lock:

@@ -1,21 +1,30 @@
 """``clarkeflow planner``: samples feasible goals with the paper's sampler (section IV), seeded.
 
 Publishes one goal per segment (``seg/<k>/goal``, latched; a goal set shares its ``seq`` = move
-number) as soon as the trajectory generator is up and the clock runs, and the next set once the
-previous move has ended and ``[planner] settle_s`` of sim time has passed, for ``--moves N`` moves
-(0 = forever). Then its state is ``done``. A restarted planner learns the moves already issued
+number) for ``--moves N`` moves (0 = forever); then its state is ``done``. A goal set is issued
+ahead of time and its ``t`` is the sim time at which the move starts: 0 for the first (issued at
+start-up), and for move m+1 ``[planner] settle_s`` after move m ends (issued as soon as the plan
+of move m is seen). The trajectory generator starts the move at the first tick at or after that
+time, so in lockstep the whole run is a function of the config and the seed, whenever the
+planner's messages happen to arrive (as long as they arrive in time). A restarted planner learns the moves already issued
 from the latched goals and plan, and does not issue a finished move again.
+
+The planner also serves the newest Plan it saw to late joiners (a second latch next to the
+trajectory generator's own), so a restarted trajectory generator finds the plan it was running
+and continues it instead of planning again from its start pose.
 """
 
 from __future__ import annotations
 
 import numpy as np
+import zenoh
 
 from common import messages as msg
-from common.bus import Node, alive_services, clarke
+from common.bus import ENCODING, Node, clarke
 from common.config import Config
 from common.sampling import sample_clarke
 from services.base import load, service_parser
+from services.trajectory import goal_error
 
 
 class PlannerCore:
@@ -36,25 +45,44 @@ class PlannerCore:
         unit = sample_clarke(self.K, 1.0, self.phi_max, self.theta_max, rng=rng, uniform_area=self.uniform_area)
         return unit * self.d_ref[:, None]
 
+    def check_goal(self, k: int | None, goal: msg.Clarke) -> str | None:
+        """Why a goal seen on ``seg/<k>/goal`` is invalid (then it does not count as issued), or None."""
+        if k is None or not 0 <= k < self.K:
+            return f"no segment {k} in this robot (0..{self.K - 1})"
+        return goal_error(goal.rho, float(self.d_ref[k]), self.phi_max, self.theta_max)
+
     def saw_goal(self, seq: int) -> None:
         self.issued = max(self.issued, seq)
 
     def saw_plan(self, p: msg.Plan) -> None:
+        """A plan on the bus: its goal set was issued (by us, perhaps before a restart)."""
         if self.plan is None or p.seq >= self.plan.seq:
             self.plan = p
+            self.issued = max(self.issued, p.goal_seq)
 
     def finished(self) -> bool:
         return self.moves > 0 and self.issued >= self.moves
 
-    def next_move(self, t: float) -> int | None:
-        """The move to issue at sim time ``t``, or None (previous still running, or all done)."""
+    def next_move(self) -> int | None:
+        """The move to issue now, or None (the newest goal set is not planned yet, or all done)."""
+        if self.finished():
+            return None
         if self.issued == 0:
             return 1
         if self.plan is None or self.plan.goal_seq < self.issued:
-            return None  # the newest goal set is not planned yet
-        if t < self.plan.t_end + self.settle_s:
-            return None
-        return None if self.finished() else self.issued + 1
+            return None  # the newest goal set is not planned yet: its end is unknown
+        return self.issued + 1
+
+    def start_time(self, move: int) -> float:
+        """Sim time (s) at which goal set ``move`` starts: 0 for the first, else settle_s after the last plan ends."""
+        if move <= 1 or self.plan is None:
+            return 0.0
+        return self.plan.t_end + self.settle_s
+
+    def done(self, t: float | None) -> bool:
+        """Every move issued, planned and ended, and settle_s of sim time ``t`` passed since."""
+        return self.finished() and self.plan is not None and self.plan.goal_seq >= self.issued \
+            and t is not None and t >= self.plan.t_end + self.settle_s
 
 
 def run(node: Node, config: Config, seed: int, moves: int) -> None:
@@ -64,42 +92,49 @@ def run(node: Node, config: Config, seed: int, moves: int) -> None:
     node.subscribe(keys.goal("*"), "goal", depth=4 * core.K, latched=True)
     node.subscribe(keys.plan, "plan", depth=4, latched=True)
     node.subscribe(keys.clock, "clock", depth=4)
+    newest_plan: list[bytes] = []
+
+    def answer_plan(query: zenoh.Query) -> None:
+        with query:
+            if newest_plan:
+                query.reply(keys.plan, newest_plan[-1], encoding=zenoh.Encoding(ENCODING))
+
+    plan_latch = node.session.declare_queryable(keys.plan, answer_plan)
     node.set_state("catching-up")
     node.wait_latched()
     node.set_state("waiting")
     t = None
-    trajectory_up = False
     while node.running:
         for ev in node.events(timeout=0.2):
             if ev.tag == "goal":
                 g = node.decode(ev, msg.Clarke)
-                if g is not None:
+                why = None if g is None else core.check_goal(keys.segment_of(ev.key), g)
+                if why:
+                    node.reject(ev.key, why, g.seq)
+                elif g is not None:
                     core.saw_goal(g.seq)
             elif ev.tag == "plan":
                 p = node.decode(ev, msg.Plan)
-                if p is not None:
+                if p is not None and (core.plan is None or p.seq >= core.plan.seq):
                     core.saw_plan(p)
+                    newest_plan[:] = [ev.payload]
             elif ev.tag == "clock":
                 tick = node.decode(ev, msg.Tick)
                 if tick is not None:
                     t = node.sim_time = tick.t
         node.detail["moves_issued"] = core.issued
-        if t is None:
-            continue
-        if not (trajectory_up or core.issued):
-            trajectory_up = "trajectory" in alive_services(node.session, keys, 0.2)
-            continue
-        move = core.next_move(t)
+        move = core.next_move()
         if move is not None:
-            stamp = msg.now_ns()
+            stamp, start = msg.now_ns(), core.start_time(move)
             for k, (pub, rho) in enumerate(zip(goal_pubs, core.goals(move))):
-                pub.put(msg.Clarke(seq=move, t=t, stamp_ns=stamp, rho=clarke(rho)))
+                pub.put(msg.Clarke(seq=move, t=start, stamp_ns=stamp, rho=clarke(rho)))
             core.saw_goal(move)
             node.set_state("running")
-            node.log(f"move {move}{'/' + str(moves) if moves else ''}: goals issued at t = {t:.2f} s")
-        elif core.finished() and core.plan is not None and core.plan.goal_seq >= core.issued \
-                and t >= core.plan.t_end + core.settle_s:
+            node.log(f"move {move}{'/' + str(moves) if moves else ''}: goals issued at t = "
+                     f"{t if t is not None else 0.0:.2f} s, to start at t = {start:.2f} s")
+        elif core.done(t):
             node.set_state("done")
+    plan_latch.undeclare()
 
 
 def main(argv: list[str], prog: str = "clarkeflow planner") -> int:

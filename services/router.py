@@ -32,8 +32,9 @@ def main(argv: list[str], prog: str = "clarkeflow router") -> int:
     except ConfigError as e:
         p.exit(2, f"{prog}: {e}\n")
     listen = tuple(args.listen or config.zenoh.router_listen)
+    explicit = {"mode"} | {name for name in ("connect", "listen") if getattr(args, name)}
     settings = BusSettings(mode="router", connect=tuple(args.connect or ()), listen=listen,
-                           config_file=args.zenoh_config)
+                           config_file=args.zenoh_config, explicit=frozenset(explicit))
     stop = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())

@@ -14,10 +14,30 @@ Per tick k (sim time t_k = k dt) it publishes ``joints/measured`` for every segm
   join late catch up. Deterministic for a seed.
 
 Before the first tick it waits until every segment's controller is alive (liveliness).
+
+Faults (README, "Faults and recovery"):
+
+- **Safe hold.** A segment without a fresh command keeps its last command (never extrapolated). A
+  hold longer than ``[sim] command_timeout_s`` is reported once on ``@errors`` and in Status
+  ``detail["holding"]``; in lockstep the sim then reports whom it waits for (``detail["waiting_for"]``).
+- **Rate-limited resume.** When commands come back after a hold of two ticks or more, the applied
+  command moves from the held one to the newest command along the straight line in joint space
+  (so it stays on the manifold) with a speed profile bounded by ``[limits] v_max`` and ``a_max``
+  (infinity norm over the joints), then passes commands through again.
+- **Evidence.** Status ``detail`` carries ``max_applied_step_m`` (largest change of any applied joint
+  command between ticks), ``max_state_step_m`` (same for the actuator state), ``resumes`` and
+  ``stale_ignored`` (commands dropped as duplicate or older than the applied one).
+- **A restarted sim does not resume.** The sim *is* the robot: the actuator state died with the
+  process, and starting again from the configured start pose at tick 0 would teleport the robot
+  and run the clock backwards under every service's seq checks. A sim started by the launcher as
+  a restart (``CLARKEFLOW_RESTART`` > 0) therefore publishes no tick: state ``halted``, the reason
+  in ``last_error``; every other service holds (no clock, no measured joints). Restart the run.
 """
 
 from __future__ import annotations
 
+import collections
+import os
 import time
 from dataclasses import dataclass, field
 
@@ -26,8 +46,17 @@ import numpy as np
 from common import messages as msg
 from common.actuator import PT1, UniformNoise
 from common.bus import Node, alive_services
+from common.clarke import residual
 from common.config import Config
 from services.base import load, service_parser
+
+COMMAND_RESIDUAL_TOL_M = 1e-9
+"""A joint command farther than this (m, Euclidean) from its segment's manifold is rejected."""
+LATENCY_SAMPLES = 100_000
+"""Loop latencies kept for Status ``detail["latency_ms"]`` (1000 s at 100 Hz)."""
+
+RESTART_ENV = "CLARKEFLOW_RESTART"
+"""Set by the launcher to the restart count of the process it starts (0 or unset: first start)."""
 
 
 @dataclass
@@ -38,6 +67,7 @@ class Plant:
     noise: UniformNoise
     commands: list[np.ndarray]
     command_seq: list[int] = field(default_factory=list)
+    applied: list[np.ndarray] = field(default_factory=list)
 
     @classmethod
     def from_config(cls, config: Config) -> "Plant":
@@ -48,7 +78,7 @@ class Plant:
             actuators.append(PT1(config.sim.tau, config.sim.dt, x0))
             commands.append(x0.copy())
         return cls(actuators=actuators, noise=UniformNoise(config.sim.noise, rng), commands=commands,
-                   command_seq=[-1] * len(actuators))
+                   command_seq=[-1] * len(actuators), applied=[c.copy() for c in commands])
 
     def measure(self) -> list[np.ndarray]:
         """Noisy measurement of every segment's joints (draws noise in segment order)."""
@@ -58,9 +88,45 @@ class Plant:
         self.commands[k] = q
         self.command_seq[k] = seq
 
-    def step(self) -> None:
-        for a, u in zip(self.actuators, self.commands):
+    def step(self, applied: list[np.ndarray] | None = None) -> None:
+        """Step every actuator with ``applied`` (default: the newest commands)."""
+        self.applied = [u.copy() for u in (self.commands if applied is None else applied)]
+        for a, u in zip(self.actuators, self.applied):
             a.step(u)
+
+
+class ResumeLimiter:
+    """Moves an applied joint command from a held value to a (moving) target within v_max/a_max.
+
+    The step is taken along ``target - applied`` (a convex combination of two on-manifold joint
+    vectors stays on the manifold); its length (infinity norm, m) follows a scalar speed profile
+    with ``speed <= min(v_max, sqrt(2 a_max |e|))`` and ``|d speed| <= a_max dt``, starting at rest.
+    ``active`` is False once the applied command is within ``catch_m`` of the target (default
+    ``10 v_max dt`` = 1 mm for the demo): the controller's K_P = 10 turns the 0.1 mm measurement
+    noise into command steps of that size in normal operation, so a noisy target is never met
+    exactly and a remaining gap of that size is no larger than what the plant sees anyway.
+    """
+
+    def __init__(self, v_max: float, a_max: float, dt: float, catch_m: float | None = None) -> None:
+        self.v_max, self.a_max, self.dt = v_max, a_max, dt
+        self.catch_m = 10.0 * v_max * dt if catch_m is None else catch_m
+        self.speed = 0.0
+        self.active = False
+
+    def start(self) -> None:
+        self.speed, self.active = 0.0, True
+
+    def follow(self, applied: np.ndarray, target: np.ndarray) -> np.ndarray:
+        """The next applied command (m, shape (n,)) toward ``target``."""
+        e = target - applied
+        dist = float(np.max(np.abs(e)))
+        cap = min(self.v_max, float(np.sqrt(2.0 * self.a_max * dist)))
+        self.speed = min(cap, self.speed + self.a_max * self.dt)
+        step = self.speed * self.dt
+        if step >= dist or dist <= self.catch_m:
+            self.active = False
+            return target.copy()
+        return applied + e * (step / dist)
 
 
 class Sim:
@@ -79,6 +145,15 @@ class Sim:
         self.tick = 0
         self.hold_reported = [False] * self.K
         self._outgoing: list[bytes] = []
+        limits = config.limits
+        self.limiters = [ResumeLimiter(limits.v_max, limits.a_max, self.dt) for _ in range(self.K)]
+        self.resumes = 0
+        self.stale_ignored = 0
+        self.max_applied_step = [0.0] * self.K
+        self.max_state_step = [0.0] * self.K
+        self.layouts = config.layouts()
+        self.latencies: collections.deque[float] = collections.deque(maxlen=LATENCY_SAMPLES)
+        self._published_at = 0.0
 
     # ---- publishing
     def publish_tick(self) -> None:
@@ -87,6 +162,7 @@ class Sim:
         stamp = msg.now_ns()
         self.node.sim_time = t
         self._outgoing = []
+        self._published_at = time.perf_counter()
         for k, q in enumerate(self.plant.measure()):
             payload = self.measured_pubs[k].put(msg.Joints(seq=self.tick, t=t, stamp_ns=stamp, q=tuple(q.tolist())))
             self._outgoing.append(payload)
@@ -111,23 +187,76 @@ class Sim:
             if len(joints.q) != self.n[k]:
                 self.node.reject(ev.key, f"q: expected {self.n[k]} joint values, got {len(joints.q)}", joints.seq)
                 continue
+            off = float(residual(joints.q, self.layouts[k]))
+            if off > COMMAND_RESIDUAL_TOL_M:
+                self.node.reject(ev.key, f"q: off the manifold by {off:.3e} m, tolerance "
+                                         f"{COMMAND_RESIDUAL_TOL_M:.1e} m", joints.seq)
+                continue
             if joints.seq > self.tick:
                 self.node.reject(ev.key, f"seq: command for future tick {joints.seq} (now {self.tick})", joints.seq)
                 continue
             if joints.seq <= self.plant.command_seq[k]:
+                self.stale_ignored += 1
                 continue  # duplicate or stale: never applied twice or out of order
+            gap = joints.seq - self.plant.command_seq[k]
+            if gap >= 2 and self.plant.command_seq[k] >= 0:  # commands resume after a hold
+                self.limiters[k].start()
+                self.resumes += 1
             self.plant.command(k, np.asarray(joints.q), joints.seq)
+            if joints.seq == self.tick and ev.at and self.commands_complete():
+                self.latencies.append(ev.at - self._published_at)  # joints/measured out -> all commands in
             if self.hold_reported[k]:
-                self.node.log(f"segment {k}: commands resumed at tick {joints.seq}")
+                self.node.log(f"segment {k}: commands resumed at tick {joints.seq} (rate-limited)")
                 self.hold_reported[k] = False
+                self._publish_holding()
 
     def commands_complete(self) -> bool:
         return all(s == self.tick for s in self.plant.command_seq)
 
+    def applied_commands(self) -> list[np.ndarray]:
+        """The joint commands to apply this tick: newest, or rate-limited while resuming."""
+        out = []
+        for k, (lim, prev, target) in enumerate(zip(self.limiters, self.plant.applied, self.plant.commands)):
+            out.append(lim.follow(prev, target) if lim.active else target)
+        return out
+
     def step(self) -> None:
-        self.plant.step()
+        before = [a.x for a in self.plant.actuators]
+        prev = self.plant.applied
+        self.plant.step(self.applied_commands())
+        for k in range(self.K):
+            self.max_applied_step[k] = max(self.max_applied_step[k],
+                                           float(np.max(np.abs(self.plant.applied[k] - prev[k]))))
+            self.max_state_step[k] = max(self.max_state_step[k],
+                                         float(np.max(np.abs(self.plant.actuators[k].x - before[k]))))
         self.tick += 1
         self.node.rate.mark()
+        if self.tick % 10 == 0:
+            self.update_detail()
+        if self.tick % 100 == 0:
+            self.latency_detail()
+
+    def latency_detail(self) -> None:
+        """Status ``detail["latency_ms"]``: joints/measured published -> every command of the tick in."""
+        if self.latencies:
+            ms = np.asarray(self.latencies) * 1e3
+            p50, p99 = np.percentile(ms, [50, 99])
+            self.node.detail["latency_ms"] = {"p50": round(float(p50), 4), "p99": round(float(p99), 4),
+                                              "max": round(float(ms.max()), 4), "n": int(ms.size)}
+
+    def update_detail(self) -> None:
+        d = self.node.detail
+        d["ticks"] = self.tick
+        d["max_applied_step_m"] = max(self.max_applied_step)
+        d["max_state_step_m"] = max(self.max_state_step)
+        d["resumes"] = self.resumes
+        d["stale_ignored"] = self.stale_ignored
+        d["resuming"] = [k for k, lim in enumerate(self.limiters) if lim.active]
+
+    def _publish_holding(self) -> None:
+        self.node.detail["holding"] = [k for k in range(self.K) if self.hold_reported[k]]
+        self.update_detail()
+        self.node.publish_status()
 
     # ---- loops
     def wait_for_controllers(self) -> bool:
@@ -141,16 +270,30 @@ class Sim:
 
     def run_lockstep(self) -> None:
         self.publish_tick()
-        sent = time.monotonic()
+        sent = since = time.monotonic()
         while self.node.running and not self.done():
             self.take_commands(self.node.events(timeout=self.config.sim.resend_s / 5))
             if self.commands_complete():
+                if self.node.detail.get("waiting_for"):
+                    self.node.log(f"tick {self.tick}: every command in, stepping again")
+                    self.node.detail["waiting_for"] = []
+                    self.node.publish_status()
                 self.step()
                 self.publish_tick()
-                sent = time.monotonic()
-            elif time.monotonic() - sent > self.config.sim.resend_s:
+                sent = since = time.monotonic()
+                continue
+            now = time.monotonic()
+            if now - since > self.config.sim.command_timeout_s and not self.node.detail.get("waiting_for"):
+                waiting = [k for k, s in enumerate(self.plant.command_seq) if s != self.tick]
+                self.node.detail["waiting_for"] = waiting
+                for k in waiting:
+                    self.node.reject(self.node.keys.joints_command(k),
+                                     f"lockstep tick {self.tick}: no command for {now - since:.3f} s: "
+                                     "waiting, holding the last command")
+                self.node.publish_status()
+            if now - sent > self.config.sim.resend_s:
                 self.republish()
-                sent = time.monotonic()
+                sent = now
 
     def handshake(self) -> bool:
         """Publish tick 0 (again every ``resend_s``) until every segment has answered it."""
@@ -191,17 +334,27 @@ class Sim:
                     self.hold_reported[k] = True
                     self.node.reject(self.node.keys.joints_command(k),
                                      f"no command for {stale_s:.3f} s: holding the last command")
-        self.node.detail["ticks"] = self.tick
+                    self._publish_holding()
 
     def done(self) -> bool:
         return self.max_ticks > 0 and self.tick >= self.max_ticks
 
     def run(self) -> None:
+        restart = os.environ.get(RESTART_ENV, "0")
+        if restart not in ("", "0"):
+            why = (f"restarted ({RESTART_ENV}={restart}): the plant state of the previous sim is lost; "
+                   "not resuming, restart the run")
+            self.node.set_last_error(why)
+            self.node.log(why)
+            self.node.set_state("halted")
+            self.node.stop_event.wait()
+            return
         if not self.wait_for_controllers():
             return
         self.node.set_state("running")
         (self.run_lockstep if self.lockstep else self.run_realtime)()
-        self.node.detail["ticks"] = self.tick
+        self.update_detail()
+        self.latency_detail()
         self.node.log(f"stopped at tick {self.tick} (t = {self.tick * self.dt:.2f} s), "
                       f"{self.node.missed} missed deadlines")
 

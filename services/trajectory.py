@@ -5,7 +5,9 @@ current setpoints with ``common.trajectory.plan`` (mode ``[trajectory] mode``: t
 manifold limits by default) synchronised to the longest duration, publishes the ``plan``
 (latched: late joiners get it) and, on every clock tick, one ``setpoint`` per segment.
 
-Moves are rest-to-rest: a goal set is planned from where the setpoints are at that tick. A
+Moves are rest-to-rest: a goal set is planned from where the setpoints are at the first tick
+at or after its goals' ``t`` (the start time the planner asks for) at which the current move has
+ended; a goal set arriving mid-move waits for that. A
 restarted trajectory generator adopts the latched plan and continues it, so the setpoints do
 not jump and the move still ends at its goal.
 """
@@ -24,6 +26,8 @@ from services.base import load, service_parser
 
 GOAL_TOL = 1e-9
 """Relative slack when checking a goal against phi_max and theta_max."""
+START_TOL_S = 1e-9
+"""A tick this close (s) before a goal set's start time counts as at it (float rounding of k dt)."""
 
 
 def goal_error(rho: tuple[float, float], d_ref: float, phi_max: float, theta_max: float) -> str | None:
@@ -48,6 +52,7 @@ class TrajectoryCore:
         self.phi_max, self.theta_max = config.planner.phi_max, config.planner.theta_max
         self.trajs = [PointToPoint(np.asarray(s.start), np.asarray(s.start), 0.0) for s in config.segments]
         self.goals: dict[int, dict[int, tuple[float, float]]] = {}
+        self.starts: dict[int, float] = {}  # goal set -> sim time (s) it asks to start at
         self.goal_seq = 0
         self.plan_seq = 0
         self.plan_msg: msg.Plan | None = None
@@ -56,12 +61,13 @@ class TrajectoryCore:
         """Store a goal of segment k; returns a reason when it is rejected."""
         if not 0 <= k < self.K:
             return f"no segment {k} in this robot (0..{self.K - 1})"
-        if goal.seq <= self.goal_seq:
-            return None  # already planned (a latched replay or a duplicate)
         why = goal_error(goal.rho, self.layouts[k].d_ref, self.phi_max, self.theta_max)
         if why:
-            return why
+            return why  # also for an old seq: a bad goal is always reported
+        if goal.seq <= self.goal_seq:
+            return None  # already planned (a latched replay or a duplicate)
         self.goals.setdefault(goal.seq, {})[k] = goal.rho
+        self.starts[goal.seq] = max(self.starts.get(goal.seq, goal.t), goal.t)
         return None
 
     def adopt(self, p: msg.Plan) -> bool:
@@ -71,17 +77,31 @@ class TrajectoryCore:
         self.trajs = [PointToPoint(np.asarray(s.start), np.asarray(s.goal), p.T, t0=p.t0) for s in p.segments]
         self.goal_seq, self.plan_seq, self.plan_msg = p.goal_seq, p.seq, p
         self.goals = {g: v for g, v in self.goals.items() if g > p.goal_seq}
+        self.starts = {g: v for g, v in self.starts.items() if g in self.goals}
         return True
+
+    @property
+    def t_end(self) -> float:
+        """Sim time (s) at which the current move ends."""
+        return max(traj.t_end for traj in self.trajs)
 
     def setpoints_at(self, t: float) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
         return [traj.sample(t) for traj in self.trajs]
 
     def maybe_plan(self, t: float) -> msg.Plan | None:
-        """Plan the newest complete goal set from the setpoints at ``t``; the Plan message or None."""
+        """Plan the newest complete goal set from the setpoints at ``t``; the Plan message or None.
+
+        A goal set starts at the first tick at or after its goals' ``t`` (the planner issues them
+        ahead of time; that keeps lockstep runs deterministic), and never before the current move
+        has ended (moves are rest-to-rest: planning from a moving setpoint would make its velocity
+        jump).
+        """
         complete = [g for g, v in self.goals.items() if len(v) == self.K and g > self.goal_seq]
         if not complete:
             return None
         g = max(complete)
+        if t < max(self.t_end, self.starts[g]) - START_TOL_S:
+            return None
         starts = np.array([pos for pos, _, _ in self.setpoints_at(t)])
         goals = np.array([self.goals[g][k] for k in range(self.K)])
         T, self.trajs = plan(starts, goals, self.layouts, self.v_max, self.a_max, t_user=self.t_user,
@@ -91,6 +111,7 @@ class TrajectoryCore:
         self.goal_seq = g
         self.plan_seq += 1
         self.goals = {s: v for s, v in self.goals.items() if s > g}
+        self.starts = {s: v for s, v in self.starts.items() if s in self.goals}
         self.plan_msg = msg.Plan(
             seq=self.plan_seq, t=t, stamp_ns=msg.now_ns(), t0=t, T=float(T), mode=self.mode, goal_seq=g,
             segments=tuple(msg.PlanSegment(start=clarke(s), goal=clarke(e), T_own=float(T_own))
@@ -112,7 +133,8 @@ def run(node: Node, config: Config) -> None:
     last_tick = -1
     cached: list[bytes] = []
     while node.running:
-        for ev in node.events(timeout=0.2):
+        # a latched plan that arrived with a tick is adopted before that tick is served (restart)
+        for ev in sorted(node.events(timeout=0.2), key=lambda e: e.tag != "plan"):
             if ev.tag == "plan":
                 p = node.decode(ev, msg.Plan)
                 if p is not None and core.adopt(p):

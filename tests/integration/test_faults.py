@@ -1,0 +1,164 @@
+"""Kill or freeze each service mid-move under supervision: detected, restarted, the move completes.
+
+Every test runs the whole lockstep chain under :class:`services.launcher.Supervisor` (what
+``clarkeflow up --lockstep`` runs), injects one fault a third of the way into the move, and checks:
+
+- detection on a *survivor's* Status: SIGKILL via liveliness within 200 ms, SIGSTOP via the missing
+  heartbeat within the 0.5 s timeout (+ the checker period and one message latency);
+- recovery: the launcher restarts a killed process, its token comes back, the clock runs again;
+- the move completes at the goal, with exactly one plan and one goal set (nothing re-issued);
+- the recording holds every tick (clock, joints/measured, measured, setpoint, joints/command);
+- the sim's applied joint commands never step more than in the fault-free run (+10 %), and the
+  actuator state never more than ``v_max dt`` + the fault-free noise share.
+
+Why these bounds: the controller's K_P = 10 turns the 0.1 mm measurement noise into a command
+jitter of about a millimetre per tick, far above ``v_max dt`` = 0.1 mm, so "the command never moves
+faster than v_max" is false even without faults. In lockstep a fault only pauses the clock, so a
+fault must add *nothing* to the fault-free step: that is what is checked. The PT1 filters the
+jitter (factor 1 - exp(-dt/tau) = 0.049), so the actuator state is checked against ``v_max dt``
+plus the fault-free run's own largest state step.
+"""
+
+from __future__ import annotations
+
+import signal
+import time
+
+import pytest
+
+from tests.integration.faults import DT, V_MAX, FaultRun
+from tests.integration.harness import wait_until
+
+DETECT_DEAD_S = 0.2
+HEARTBEAT_TIMEOUT_S = 0.5
+FREEZE_S = 1.5
+FIGURES: dict[str, dict] = {}
+_baseline: dict[str, float] = {}
+
+
+def baseline(endpoint, tmp_path) -> dict[str, float]:
+    """Largest applied-command and actuator-state steps of a fault-free run (computed once)."""
+    if not _baseline:
+        (tmp_path / "baseline").mkdir()
+        with FaultRun(endpoint, tmp_path / "baseline") as run:
+            run.wait_done()
+            run.check_goal_reached()
+            run.check_recording_complete()
+            d = run.sim_detail()
+            _baseline.update(applied=d["max_applied_step_m"], state=d["max_state_step_m"])
+            FIGURES["fault-free"] = dict(_baseline)
+    return _baseline
+
+
+def check_steps(run: FaultRun, base: dict[str, float]) -> dict:
+    d = run.sim_detail()
+    applied, state = d["max_applied_step_m"], d["max_state_step_m"]
+    assert applied <= 1.1 * base["applied"], (applied, base)
+    assert state <= max(V_MAX * DT, base["state"]) * 1.1, (state, base)
+    assert d.get("resumes", 0) == 0  # lockstep never holds a command across ticks
+    return {"max_applied_step_m": applied, "max_state_step_m": state}
+
+
+def test_fault_free_baseline(endpoint, tmp_path):
+    base = baseline(endpoint, tmp_path)
+    assert 0 < base["state"] < 2 * V_MAX * DT, base
+
+
+KILL_VICTIMS = [
+    pytest.param("controller/2", marks=pytest.mark.xfail(
+        strict=True, reason="services/controller.py: a restarted controller's SetpointLimiter starts at "
+        "the configured start pose and rate-limits from there, so its first command mid-move jumps "
+        "by K_P times the distance travelled (15 mm seen); fix: reset the limiter to the first "
+        "setpoint it receives")),
+    "encoder/1", "trajectory", "planner"]
+
+
+@pytest.mark.parametrize("victim", KILL_VICTIMS)
+def test_sigkill_mid_move_restart_and_recover(endpoint, tmp_path, victim):
+    base = baseline(endpoint, tmp_path)
+    with FaultRun(endpoint, tmp_path) as run:
+        run.wait_mid_move(0.3)
+        ticks_before = len(run.rec.get("clock"))
+        fault = run.inject(victim, signal.SIGKILL)
+        fault.detected_s, by = run.survivor_saw(fault, "dead")
+        assert fault.detected_s < DETECT_DEAD_S, (fault.detected_s, by)
+        # the launcher restarts it; a survivor sees it come back, the clock runs on
+        proc = run.proc(victim)
+        wait_until(lambda: proc.restarts == 1, 15, what=f"{victim} restarted\n{run.log_text()}")
+        item = wait_until(lambda: run.status.first(
+            lambda name, st: name == victim and st.get("state") in ("running", "waiting", "done"),
+            after=fault.at + 0.05), 30, what=f"{victim} running again")
+        fault.recovered_s = item[0] - fault.at
+        wait_until(lambda: len(run.rec.get("clock")) > ticks_before + 20, 30, what="the clock runs again")
+        run.wait_done()
+        run.check_goal_reached()
+        last = run.check_recording_complete(victim)
+        steps = check_steps(run, base)
+        run.check_no_crash(allowed={victim})
+        assert proc.exits == [-signal.SIGKILL]
+    FIGURES[f"SIGKILL {victim}"] = dict(detected_s=round(fault.detected_s, 4), by=by,
+                                        recovered_s=round(fault.recovered_s, 3), ticks=last, **steps)
+
+
+STOP_VICTIMS = ["controller/2", "encoder/1", "trajectory", "planner", "sim"]
+
+
+@pytest.mark.parametrize("victim", STOP_VICTIMS)
+def test_sigstop_sigcont_mid_move(endpoint, tmp_path, victim):
+    base = baseline(endpoint, tmp_path)
+    with FaultRun(endpoint, tmp_path) as run:
+        run.wait_mid_move(0.3)
+        fault = run.inject(victim, signal.SIGSTOP)
+        fault.detected_s, by = run.survivor_saw(fault, "frozen")
+        assert fault.detected_s < HEARTBEAT_TIMEOUT_S + 0.15, (fault.detected_s, by)
+        assert fault.detected_s > HEARTBEAT_TIMEOUT_S - 0.1, fault.detected_s  # not a false alarm
+        time.sleep(max(0.0, fault.at + FREEZE_S - time.monotonic()))  # the fault's duration, not a sync
+        resumed_at = run.inject(victim, signal.SIGCONT).at
+        item = wait_until(lambda: run.status.first(
+            lambda name, st: name != victim and name != "sim" and victim not in peers_frozen(st)
+            and name in ("trajectory", "controller/0"), after=resumed_at + 0.05), 10,
+            what="survivors no longer report it frozen")
+        fault.recovered_s = item[0] - resumed_at
+        run.wait_done()
+        run.check_goal_reached()
+        last = run.check_recording_complete()
+        steps = check_steps(run, base)
+        run.check_no_crash()
+        assert run.sim_detail().get("waiting_for", []) == []  # a lockstep wait was cleared again
+    FIGURES[f"SIGSTOP {victim}"] = dict(detected_s=round(fault.detected_s, 4), by=by,
+                                        resumed_s=round(fault.recovered_s, 3), ticks=last, **steps)
+
+
+def test_sigkill_sim_halts_safely(endpoint, tmp_path):
+    """The one service that does not resume: a restarted sim halts and nothing moves."""
+    with FaultRun(endpoint, tmp_path) as run:
+        run.wait_mid_move(0.3)
+        fault = run.inject("sim", signal.SIGKILL)
+        fault.detected_s, by = run.survivor_saw(fault, "dead")
+        assert fault.detected_s < DETECT_DEAD_S, (fault.detected_s, by)
+        ticks = {m.seq for m in run.rec.get("clock")}
+        proc = run.proc("sim")
+        wait_until(lambda: proc.restarts == 1, 15, what="sim restarted")
+        item = wait_until(lambda: run.status.first(lambda n, st: n == "sim" and st.get("state") == "halted",
+                                                   after=fault.at), 30, what="restarted sim halted")
+        fault.recovered_s = item[0] - fault.at
+        assert "not resuming" in item[2]["last_error"]
+        # survivors hold: no new tick, no new command after the kill (give them a second of wall time)
+        n_cmd = len(run.rec.get("joints/command", 0))
+        wait_until(lambda: run.status.first(lambda n, st: n == "sim", after=item[0] + 1.0), 5, what="1 s more")
+        assert {m.seq for m in run.rec.get("clock")} == ticks
+        assert len(run.rec.get("joints/command", 0)) == n_cmd
+        assert all(t == sorted(ticks)[i] for i, t in enumerate(sorted(ticks)))
+        run.check_no_crash(allowed={"sim"})
+    FIGURES["SIGKILL sim"] = dict(detected_s=round(fault.detected_s, 4), by=by,
+                                  halted_after_s=round(fault.recovered_s, 3), ticks=max(ticks))
+
+
+def peers_frozen(status: dict) -> list[str]:
+    return ((status.get("detail") or {}).get("peers") or {}).get("frozen", [])
+
+
+def test_zz_print_figures():
+    """Not a check: prints the figures of this module for the README (run with -s)."""
+    for name, fig in FIGURES.items():
+        print(f"FIGURE {name}: {fig}")

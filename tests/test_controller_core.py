@@ -1,0 +1,226 @@
+"""ControllerCore without Zenoh: source switching, holds and the rate limit on the desired setpoint."""
+
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from common import messages as msg
+from common.config import load_config
+from common.control import ClarkeController
+from common.switching import GUARD_REL_TOL
+from common.trajectory import PointToPoint
+from services.controller import ControllerCore
+CONFIG = load_config(Path(__file__).resolve().parents[1] / "deploy" / "external.toml")
+DT = CONFIG.sim.dt
+V_MAX, A_MAX = CONFIG.limits.v_max, CONFIG.limits.a_max
+TOL = 1 + GUARD_REL_TOL
+
+
+def ext_setpoint(seq, rho, rho_dot=(0.0, 0.0), rho_ddot=(0.0, 0.0)):
+    return msg.Setpoint(seq=seq, t=0.0, rho=tuple(rho), rho_dot=tuple(rho_dot), rho_ddot=tuple(rho_ddot),
+                        source="external")
+
+
+def traj_setpoint(seq, traj):
+    pos, vel, acc = traj.sample(seq * DT)
+    return msg.Setpoint(seq=seq, t=seq * DT, rho=tuple(pos), rho_dot=tuple(vel), rho_ddot=tuple(acc))
+
+
+def circle(t, r=0.005, period=8.0, theta0=0.0):
+    w = 2 * math.pi / period
+    p = r * np.array([math.cos(theta0 + w * t), math.sin(theta0 + w * t)])
+    v = r * w * np.array([-math.sin(theta0 + w * t), math.cos(theta0 + w * t)])
+    return p, v, -w * w * p
+
+
+class Run:
+    """Drives a core tick by tick (sim time = wall time = k dt) and checks the limits every tick."""
+
+    def __init__(self, config=CONFIG):
+        self.core = ControllerCore(config, 0)
+        self.dec = self.core.layout.decoder
+        self.k = 0
+        self.prev = None
+        self.worst = {"v": 0.0, "dp": 0.0, "dv": 0.0}
+
+    def tick(self, rho_m=None):
+        core, k = self.core, self.k
+        rho_m = core.last.rho if rho_m is None else rho_m
+        u, q = core.command(k, k * DT, np.asarray(rho_m), now=k * DT)
+        d = core.last
+        if self.prev is not None:
+            p0, v0 = self.prev
+            self.worst["v"] = max(self.worst["v"], float(np.abs(self.dec @ d.rho_dot).max()))
+            self.worst["dp"] = max(self.worst["dp"], float(np.abs(self.dec @ (d.rho - p0)).max()) / DT)
+            self.worst["dv"] = max(self.worst["dv"], float(np.abs(self.dec @ (d.rho_dot - v0)).max()) / DT)
+        self.prev = (d.rho.copy(), d.rho_dot.copy())
+        self.k += 1
+        return u, q, d
+
+    def within_limits(self):
+        return (self.worst["v"] <= V_MAX * TOL and self.worst["dp"] <= V_MAX * TOL and
+                self.worst["dv"] <= A_MAX * TOL)
+
+
+def test_trajectory_setpoints_pass_through_unchanged_and_the_law_is_applied():
+    run = Run()
+    traj = PointToPoint(np.zeros(2), np.array([0.004, -0.002]), 2.0)
+    law = ClarkeController(kp=CONFIG.controller.kp, tau_ff=CONFIG.controller.tau_ff)
+    rng = np.random.default_rng(502)
+    for k in range(250):
+        sp = traj_setpoint(k, traj)
+        run.core.add_setpoint(sp)
+        rho_m = np.asarray(sp.rho) + rng.uniform(-1e-4, 1e-4, 2)
+        u, q, d = run.tick(rho_m)
+        assert d.rho.tolist() == list(sp.rho) and d.rho_dot.tolist() == list(sp.rho_dot)
+        np.testing.assert_array_equal(u, law.update(sp.rho, sp.rho_dot, rho_m))
+        assert float(run.core.layout.residual(q)) <= 1e-15
+    assert run.core.limiter.locked and run.within_limits()
+
+
+def test_switching_both_ways_while_moving_stays_within_limits_and_locks_on():
+    run = Run()
+    core = run.core
+    traj = PointToPoint(np.zeros(2), np.zeros(2), 0.0)  # trajectory at rest at the origin
+    events = {100: "external", 400: "trajectory", 480: "external", 900: "trajectory"}
+    locked_ext = []
+    for k in range(1200):
+        core.add_setpoint(traj_setpoint(k, traj))
+        p, v, a = circle(k * DT)
+        core.add_external(ext_setpoint(k, p, v, a), now=k * DT)
+        if k in events:
+            assert core.set_source(events[k])
+        run.tick()
+        if core.source == "external" and core.limiter.locked:
+            locked_ext.append(k)
+            np.testing.assert_allclose(core.last.rho, p, atol=1e-15)
+    assert run.within_limits(), run.worst
+    assert locked_ext and locked_ext[0] < 480 and locked_ext[-1] < 900
+    assert core.limiter.locked and np.allclose(core.last.rho, 0.0)  # back on the trajectory
+    assert not core.set_source("trajectory")  # no change, no new hand-over
+
+
+@settings(max_examples=40, deadline=None)
+@given(switch_ticks=st.lists(st.integers(1, 600), min_size=1, max_size=6, unique=True),
+       r=st.floats(0.0, 0.012), period=st.floats(0.5, 20.0), theta0=st.floats(-math.pi, math.pi),
+       jumps=st.lists(st.tuples(st.integers(0, 600), st.floats(-0.01, 0.01), st.floats(-0.01, 0.01)), max_size=3))
+def test_random_switches_and_infeasible_external_streams_never_exceed_limits(switch_ticks, r, period, theta0, jumps):
+    """Streams up to 15x too fast, with position jumps, switched at random ticks."""
+    run = Run()
+    core = run.core
+    traj = PointToPoint(np.zeros(2), np.array([0.003, 0.003]), 3.0)
+    offset = np.zeros(2)
+    jumps = {k: np.array([x, y]) for k, x, y in jumps}
+    for k in range(650):
+        core.add_setpoint(traj_setpoint(k, traj))
+        offset = jumps.get(k, offset)
+        p, v, a = circle(k * DT, r, period, theta0)
+        core.add_external(ext_setpoint(k, p + offset, v, a), now=k * DT)
+        if k in switch_ticks:
+            core.set_source("external" if core.source == "trajectory" else "trajectory")
+        run.tick()
+    assert run.within_limits(), run.worst
+
+
+def test_silent_external_stream_dead_reckons_then_brakes_then_reports_holding():
+    run = Run()
+    core = run.core
+    c = CONFIG.controller
+    core.set_source("external")
+    last = None
+    for k in range(600):  # the stream: a straight line at 3 mm/s, locked on by the end
+        p = np.array([0.002 + 0.003 * k * DT, 0.0])
+        last = ext_setpoint(k, p, (0.003, 0.0))
+        core.add_external(last, now=k * DT)
+        run.tick()
+    assert core.limiter.locked and core.holding == ""
+    stop_k = run.k
+    v0 = core.last.rho_dot.copy()
+    states = []
+    for i in range(200):  # silence
+        _, _, d = run.tick()
+        age = (run.k - 1) * DT - (stop_k - 1) * DT
+        states.append((age, d.held, core.holding, d.rho.copy(), d.rho_dot.copy()))
+    assert run.within_limits()
+    for age, held, holding, rho, rho_dot in states:
+        assert float(rho_dot @ v0) >= -1e-15  # never backwards
+        if min(abs(age - c.external_extrapolate_s), abs(age - c.external_timeout_s)) < 1e-6:
+            continue  # a tick on a boundary: either side is right
+        if age < c.external_extrapolate_s:  # dead reckoning along the last setpoint
+            assert not held
+            np.testing.assert_allclose(rho, np.asarray(last.rho) + np.asarray(last.rho_dot) * age, atol=1e-12)
+        elif age < c.external_timeout_s:  # late: braking, not yet reported
+            assert held and holding == ""
+        else:
+            assert held and "silent" in holding
+    assert np.allclose(states[-1][4], 0.0)  # at rest
+    assert core.status_detail(now=run.k * DT)["holding"].startswith("external stream silent")
+    # the stream comes back somewhere else: the hold ends and the limiter catches up within limits
+    for k in range(600):
+        core.add_external(ext_setpoint(10_000 + k, (-0.003, 0.002)), now=run.k * DT)
+        run.tick()
+    assert core.holding == "" and core.limiter.locked and run.within_limits()
+    np.testing.assert_array_equal(core.last.rho, [-0.003, 0.002])
+
+
+def test_switching_to_external_before_any_external_setpoint_holds_and_says_so():
+    run = Run()
+    core = run.core
+    traj = PointToPoint(np.zeros(2), np.array([0.004, 0.0]), 1.5)
+    for k in range(60):  # moving on the trajectory
+        core.add_setpoint(traj_setpoint(k, traj))
+        run.tick()
+    v0 = core.last.rho_dot.copy()
+    assert np.hypot(*v0) > 1e-3
+    core.set_source("external")
+    for k in range(60, 260):
+        core.add_setpoint(traj_setpoint(k, traj))
+        _, _, d = run.tick()
+        assert d.held and core.holding == "no external setpoint yet"
+        assert float(d.rho_dot @ v0) >= -1e-15
+    assert run.within_limits() and np.allclose(core.last.rho_dot, 0.0)
+
+
+def test_a_stale_trajectory_is_held_without_jumping_back():
+    """The old code held the stale setpoint's own position after extrapolating past it (a jump)."""
+    run = Run()
+    core = run.core
+    traj = PointToPoint(np.zeros(2), np.array([0.005, 0.0]), 2.0)
+    for k in range(100):  # up to mid-move, then the trajectory falls silent
+        core.add_setpoint(traj_setpoint(k, traj))
+        run.tick()
+    for _ in range(int(CONFIG.controller.stale_s / DT) + 200):
+        _, _, d = run.tick()
+    assert run.within_limits(), run.worst
+    assert d.held and core.holding.startswith("setpoint stale")
+    assert core.last.rho[0] > 0.0025  # came to rest ahead, not back at the last setpoint's position
+
+
+def test_command_extras_report_what_was_tracked():
+    run = Run()
+    run.core.add_setpoint(msg.Setpoint(seq=0, t=0.0, rho=(0.0, 0.0), rho_dot=(0.0, 0.0), rho_ddot=(0.0, 0.0)))
+    run.tick()
+    extras = run.core.command_extras()
+    assert extras == {"desired": {"rho": (0.0, 0.0), "rho_dot": (0.0, 0.0), "rho_ddot": (0.0, 0.0)},
+                      "source": "trajectory", "locked": True, "held": False}
+    detail = run.core.status_detail(now=0.0)
+    assert set(detail) == {"source", "holding", "locked", "limited_ticks", "external_age_s"}
+
+
+def test_switch_time_config_slows_the_hand_over():
+    slow = CONFIG.with_values(external={"switch_time_s": 3.0})
+    ticks = []
+    for config in (CONFIG, slow):
+        run = Run(config)
+        run.core.set_source("external")
+        for k in range(1000):
+            run.core.add_external(ext_setpoint(k, (0.002, 0.0)), now=k * DT)
+            run.tick()
+            if run.core.limiter.locked:
+                break
+        ticks.append(k)
+    assert ticks[0] * DT < 1.5 and ticks[1] * DT == pytest.approx(3.0, abs=0.3)

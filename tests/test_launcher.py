@@ -1,0 +1,267 @@
+"""Tests for services.launcher without Zenoh: descriptor validation, per-segment expansion,
+``clarkeflow up --check``, and the supervisor's restart/stop logic on stand-in processes."""
+
+import subprocess
+import sys
+import time
+import tomllib
+from pathlib import Path
+
+import pytest
+
+from common.config import ConfigError
+from services import launcher
+from services.launcher import ProcessSpec, Supervisor, load_launch, parse_launch
+
+ROOT = Path(__file__).resolve().parents[1]
+LAUNCH = ROOT / "deploy" / "launch.toml"
+DEMO = ROOT / "deploy" / "demo.toml"
+
+
+def entries(*services, **defaults):
+    raw = {"service": [dict(s) for s in services]}
+    if defaults:
+        raw["defaults"] = defaults
+    return raw
+
+
+def test_deploy_launch_toml_expands_per_segment():
+    specs = load_launch(LAUNCH, 4)
+    names = [s.name for s in specs]
+    assert names[:1] == ["sim"]
+    for k in range(4):
+        assert f"encoder/{k}" in names and f"controller/{k}" in names
+    assert {"trajectory", "planner"} <= set(names)
+    assert len(names) == len(set(names))
+    assert all(s.host == "local" and s.restart == "on-failure" for s in specs)
+
+
+def test_per_segment_expansion_follows_K_and_lists():
+    raw = entries({"name": "encoder"}, {"name": "controller", "segments": [0, 2]}, {"name": "sim"})
+    specs = parse_launch(raw, 3)
+    assert [s.name for s in specs] == ["encoder/0", "encoder/1", "encoder/2", "controller/0", "controller/2", "sim"]
+    assert [s.segment for s in specs] == [0, 1, 2, 0, 2, None]
+
+
+def test_defaults_and_entry_overrides():
+    raw = entries({"name": "sim", "restart": "never", "connect": ["tcp/10.0.0.2:7447"], "host": "hal"},
+                  {"name": "planner", "args": ["--moves", "3"]},
+                  restart="always", max_restarts=2, backoff_s=0.25, host="ctl")
+    sim, planner = parse_launch(raw, 4)
+    assert (sim.restart, sim.host, sim.connect, sim.max_restarts) == ("never", "hal", ("tcp/10.0.0.2:7447",), 2)
+    assert (planner.restart, planner.host, planner.args, planner.backoff_s) == ("always", "ctl", ("--moves", "3"), 0.25)
+
+
+def test_external_encoder_is_its_own_instance():
+    raw = entries({"name": "encoder"}, {"name": "encoder", "external": True, "segments": [1]})
+    specs = parse_launch(raw, 2)
+    assert [s.alive_name for s in specs] == ["encoder/0", "encoder/1", "external/1"]
+    assert specs[-1].args == ("--external",)
+
+
+@pytest.mark.parametrize("raw,expected", [
+    ({"services": []}, r"unknown table\(s\) \['services'\]"),
+    ({"defaults": {"retry": 1}}, r"\[defaults\] unknown key\(s\) \['retry'\]"),
+    ({"defaults": 3}, r"\[defaults\] must be a table"),
+    ({"service": {"name": "sim"}}, "array of tables"),
+    ({"service": ["sim"]}, "array of tables"),
+    (entries({"name": "sim", "color": "red"}), r"#1 unknown key\(s\) \['color'\]"),
+    (entries({"name": "simulator"}), "name: 'simulator' is not one of"),
+    (entries({"segments": "all"}), "name: None is not one of"),
+    (entries({"name": "sim", "restart": "sometimes"}), "restart: 'sometimes' is not one of"),
+    (entries({"name": "sim", "max_restarts": -1}), "max_restarts: expected an int >= 0"),
+    (entries({"name": "sim", "max_restarts": True}), "max_restarts: expected an int >= 0"),
+    (entries({"name": "sim", "backoff_s": -0.5}), "backoff_s: expected a number >= 0"),
+    (entries({"name": "sim", "backoff_s": "1"}), "backoff_s: expected a number >= 0"),
+    (entries({"name": "sim", "args": "--lockstep"}), "args: expected a list of strings"),
+    (entries({"name": "sim", "args": [1]}), "args: expected a list of strings"),
+    (entries({"name": "sim", "connect": "tcp/127.0.0.1:7447"}), "connect: expected a list of strings"),
+    (entries({"name": "sim", "host": ""}), "host: expected a non-empty string"),
+    (entries({"name": "sim", "segments": [0]}), "segments: sim is one process for the whole robot"),
+    (entries({"name": "encoder", "segments": [0, 4]}), r"segments: expected \"all\" or a list of indices in 0..3"),
+    (entries({"name": "encoder", "segments": "some"}), "segments: expected"),
+    (entries({"name": "encoder", "segments": [True]}), "segments: expected"),
+    (entries({"name": "controller", "external": True}), "only an encoder can be external"),
+    (entries({"name": "encoder", "external": "yes"}), "external: expected true or false"),
+    (entries({"name": "sim"}, {"name": "sim"}), r"service\(s\) \['sim'\] listed twice"),
+    (entries({"name": "encoder"}, {"name": "encoder", "segments": [2]}), r"\['encoder/2'\] listed twice"),
+])
+def test_invalid_descriptors(raw, expected):
+    with pytest.raises(ConfigError, match=expected) as e:
+        parse_launch(raw, 4, "x.toml")
+    assert str(e.value).startswith("x.toml")
+
+
+def test_load_launch_errors(tmp_path):
+    with pytest.raises(ConfigError, match="no such launch descriptor"):
+        load_launch(tmp_path / "none.toml", 4)
+    bad = tmp_path / "bad.toml"
+    bad.write_text("[[service]\nname = 'sim'\n")
+    with pytest.raises(ConfigError, match="not valid TOML"):
+        load_launch(bad, 4)
+
+
+def test_command_line_is_what_a_user_types():
+    spec = ProcessSpec("controller", 2, args=("--foo",), connect=("tcp/127.0.0.1:9",))
+    cmd = spec.command("deploy/demo.toml", "arm")
+    assert cmd[:3] == [sys.executable, "-m", "services.cli"]
+    assert cmd[3:] == ["controller", "--config", "deploy/demo.toml", "--segment", "2",
+                       "--connect", "tcp/127.0.0.1:9", "--robot", "arm", "--foo"]
+
+
+def write_launch(tmp_path, text: str) -> Path:
+    p = tmp_path / "launch.toml"
+    p.write_text(text)
+    return p
+
+
+def run_check(*args):
+    return subprocess.run([sys.executable, "-m", "services.cli", "up", "--check", "--config", str(DEMO), *args],
+                          cwd=ROOT, capture_output=True, text=True, timeout=60)
+
+
+def test_check_prints_one_command_per_process(tmp_path):
+    lt = write_launch(tmp_path, '[[service]]\nname = "sim"\n[[service]]\nname = "encoder"\n'
+                                '[[service]]\nname = "controller"\nsegments = [1]\nhost = "other"\n'
+                                '[[service]]\nname = "planner"\nargs = ["--moves", "2"]\n')
+    r = run_check("--launch", str(lt), "--lockstep", "--connect", "tcp/127.0.0.1:17447")
+    assert r.returncode == 0, r.stderr
+    lines = r.stdout.splitlines()
+    ep = "--connect tcp/127.0.0.1:17447"
+    assert lines == [f"clarkeflow sim --config {DEMO} {ep} --lockstep"] + \
+        [f"clarkeflow encoder --config {DEMO} --segment {k} {ep}" for k in range(4)] + \
+        [f"clarkeflow planner --config {DEMO} {ep} --moves 2"]
+    assert "valid: 6 process(es) on host 'local'" in r.stderr
+    r = run_check("--launch", str(lt), "--host", "other")
+    assert r.returncode == 0 and r.stdout.splitlines() == [f"clarkeflow controller --config {DEMO} --segment 1"]
+
+
+def test_check_rejects_a_bad_descriptor_with_status_2(tmp_path):
+    lt = write_launch(tmp_path, '[[service]]\nname = "sim"\nrestart = "maybe"\n')
+    r = run_check("--launch", str(lt))
+    assert r.returncode == 2 and "restart: 'maybe' is not one of" in r.stderr and not r.stdout
+
+
+def test_check_rejects_a_bad_config_with_status_2(tmp_path):
+    cfg = tmp_path / "c.toml"
+    cfg.write_text("[sim]\ndt = -1.0\n")
+    r = subprocess.run([sys.executable, "-m", "services.cli", "up", "--check", "--config", str(cfg)],
+                       cwd=ROOT, capture_output=True, text=True, timeout=60)
+    assert r.returncode == 2 and "[sim] dt: impossible value" in r.stderr
+
+
+def test_check_reports_services_that_are_not_installed(tmp_path, monkeypatch, capsys):
+    from services import cli
+    lt = write_launch(tmp_path, '[[service]]\nname = "sim"\n[[service]]\nname = "planner"\n')
+    assert launcher.main(["--check", "--config", str(DEMO), "--launch", str(lt)]) == 0
+    monkeypatch.setitem(cli.COMMANDS, "planner", ("services.no_such_module", "missing"))
+    with pytest.raises(SystemExit) as e:
+        launcher.main(["--check", "--config", str(DEMO), "--launch", str(lt)])
+    assert e.value.code == 2
+    assert "service(s) ['planner'] are not installed" in capsys.readouterr().err
+
+
+# ---------------------------------------------------------------- supervisor on stand-in processes
+
+class FakeSpec(ProcessSpec):
+    """Runs a tiny Python script instead of a service."""
+
+    def command(self, config_path, robot):  # noqa: D401 - same signature as ProcessSpec.command
+        return [sys.executable, "-c", self.args[0]]
+
+
+def fake(name, script, **kw):
+    return FakeSpec(service=name, segment=None, args=(script,), **kw)
+
+
+SLEEP_TERM_0 = ("import signal, sys, time\n"
+                "signal.signal(signal.SIGTERM, lambda *a: sys.exit(0))\n"
+                "time.sleep(60)\n")
+
+
+def wait(pred, timeout=20.0):
+    deadline = time.monotonic() + timeout
+    while not pred():
+        assert time.monotonic() < deadline, "timed out"
+        time.sleep(0.02)
+
+
+def test_supervisor_restarts_a_crash_with_backoff_and_reports_it():
+    lines = []
+    sup = Supervisor([fake("crasher", "import sys; sys.exit(3)", restart="on-failure", max_restarts=2,
+                           backoff_s=0.01)], "unused.toml", log=lines.append)
+    sup.start_all()
+    proc = sup.procs[0]
+    try:
+        wait(lambda: (sup.poll() or True) and proc.given_up)
+    finally:
+        sup.stop_all(grace_s=2.0)
+    assert proc.restarts == 2 and proc.exits == [3, 3, 3] and len(proc.pids) == 3
+    assert any("exited with 3; restart in" in ln for ln in lines)
+    assert any("exited with 3; not restarted" in ln for ln in lines)
+    assert [r["exit"] for r in sup.report()] == [3, 3, 3]
+
+
+def test_supervisor_does_not_restart_a_clean_exit_on_failure_policy():
+    sup = Supervisor([fake("oneshot", "pass", restart="on-failure", backoff_s=0.0)], "unused.toml",
+                     log=lambda text: None)
+    sup.start_all()
+    wait(lambda: (sup.poll() or True) and sup.procs[0].given_up)
+    sup.stop_all(grace_s=1.0)
+    assert sup.procs[0].exits == [0] and sup.procs[0].restarts == 0
+
+
+def test_supervisor_stops_everything_sigkills_the_stubborn():
+    stubborn = ("import signal, time\nsignal.signal(signal.SIGTERM, signal.SIG_IGN)\n"
+                "print('ready', flush=True)\ntime.sleep(60)\n")
+    lines = []
+    sup = Supervisor([fake("polite", SLEEP_TERM_0), fake("stubborn", stubborn)], "unused.toml",
+                     log=lines.append, stdout=subprocess.PIPE)
+    sup.start_all()
+    assert sup.procs[1].popen.stdout.readline().strip() == b"ready"  # SIGTERM is ignored from here on
+    sup.stop_all(grace_s=0.5, order=("polite",))
+    for proc in sup.procs:
+        proc_pid = proc.pids[0]
+        assert proc.popen is None or proc.popen.poll() is not None, f"{proc.spec.name} (pid {proc_pid}) left running"
+    codes = {r["service"]: r["exit"] for r in sup.report()}
+    assert codes == {"polite": 0, "stubborn": -9}
+    assert any("ignored SIGTERM" in ln for ln in lines)
+    for proc in sup.procs:
+        if proc.popen is not None and proc.popen.stdout:
+            proc.popen.stdout.close()
+
+
+def test_children_die_with_the_launcher(tmp_path):
+    """PR_SET_PDEATHSIG: a child of a SIGKILLed launcher gets SIGTERM (no orphans)."""
+    pidfile = tmp_path / "child.pid"
+    script = (
+        "import subprocess, sys, time\n"
+        "from services.launcher import _die_with_parent\n"
+        f"c = subprocess.Popen([sys.executable, '-c', {SLEEP_TERM_0!r}], preexec_fn=_die_with_parent)\n"
+        f"open({str(pidfile)!r}, 'w').write(str(c.pid))\n"
+        "time.sleep(60)\n")
+    parent = subprocess.Popen([sys.executable, "-c", script], cwd=ROOT)
+    try:
+        wait(lambda: pidfile.exists() and pidfile.read_text())
+        child = int(pidfile.read_text())
+        parent.kill()
+        parent.wait(10)
+        wait(lambda: not _alive(child), timeout=10)
+    finally:
+        if parent.poll() is None:
+            parent.kill()
+            parent.wait()
+
+
+def _alive(pid: int) -> bool:
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            return f.read().split(")")[-1].split()[0] != "Z"
+    except FileNotFoundError:
+        return False
+
+
+def test_deploy_launch_toml_parses_as_toml():
+    raw = tomllib.loads(LAUNCH.read_text())
+    assert set(raw) <= {"defaults", "service"}
+    assert launcher.SERVICES

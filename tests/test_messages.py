@@ -1,0 +1,271 @@
+"""Tests for common.messages: every message type round-trips; every kind of bad payload is rejected.
+
+Contract: ARCHITECTURE.md "Messages" (msgpack maps, header v/seq/t/stamp_ns, extra fields allowed)
+and the bad-input list (not msgpack, wrong version, missing field, wrong length, NaN/inf).
+"""
+
+import math
+
+import msgpack
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from common import messages as msg
+from common.messages import MessageError, decode, encode
+
+PROPERTY = settings(max_examples=60, deadline=None)
+
+#: One valid instance of every contract message type (non-default values everywhere).
+EXAMPLES = {
+    "Tick": msg.Tick(seq=12, t=0.12, stamp_ns=1_700_000_000_000_000_000, dt=0.01, lockstep=True),
+    "Clarke": msg.Clarke(seq=3, t=0.03, stamp_ns=5, rho=(1.5e-3, -2.5e-3)),
+    "Setpoint": msg.Setpoint(seq=4, t=0.04, stamp_ns=6, rho=(1e-3, 2e-3), rho_dot=(3e-4, -4e-4),
+                             rho_ddot=(-5e-5, 6e-5), source="external"),
+    "Joints": msg.Joints(seq=5, t=0.05, stamp_ns=7, q=(1e-3, -2e-3, 3e-3, -4e-3, 2e-3),
+                         layout={"psi": (0.0, 1.0, 2.0, 3.0, 4.0), "d": (0.01,) * 5},
+                         q_dot=(0.0, 1e-4, -1e-4, 2e-4, -2e-4)),
+    "Plan": msg.Plan(seq=2, t=1.5, stamp_ns=8, t0=1.5, T=4.25, mode="exact", goal_seq=2,
+                     segments=(msg.PlanSegment(start=(0.0, 0.0), goal=(0.01, -0.005), T_own=4.25),
+                               msg.PlanSegment(start=(1e-3, 1e-3), goal=(-2e-3, 4e-3), T_own=2.0))),
+    "Source": msg.Source(seq=1, t=0.0, stamp_ns=9, source="external"),
+    "Status": msg.Status(seq=10, t=2.0, stamp_ns=10, service="controller", segment=2, state="running",
+                         rate_hz=99.5, missed=3, last_error="bad", detail={"holding": "", "n": 4}),
+    "Error": msg.Error(seq=1, t=0.5, stamp_ns=11, key="clarke/demo/seg/0/goal", reason="phi too big",
+                       input_seq=7),
+}
+
+#: The vector fields of each type, with their fixed length (None: any length >= 3).
+VECTORS = {"Clarke": {"rho": 2}, "Setpoint": {"rho": 2, "rho_dot": 2, "rho_ddot": 2}, "Joints": {"q": None}}
+
+
+def wire(name: str) -> dict:
+    return EXAMPLES[name].to_wire()
+
+
+def pack(m) -> bytes:
+    return msgpack.packb(m, use_bin_type=True)
+
+
+# ---------------------------------------------------------------- round trips
+
+def test_examples_cover_every_message_type():
+    assert set(EXAMPLES) == set(msg.MESSAGE_TYPES)
+
+
+@pytest.mark.parametrize("name", sorted(EXAMPLES))
+def test_round_trip_every_type(name):
+    m = EXAMPLES[name]
+    back = decode(msg.MESSAGE_TYPES[name], encode(m))
+    assert back == m, f"{name}: {m} -> {back}"
+    w = msgpack.unpackb(encode(m))
+    assert w["v"] == msg.SCHEMA_VERSION
+    for header in ("seq", "t", "stamp_ns"):
+        assert header in w
+
+
+@pytest.mark.parametrize("name", sorted(EXAMPLES))
+def test_wire_is_plain_msgpack_of_lists_and_maps(name):
+    """Vectors travel as msgpack arrays of floats, never as numpy objects or ext types."""
+    def plain(x):
+        if isinstance(x, dict):
+            return all(isinstance(k, str) and plain(v) for k, v in x.items())
+        if isinstance(x, list):
+            return all(plain(v) for v in x)
+        return x is None or isinstance(x, (bool, int, float, str))
+    assert plain(msgpack.unpackb(encode(EXAMPLES[name])))
+
+
+@pytest.mark.parametrize("name", sorted(EXAMPLES))
+def test_extra_fields_are_allowed(name):
+    w = {**wire(name), "from_the_future": [1, 2, {"x": "y"}]}
+    assert decode(msg.MESSAGE_TYPES[name], pack(w)) == EXAMPLES[name]
+
+
+def test_optional_fields_default():
+    j = decode(msg.Joints, pack({"v": 1, "seq": 0, "t": 0.0, "q": [0.0, 0.0, 0.0]}))
+    assert j.layout is None and j.q_dot is None and j.stamp_ns == 0
+    tick = decode(msg.Tick, pack({"v": 1, "seq": 0, "t": 0.0, "dt": 0.01}))
+    assert tick.lockstep is False
+    # a bare source switch from a user's script
+    assert decode(msg.Source, pack({"v": 1, "source": "external"})).source == "external"
+
+
+def test_numpy_values_encode_as_plain_floats():
+    m = msg.Joints(seq=1, t=np.float64(0.5), q=tuple(np.array([1e-3, -1e-3, 0.0])))
+    assert decode(msg.Joints, encode(m)).q == (1e-3, -1e-3, 0.0)
+    m = msg.Joints(seq=1, t=0.5, q=np.array([1e-3, -1e-3, 0.0]))
+    assert decode(msg.Joints, encode(m)).q == (1e-3, -1e-3, 0.0)
+
+
+@PROPERTY
+@given(seq=st.integers(0, 2**63 - 1), t=st.floats(-1e9, 1e9), stamp=st.integers(0, 2**63 - 1),
+       rho=st.tuples(st.floats(-1, 1), st.floats(-1, 1)),
+       q=st.lists(st.floats(-1, 1), min_size=3, max_size=64))
+def test_round_trip_property(seq, t, stamp, rho, q):
+    c = msg.Clarke(seq=seq, t=t, stamp_ns=stamp, rho=rho)
+    assert decode(msg.Clarke, encode(c)) == c
+    j = msg.Joints(seq=seq, t=t, stamp_ns=stamp, q=tuple(q))
+    assert decode(msg.Joints, encode(j)) == j
+
+
+@PROPERTY
+@given(st.binary(max_size=256))
+def test_arbitrary_bytes_never_crash(data):
+    """Any byte string either decodes or raises MessageError (never another exception)."""
+    for cls in msg.MESSAGE_TYPES.values():
+        try:
+            decode(cls, data)
+        except MessageError:
+            pass
+
+
+# ---------------------------------------------------------------- rejections
+
+@pytest.mark.parametrize("name", sorted(EXAMPLES))
+@pytest.mark.parametrize("payload", [b"", b"\xc1", b"not msgpack at all \xff\xfe", b"\x92\x01",
+                                     pack({"v": 1}) + b"trailing"], ids=["empty", "reserved-byte",
+                                     "text", "truncated", "trailing"])
+def test_not_msgpack_is_rejected(name, payload):
+    with pytest.raises(MessageError):
+        decode(msg.MESSAGE_TYPES[name], payload)
+
+
+@pytest.mark.parametrize("name", sorted(EXAMPLES))
+@pytest.mark.parametrize("top", [[1, 2, 3], 1.5, "x", None, True])
+def test_not_a_map_is_rejected(name, top):
+    with pytest.raises(MessageError, match="map"):
+        decode(msg.MESSAGE_TYPES[name], pack(top))
+
+
+def test_non_string_map_keys_are_rejected():
+    with pytest.raises(MessageError):
+        decode(msg.Clarke, pack({1: 2, "v": 1}))
+
+
+@pytest.mark.parametrize("name", sorted(EXAMPLES))
+@pytest.mark.parametrize("version", [0, 2, -1, "1", None, 1.5, 1.0, True])
+def test_wrong_version_is_rejected(name, version):
+    with pytest.raises(MessageError, match="version"):
+        decode(msg.MESSAGE_TYPES[name], pack({**wire(name), "v": version}))
+
+
+@pytest.mark.parametrize("name", sorted(EXAMPLES))
+def test_missing_version_is_rejected(name):
+    w = wire(name)
+    del w["v"]
+    with pytest.raises(MessageError, match="'v'"):
+        decode(msg.MESSAGE_TYPES[name], pack(w))
+
+
+REQUIRED = [(name, field) for name in sorted(EXAMPLES) for field in msg.MESSAGE_TYPES[name].required()]
+
+
+@pytest.mark.parametrize("name,field", REQUIRED, ids=[f"{n}.{f}" for n, f in REQUIRED])
+def test_missing_field_is_rejected(name, field):
+    w = wire(name)
+    del w[field]
+    with pytest.raises(MessageError, match=field):
+        decode(msg.MESSAGE_TYPES[name], pack(w))
+
+
+def test_required_fields_are_the_contract_fields():
+    req = {name: set(cls.required()) for name, cls in msg.MESSAGE_TYPES.items()}
+    header = {"seq", "t"}
+    assert req["Tick"] >= header | {"dt"}
+    assert req["Clarke"] >= header | {"rho"}
+    assert req["Setpoint"] >= header | {"rho", "rho_dot", "rho_ddot", "source"}
+    assert req["Joints"] >= header | {"q"}
+    assert req["Plan"] >= header | {"t0", "T", "mode", "segments"}
+    assert req["Source"] == {"source"}
+    assert req["Status"] >= header | {"service", "segment", "state", "rate_hz", "missed", "last_error"}
+    assert req["Error"] >= header | {"key", "reason"}
+
+
+VECTOR_CASES = [(n, f, length) for n, fs in VECTORS.items() for f, length in fs.items()]
+
+
+@pytest.mark.parametrize("name,field,length", VECTOR_CASES, ids=[f"{n}.{f}" for n, f, _ in VECTOR_CASES])
+def test_wrong_vector_length_is_rejected(name, field, length):
+    bad_lengths = [0, 1, 3] if length == 2 else [0, 1, 2, msg.MAX_JOINTS + 1]
+    for n_bad in bad_lengths:
+        w = {**wire(name), field: [0.0] * n_bad}
+        with pytest.raises(MessageError, match=field):
+            decode(msg.MESSAGE_TYPES[name], pack(w))
+
+
+@pytest.mark.parametrize("name,field,length", VECTOR_CASES, ids=[f"{n}.{f}" for n, f, _ in VECTOR_CASES])
+@pytest.mark.parametrize("bad", [math.nan, math.inf, -math.inf])
+def test_non_finite_vector_entry_is_rejected(name, field, length, bad):
+    w = wire(name)
+    vec = list(w[field])
+    vec[1] = bad
+    with pytest.raises(MessageError, match=rf"{field}\[1\].*finite"):
+        decode(msg.MESSAGE_TYPES[name], pack({**w, field: vec}))
+
+
+@pytest.mark.parametrize("name", sorted(EXAMPLES))
+@pytest.mark.parametrize("bad", [math.nan, math.inf])
+def test_non_finite_time_is_rejected(name, bad):
+    if name == "Source":
+        pytest.skip("t is optional on Source")
+    with pytest.raises(MessageError, match="t: must be finite"):
+        decode(msg.MESSAGE_TYPES[name], pack({**wire(name), "t": bad}))
+
+
+@pytest.mark.parametrize("field,value", [
+    ("seq", -1), ("seq", 1.0), ("seq", "3"), ("seq", True), ("seq", None),
+    ("t", "0.1"), ("t", [0.1]), ("t", None), ("t", False),
+    ("stamp_ns", 1.5), ("stamp_ns", "now"),
+])
+def test_wrong_header_types_are_rejected(field, value):
+    with pytest.raises(MessageError, match=field):
+        decode(msg.Clarke, pack({**wire("Clarke"), field: value}))
+
+
+@pytest.mark.parametrize("name,field,value", [
+    ("Clarke", "rho", "0,0"), ("Clarke", "rho", {"re": 0, "im": 0}), ("Clarke", "rho", [0.0, "1"]),
+    ("Clarke", "rho", [0.0, None]), ("Clarke", "rho", [0.0, True]),
+    ("Setpoint", "source", "elsewhere"), ("Setpoint", "source", 1),
+    ("Joints", "q", 5), ("Joints", "layout", [0, 1]), ("Joints", "layout", {"psi": [0.0, 1.0, 2.0, 3.0, 4.0]}),
+    ("Joints", "layout", {"psi": [0.0] * 4, "d": [0.01] * 5}), ("Joints", "q_dot", [0.0] * 4),
+    ("Tick", "dt", 0.0), ("Tick", "dt", -0.01), ("Tick", "dt", math.nan), ("Tick", "lockstep", "yes"),
+    ("Plan", "mode", "fastest"), ("Plan", "T", -1.0), ("Plan", "segments", []), ("Plan", "segments", [1]),
+    ("Plan", "segments", [{"start": [0.0, 0.0], "goal": [0.0, 0.0]}]),
+    ("Plan", "segments", [{"start": [0.0, 0.0], "goal": [0.0], "T_own": 1.0}]),
+    ("Plan", "goal_seq", -2),
+    ("Source", "source", "joystick"),
+    ("Status", "segment", -1), ("Status", "segment", "2"), ("Status", "missed", -1), ("Status", "detail", [1]),
+    ("Status", "rate_hz", math.inf), ("Status", "state", 3),
+    ("Error", "key", 5), ("Error", "reason", None), ("Error", "input_seq", -5),
+])
+def test_wrong_field_values_are_rejected(name, field, value):
+    with pytest.raises(MessageError) as e:
+        decode(msg.MESSAGE_TYPES[name], pack({**wire(name), field: value}))
+    assert str(e.value), "the reason must not be empty"
+
+
+def test_reason_names_field_index_value_and_bound():
+    w = {**wire("Joints"), "q": [0.0, 0.0, math.nan, 0.0]}
+    with pytest.raises(MessageError) as e:
+        decode(msg.Joints, pack(w))
+    assert "q[2]" in str(e.value) and "nan" in str(e.value)
+    with pytest.raises(MessageError) as e:
+        decode(msg.Clarke, pack({**wire("Clarke"), "rho": [0.0, 0.0, 0.0]}))
+    assert "rho" in str(e.value) and "2" in str(e.value) and "3" in str(e.value)
+
+
+def test_payload_size_bound():
+    big = b"\x00" * (msg.MAX_PAYLOAD_BYTES + 1)
+    with pytest.raises(MessageError, match="exceeds"):
+        decode(msg.Joints, big)
+
+
+def test_too_few_joints_is_rejected():
+    with pytest.raises(MessageError, match="at least 3"):
+        decode(msg.Joints, pack({**wire("Joints"), "q": [0.0, 0.0], "layout": None, "q_dot": None}))
+
+
+def test_message_error_is_a_value_error():
+    assert issubclass(MessageError, ValueError)

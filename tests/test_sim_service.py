@@ -1,0 +1,271 @@
+"""Tests for the sim's and the encoder's pure parts: Plant, the sim's command intake, MeasuredEncoder.
+
+The sim's intake is driven through a stand-in for ``common.bus.Node`` that records publications and
+rejections, so no Zenoh session is needed.
+"""
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from common import messages as msg
+from common.actuator import PT1
+from common.bus import Event, Keys
+from common.clarke import JointLayout, residual
+from common.config import load_config, parse_config
+from services.encoder import RESIDUAL_TOL_M, MeasuredEncoder
+from services.sim import Plant, Sim
+
+ROOT = Path(__file__).resolve().parents[1]
+CONFIG = load_config(ROOT / "deploy" / "demo.toml")
+LAYOUT = JointLayout.symmetric(5, 0.01)
+
+
+# ---------------------------------------------------------------- Plant
+
+def test_plant_starts_at_the_configured_start_on_the_manifold():
+    raw = {k: dict(v) for k, v in CONFIG.raw.items()}
+    raw["segments"] = {"1": {"start": [2e-3, -1e-3]}}
+    cfg = parse_config(raw)
+    plant = Plant.from_config(cfg)
+    assert len(plant.actuators) == 4 and plant.command_seq == [-1] * 4
+    np.testing.assert_allclose(plant.actuators[0].x, np.zeros(5))
+    np.testing.assert_allclose(plant.actuators[1].x, cfg.segments[1].layout().decode([2e-3, -1e-3]))
+    np.testing.assert_allclose(plant.commands[1], plant.actuators[1].x)
+
+
+def test_plant_steps_every_segment_as_a_pt1():
+    plant = Plant.from_config(CONFIG)
+    q = LAYOUT.decode([5e-3, 2e-3])
+    ref = PT1(CONFIG.sim.tau, CONFIG.sim.dt, np.zeros(5))
+    plant.command(2, q, 0)
+    for _ in range(30):
+        plant.step()
+        ref.step(q)
+    np.testing.assert_allclose(plant.actuators[2].x, ref.x, rtol=0, atol=1e-18)
+    np.testing.assert_array_equal(plant.actuators[0].x, np.zeros(5))
+    assert plant.command_seq[2] == 0
+
+
+def test_measurement_noise_is_bounded_seeded_and_zero_mean():
+    a, b = Plant.from_config(CONFIG), Plant.from_config(CONFIG)
+    other = Plant.from_config(CONFIG.with_values(sim={"seed": 8}))
+    samples = np.array([a.measure() for _ in range(2000)])  # (2000, K, n): true state is 0
+    np.testing.assert_array_equal(samples[0], np.array(b.measure()))
+    assert not np.array_equal(samples[0], np.array(other.measure()))
+    amp = CONFIG.sim.noise
+    assert np.all(np.abs(samples) <= amp)
+    assert np.abs(samples.mean()) < amp / 20
+    assert samples.std() == pytest.approx(amp / np.sqrt(3), rel=0.05)
+
+
+def test_noise_free_plant_measures_exactly():
+    plant = Plant.from_config(CONFIG.with_values(sim={"noise": 0.0}))
+    plant.command(0, LAYOUT.decode([1e-3, 0.0]), 0)
+    plant.step()
+    np.testing.assert_array_equal(plant.measure()[0], plant.actuators[0].x)
+
+
+# ---------------------------------------------------------------- the sim's command intake
+
+class FakeNode:
+    """Just enough of common.bus.Node for Sim's intake and stepping."""
+
+    def __init__(self):
+        self.keys = Keys("demo")
+        self.rejected: list[tuple[str, str]] = []
+        self.published: dict[str, list[bytes]] = {}
+        self.detail: dict = {}
+        self.sim_time = 0.0
+        self.missed = 0
+        self.running = True
+
+        class Rate:
+            def mark(self):
+                pass
+        self.rate = Rate()
+
+    def publisher(self, key, msg_type, **kw):
+        node = self
+
+        class Pub:
+            def put(self, m):
+                payload = msg.encode(m)
+                node.published.setdefault(key, []).append(payload)
+                return payload
+
+            def put_raw(self, payload):
+                node.published.setdefault(key, []).append(payload)
+        return Pub()
+
+    def subscribe(self, *a, **kw):
+        pass
+
+    def reject(self, key, reason, input_seq=-1):
+        self.rejected.append((key, reason))
+
+    def decode(self, ev, msg_type):
+        try:
+            return msg.decode(msg_type, ev.payload)
+        except msg.MessageError as e:
+            self.reject(ev.key, str(e))
+            return None
+
+    def log(self, text):
+        pass
+
+    def publish_status(self):
+        pass
+
+
+def command_event(k, seq, q, order=0, at=1.0):
+    payload = q if isinstance(q, bytes) else msg.encode(msg.Joints(seq=seq, t=seq * 0.01, q=tuple(q)))
+    return Event(order, "command", Keys("demo").joints_command(k), payload, at)
+
+
+@pytest.fixture
+def sim():
+    return Sim(FakeNode(), CONFIG, lockstep=True)
+
+
+def test_publish_tick_publishes_measured_joints_then_the_clock(sim):
+    sim.publish_tick()
+    pub = sim.node.published
+    keys = sim.node.keys
+    for k in range(4):
+        (payload,) = pub[keys.joints_measured(k)]
+        j = msg.decode(msg.Joints, payload)
+        assert j.seq == 0 and j.t == 0.0 and len(j.q) == 5
+    (tick,) = pub[keys.clock]
+    tick = msg.decode(msg.Tick, tick)
+    assert tick.seq == 0 and tick.dt == 0.01 and tick.lockstep is True
+
+
+def test_a_complete_tick_of_valid_commands_steps(sim):
+    sim.publish_tick()
+    q = LAYOUT.decode([1e-3, -2e-3])
+    sim.take_commands([command_event(k, 0, q, order=k) for k in range(4)])
+    assert sim.commands_complete() and sim.node.rejected == []
+    sim.step()
+    assert sim.tick == 1
+    np.testing.assert_allclose(sim.plant.actuators[3].x, q * (1 - np.exp(-0.01 / 0.2)))
+
+
+@pytest.mark.parametrize("make,expected", [
+    (lambda: command_event(0, 0, b"\x00garbage"), "not msgpack"),
+    (lambda: command_event(0, 0, msgpack_with(v=2)), "version"),
+    (lambda: command_event(0, 0, [0.0, float("nan"), 0.0, 0.0, 0.0]), "finite"),
+    (lambda: command_event(0, 0, [0.0, 0.0, 0.0, 0.0]), "expected 5 joint values, got 4"),
+    (lambda: command_event(0, 0, [1e-3, 1e-3, 1e-3, 1e-3, 1e-3]), "off the manifold"),
+    (lambda: command_event(0, 5, LAYOUT.decode([1e-3, 0.0])), "future tick 5"),
+    (lambda: Event(0, "command", "clarke/demo/seg/9/joints/command",
+                   msg.encode(msg.Joints(seq=0, t=0.0, q=(0.0,) * 5))), "no segment 9"),
+])
+def test_bad_commands_are_rejected_and_not_applied(sim, make, expected):
+    sim.publish_tick()
+    before = [c.copy() for c in sim.plant.commands]
+    sim.take_commands([make()])
+    assert len(sim.node.rejected) == 1 and expected in sim.node.rejected[0][1], sim.node.rejected
+    for b, c in zip(before, sim.plant.commands):
+        np.testing.assert_array_equal(b, c)
+    assert sim.plant.command_seq == [-1] * 4 and not sim.commands_complete()
+
+
+def msgpack_with(**fields):
+    import msgpack
+    w = msg.Joints(seq=0, t=0.0, q=(0.0,) * 5).to_wire()
+    return msgpack.packb({**w, **fields})
+
+
+def test_duplicate_and_stale_commands_are_ignored_silently(sim):
+    sim.publish_tick()
+    q1, q2 = LAYOUT.decode([1e-3, 0.0]), LAYOUT.decode([2e-3, 0.0])
+    sim.take_commands([command_event(k, 0, q1) for k in range(4)])
+    sim.step()
+    sim.publish_tick()
+    sim.take_commands([command_event(0, 1, q2), command_event(0, 0, q1), command_event(0, 1, q1)])
+    np.testing.assert_array_equal(sim.plant.commands[0], q2)
+    assert sim.node.rejected == []
+
+
+def test_lockstep_latency_is_recorded_per_complete_tick(sim):
+    sim.publish_tick()
+    q = LAYOUT.decode([1e-3, 0.0])
+    t0 = sim._published_at
+    sim.take_commands([command_event(k, 0, q, at=t0 + 0.001 * (k + 1)) for k in range(4)])
+    assert list(sim.latencies) == [pytest.approx(0.004)]
+    sim.latency_detail()
+    assert sim.node.detail["latency_ms"]["p50"] == pytest.approx(4.0) and sim.node.detail["latency_ms"]["n"] == 1
+
+
+def test_realtime_deadline_misses_are_counted_per_segment():
+    s = Sim(FakeNode(), CONFIG, lockstep=False)
+    s.publish_tick()
+    q = LAYOUT.decode([1e-3, 0.0])
+    s.take_commands([command_event(k, 0, q) for k in (0, 1, 2)])
+    s.account_misses()
+    assert s.node.missed == 1
+    s.step()
+    s.account_misses()
+    assert s.node.missed == 5
+
+
+# ---------------------------------------------------------------- MeasuredEncoder
+
+def joints(seq, q):
+    return msg.Joints(seq=seq, t=seq * 0.01, stamp_ns=123, q=tuple(float(x) for x in q))
+
+
+def test_encoder_encodes_and_keeps_the_header():
+    enc = MeasuredEncoder(LAYOUT)
+    out = enc.step(joints(3, LAYOUT.decode([1e-3, -2e-3])))
+    assert isinstance(out, msg.Clarke)
+    assert (out.seq, out.t, out.stamp_ns) == (3, 0.03, 123)
+    np.testing.assert_allclose(out.rho, [1e-3, -2e-3], atol=1e-18)
+
+
+def test_encoder_projects_measurement_noise():
+    rng = np.random.default_rng(11)
+    enc = MeasuredEncoder(LAYOUT)
+    rho = np.array([4e-3, 1e-3])
+    errs = []
+    for seq in range(500):
+        q = LAYOUT.decode(rho) + rng.uniform(-1e-4, 1e-4, 5)
+        errs.append(np.asarray(enc.step(joints(seq, q)).rho) - rho)
+    errs = np.array(errs)
+    # per Clarke coordinate: amplitude * sqrt(2/(3n)) (UniformNoise docstring)
+    assert errs.std(axis=0) == pytest.approx([1e-4 * np.sqrt(2 / 15)] * 2, rel=0.1)
+
+
+@pytest.mark.parametrize("q,expected", [
+    ([0.0] * 4, "expected 5 joint values, got 4"),
+    ([2e-3] * 5, "off the manifold"),
+])
+def test_encoder_rejects_wrong_length_and_off_manifold(q, expected):
+    enc = MeasuredEncoder(LAYOUT)
+    out = enc.step(joints(1, q))
+    assert isinstance(out, str) and expected in out
+
+
+def test_encoder_tolerates_noise_but_not_ten_times_more():
+    enc = MeasuredEncoder(LAYOUT)
+    noisy = np.array([1e-4, -1e-4, 1e-4, -1e-4, 1e-4])  # worst-case Table I noise
+    assert float(residual(noisy, LAYOUT)) < RESIDUAL_TOL_M
+    assert isinstance(enc.step(joints(1, noisy)), msg.Clarke)
+    assert isinstance(enc.step(joints(2, 20 * noisy)), str)
+
+
+def test_encoder_rejects_older_seq_but_reencodes_a_resent_tick():
+    enc = MeasuredEncoder(LAYOUT)
+    q = LAYOUT.decode([1e-3, 0.0])
+    assert isinstance(enc.step(joints(5, q)), msg.Clarke)
+    assert isinstance(enc.step(joints(5, q)), msg.Clarke), "a lockstep re-send is encoded again"
+    assert "older" in enc.step(joints(4, q))
+
+
+def test_encoder_with_an_arbitrary_layout():
+    layout = JointLayout([0.1, 1.9, 3.0, 4.4], [0.010, 0.012, 0.009, 0.011])
+    enc = MeasuredEncoder(layout)
+    out = enc.step(joints(0, layout.decode([2e-3, 3e-3])))
+    np.testing.assert_allclose(out.rho, [2e-3, 3e-3], atol=1e-17)

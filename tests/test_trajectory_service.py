@@ -1,0 +1,247 @@
+"""Tests for the trajectory service's pure core (services.trajectory): goals, planning, sampling."""
+
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from common import messages as msg
+from common.config import load_config
+from services.trajectory import GOAL_TOL, TrajectoryCore, goal_error
+
+ROOT = Path(__file__).resolve().parents[1]
+CONFIG = load_config(ROOT / "deploy" / "demo.toml")
+D = 0.01
+PHI_MAX = 2 * math.pi / 3
+
+
+def goal(seq, rho):
+    return msg.Clarke(seq=seq, t=0.0, rho=tuple(float(x) for x in rho))
+
+
+def goal_set(core, seq, rhos):
+    for k, rho in enumerate(rhos):
+        assert core.add_goal(k, goal(seq, rho)) is None
+
+
+GOALS = np.array([[0.01, 0.0], [0.0, -0.015], [-0.005, 0.005], [0.002, 0.001]])
+
+
+# ---------------------------------------------------------------- goal_error
+
+@pytest.mark.parametrize("rho", [(0.0, 0.0), (D * PHI_MAX, 0.0), (0.0, -D * PHI_MAX), (-D * PHI_MAX, 0.0),
+                                 (D * PHI_MAX * (1 + GOAL_TOL / 2), 0.0), (1e-4, -1e-4)])
+def test_goal_error_accepts_the_workspace(rho):
+    assert goal_error(rho, D, PHI_MAX, math.pi) is None
+
+
+def test_goal_error_rejects_a_large_bending_angle():
+    why = goal_error((D * PHI_MAX * 1.01, 0.0), D, PHI_MAX, math.pi)
+    assert why and "phi = 2.1153 rad exceeds phi_max = 2.0944 rad" in why
+
+
+def test_goal_error_rejects_a_bending_plane_outside_theta_max():
+    assert goal_error((0.0, 0.005), D, PHI_MAX, math.pi / 4) is not None
+    assert "theta = 1.5708 rad outside [-0.7854, 0.7854]" in goal_error((0.0, 0.005), D, PHI_MAX, math.pi / 4)
+    assert goal_error((0.005, 0.004), D, PHI_MAX, math.pi / 4) is None
+    assert goal_error((0.0, 0.0), D, PHI_MAX, 0.0) is None  # straight: any plane
+
+
+def test_goal_error_uses_d_ref():
+    assert goal_error((0.02 * 2.0, 0.0), 0.02, PHI_MAX, math.pi) is None
+    assert goal_error((0.02 * 2.0, 0.0), 0.01, PHI_MAX, math.pi) is not None
+
+
+# ---------------------------------------------------------------- goals
+
+def test_initial_setpoints_hold_the_start():
+    core = TrajectoryCore(CONFIG)
+    for pos, vel, acc in core.setpoints_at(1.0):
+        np.testing.assert_array_equal(pos, [0.0, 0.0])
+        np.testing.assert_array_equal(vel, [0.0, 0.0])
+        np.testing.assert_array_equal(acc, [0.0, 0.0])
+    assert core.maybe_plan(0.0) is None
+
+
+def test_incomplete_goal_set_is_not_planned():
+    core = TrajectoryCore(CONFIG)
+    for k in range(3):
+        core.add_goal(k, goal(1, GOALS[k]))
+    assert core.maybe_plan(0.0) is None
+    core.add_goal(3, goal(1, GOALS[3]))
+    assert core.maybe_plan(0.0) is not None
+
+
+def test_bad_goals_are_rejected_with_a_reason():
+    core = TrajectoryCore(CONFIG)
+    assert "no segment 4" in core.add_goal(4, goal(1, (0.0, 0.0)))
+    assert "no segment -1" in core.add_goal(-1, goal(1, (0.0, 0.0)))
+    assert "exceeds phi_max" in core.add_goal(0, goal(1, (0.03, 0.0)))
+    assert core.goals == {}
+
+
+def test_an_out_of_range_goal_is_reported_even_with_an_old_seq():
+    core = TrajectoryCore(CONFIG)
+    goal_set(core, 1, GOALS)
+    core.maybe_plan(0.0)
+    assert core.add_goal(0, goal(1, GOALS[0])) is None  # a replay: silently ignored
+    assert core.add_goal(0, goal(0, (0.5, 0.0))) is not None
+
+
+def test_duplicate_goal_sets_are_planned_once():
+    core = TrajectoryCore(CONFIG)
+    goal_set(core, 1, GOALS)
+    assert core.maybe_plan(0.0) is not None
+    goal_set(core, 1, GOALS)  # latched replay
+    assert core.maybe_plan(10.0) is None
+    assert core.plan_seq == 1 and core.goal_seq == 1
+
+
+# ---------------------------------------------------------------- planning
+
+def test_plan_is_synchronised_and_respects_the_joint_limits():
+    core = TrajectoryCore(CONFIG)
+    goal_set(core, 1, GOALS)
+    p = core.maybe_plan(0.5)
+    assert p.seq == 1 and p.goal_seq == 1 and p.t0 == 0.5 and p.mode == "paper"
+    own = [s.T_own for s in p.segments]
+    assert p.T == pytest.approx(max(own)) and min(own) < p.T
+    for s, g in zip(p.segments, GOALS):
+        assert s.start == (0.0, 0.0)
+        np.testing.assert_allclose(s.goal, g)
+    ts = np.arange(0.5, 0.5 + p.T + 0.02, 0.01)
+    v_max, a_max = CONFIG.limits.v_max, CONFIG.limits.a_max
+    for k, (traj, layout) in enumerate(zip(core.trajs, CONFIG.layouts())):
+        assert traj.t0 == 0.5 and traj.T == p.T
+        pos, vel, acc = traj.sample(ts)
+        assert np.max(np.abs(layout.decode(vel))) <= v_max * (1 + 1e-9), k
+        assert np.max(np.abs(layout.decode(acc))) <= a_max * (1 + 1e-9), k
+        np.testing.assert_allclose(pos[-1], GOALS[k], atol=1e-15)
+        np.testing.assert_array_equal(vel[-1], [0.0, 0.0])
+    # every segment ends at the same tick: the last tick with nonzero velocity is the same
+    last_moving = []
+    for pos_vel_acc in zip(*[core.setpoints_at(float(t)) for t in ts]):
+        moving = [i for i, (_, v, _) in enumerate(pos_vel_acc) if np.any(v != 0)]
+        last_moving.append(moving[-1])
+    assert len(set(last_moving)) == 1
+
+
+def test_setpoint_message_fields_match_the_core():
+    core = TrajectoryCore(CONFIG)
+    goal_set(core, 1, GOALS)
+    p = core.maybe_plan(0.0)
+    back = msg.decode(msg.Plan, msg.encode(p))
+    assert back == p
+
+
+def test_next_goal_set_waits_for_the_move_to_end_and_starts_at_rest():
+    core = TrajectoryCore(CONFIG)
+    goal_set(core, 1, GOALS)
+    p1 = core.maybe_plan(0.0)
+    goal_set(core, 2, -GOALS)
+    mid = p1.T / 2
+    assert core.maybe_plan(mid) is None, "a move is never replanned while it runs"
+    p2 = core.maybe_plan(p1.t_end)
+    assert p2 is not None and p2.seq == 2 and p2.goal_seq == 2 and p2.t0 == p1.t_end
+    for s, g in zip(p2.segments, GOALS):
+        np.testing.assert_allclose(s.start, g)
+
+
+def test_newest_complete_goal_set_wins():
+    core = TrajectoryCore(CONFIG)
+    goal_set(core, 1, GOALS)
+    goal_set(core, 2, GOALS / 2)
+    p = core.maybe_plan(0.0)
+    assert p.goal_seq == 2 and core.goals == {}
+    np.testing.assert_allclose(p.segments[0].goal, GOALS[0] / 2)
+
+
+def test_exact_mode_is_never_slower_than_paper_mode():
+    paper = TrajectoryCore(CONFIG)
+    exact = TrajectoryCore(CONFIG.with_values(trajectory={"mode": "exact"}))
+    for core in (paper, exact):
+        goal_set(core, 1, GOALS)
+    tp, te = paper.maybe_plan(0.0).T, exact.maybe_plan(0.0).T
+    assert te <= tp
+
+
+def test_t_user_is_a_minimum_duration():
+    core = TrajectoryCore(CONFIG.with_values(trajectory={"t_user": 30.0}))
+    goal_set(core, 1, GOALS)
+    assert core.maybe_plan(0.0).T == pytest.approx(30.0)
+
+
+def test_zero_move_gives_a_hold():
+    core = TrajectoryCore(CONFIG)
+    goal_set(core, 1, np.zeros((4, 2)))
+    p = core.maybe_plan(0.0)
+    assert p.T == 0.0
+    for pos, vel, _ in core.setpoints_at(0.0):
+        np.testing.assert_array_equal(pos, [0.0, 0.0])
+        np.testing.assert_array_equal(vel, [0.0, 0.0])
+
+
+def test_arbitrary_layouts_plan_within_their_limits():
+    raw = {k: dict(v) for k, v in CONFIG.raw.items()}
+    raw["segments"] = {"1": {"psi": [0.1, 1.9, 3.0, 4.4], "d": [0.010, 0.012, 0.009, 0.011]},
+                       "2": {"n": 3, "d": 0.008}}
+    from common.config import parse_config
+    cfg = parse_config(raw)
+    core = TrajectoryCore(cfg)
+    goals = np.array([[0.01, 0.0], [0.0, -0.012], [-0.004, 0.008], [0.002, 0.001]])
+    goal_set(core, 1, goals)
+    p = core.maybe_plan(0.0)
+    ts = np.linspace(0.0, p.T, 2001)
+    for traj, layout in zip(core.trajs, cfg.layouts()):
+        _, vel, acc = traj.sample(ts)
+        assert np.max(np.abs(layout.decode(vel))) <= cfg.limits.v_max * (1 + 1e-9)
+        assert np.max(np.abs(layout.decode(acc))) <= cfg.limits.a_max * (1 + 1e-9)
+
+
+# ---------------------------------------------------------------- restart: adopting a plan
+
+def test_a_restarted_core_adopts_the_plan_and_continues_it_exactly():
+    first = TrajectoryCore(CONFIG)
+    goal_set(first, 1, GOALS)
+    p = msg.decode(msg.Plan, msg.encode(first.maybe_plan(1.0)))
+    restarted = TrajectoryCore(CONFIG)
+    assert restarted.adopt(p)
+    for t in (1.0, 1.0 + p.T / 3, 1.0 + p.T, 99.0):
+        for (a, va, aa), (b, vb, ab) in zip(first.setpoints_at(t), restarted.setpoints_at(t)):
+            np.testing.assert_array_equal(a, b)
+            np.testing.assert_array_equal(va, vb)
+            np.testing.assert_array_equal(aa, ab)
+    goal_set(restarted, 1, GOALS)  # the planner's latched goals of the same move
+    assert restarted.maybe_plan(1.0 + p.T) is None, "an adopted move is not planned again"
+    assert not restarted.adopt(p), "the same plan is not adopted twice"
+
+
+def test_adopt_rejects_plans_for_another_robot_or_older_ones():
+    core = TrajectoryCore(CONFIG)
+    goal_set(core, 1, GOALS)
+    core.maybe_plan(0.0)
+    goal_set(core, 2, GOALS / 2)
+    newest = core.maybe_plan(100.0)
+    older = msg.Plan(seq=1, t=0.0, t0=0.0, T=1.0, mode="paper", goal_seq=1, segments=newest.segments)
+    assert not core.adopt(older)
+    three = msg.Plan(seq=9, t=0.0, t0=0.0, T=1.0, mode="paper", goal_seq=9, segments=newest.segments[:3])
+    assert not core.adopt(three)
+
+
+def test_a_goal_set_starts_at_its_start_time():
+    """The planner issues goals ahead of time; the move starts at the first tick at or after goal.t."""
+    core = TrajectoryCore(CONFIG)
+    for k, rho in enumerate(GOALS):
+        core.add_goal(k, msg.Clarke(seq=1, t=0.5, rho=tuple(rho)))
+    for tick in range(50):
+        assert core.maybe_plan(tick * 0.01) is None, tick
+    p = core.maybe_plan(50 * 0.01)
+    assert p is not None and p.t0 == 0.5
+
+
+def test_a_late_goal_set_starts_at_once():
+    core = TrajectoryCore(CONFIG)
+    for k, rho in enumerate(GOALS):
+        core.add_goal(k, msg.Clarke(seq=1, t=0.5, rho=tuple(rho)))
+    assert core.maybe_plan(3.0).t0 == 3.0
