@@ -62,6 +62,8 @@ SCHEMA: dict[str, dict[str, tuple[type, Any, Check, str]]] = {
         "seed": (int, 0, _non_negative, "seed of the measurement noise"),
         "resend_s": (float, 0.25, _positive, "lockstep: re-publish a tick not answered within this, s"),
         "command_timeout_s": (float, 0.5, _positive, "no fresh command for this long: hold and report, s"),
+        "resume_after_s": (float, 0.05, _positive,
+                           "realtime: a hold at least this long ends with a rate-limited resume, s"),
     },
     "limits": {
         "v_max": (float, 0.01, _positive, "joint velocity limit, m/s"),

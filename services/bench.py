@@ -198,7 +198,6 @@ def plot(report: dict, path: Path) -> bool:
         if dec:
             ax.loglog(bs, [dec[str(b)] for b in bs], "x--", color=f"C{i}", alpha=0.6, label=f"decode n={n}")
     ax.set(title="JointLayout encode / decode", xlabel="batch size", ylabel="samples / s")
-    ax.legend(fontsize=6, ncol=2)
     ax.grid(True, which="both", alpha=0.3)
     ls = report.get("lockstep") if isinstance(report.get("lockstep"), list) else []
     for ax, key, fixed, label in ((axes[0][1], "segments", ("n", 5), "segments K (n = 5)"),
@@ -217,7 +216,8 @@ def plot(report: dict, path: Path) -> bool:
             ax.set_yscale("log")
             ax.set_xticks(xs, [str(x) for x in xs])
         ax.set(title=f"lockstep throughput vs {label}", xlabel=label, ylabel="ticks / s")
-        ax.legend(fontsize=7)
+        if rows:
+            ax.legend(fontsize=7)
         ax.grid(True, which="both", alpha=0.3)
     ax = axes[1][1]
     rows = sorted((dict(r) for r in ls if r.get("n") == 5), key=lambda r: r["segments"])
@@ -238,6 +238,8 @@ def plot(report: dict, path: Path) -> bool:
         ax.set(title="lockstep CPU per tick by service (all instances, n = 5)", xlabel="segments K",
                ylabel="CPU ms / tick")
         ax.legend(fontsize=7)
+    if m.get("encode_per_s"):
+        axes[0][0].legend(fontsize=6, ncol=2)
     mach = report.get("machine", {})
     fig.suptitle(f"clarkeflow bench ({'quick' if report.get('quick') else 'full'}), {mach.get('cores')} cores, "
                  f"load {mach.get('loadavg_start')} -> {mach.get('loadavg_end')}", fontsize=10)

@@ -21,6 +21,12 @@ rate-limited so the decoded desired joint velocity and acceleration stay within 
 v_max/a_max`` (joint-exact); a source that is a feasible continuation passes unchanged. A hold
 brings the setpoint to rest at its stopping point (never backwards) and keeps it there.
 
+Start and restart: until the first setpoint arrives the controller holds where the robot is
+measured at its first tick, and it adopts the first trajectory setpoint unchanged (no limiting), so a
+controller restarted mid-move joins the planned motion without a jump, as the stateless law did.
+The source is not persisted: a (re)started controller begins on ``trajectory`` (a client that
+must survive controller restarts re-sends its selection, as the README client does).
+
 Besides the contract fields, every ``command`` message carries what the controller tracked:
 ``desired: {rho, rho_dot, rho_ddot}`` (Clarke, after the limiter), ``source``, ``locked`` (the
 limiter passes the source through) and ``held`` (the source is held).
@@ -92,6 +98,8 @@ class ControllerCore:
         self.hold_at: np.ndarray | None = None
         self.holding = ""
         self.limited_ticks = 0
+        self._first_tick = True   # the limiter starts where the robot is measured
+        self._adopt = True        # the first live trajectory setpoint is taken as is (restart: no jump)
 
     # ---- inputs
     def add_setpoint(self, sp: msg.Setpoint) -> None:
@@ -112,6 +120,7 @@ class ControllerCore:
             return False
         self.source = source
         self.hold_at = None
+        self._adopt = False
         self.limiter.start(self.switch_time_s)
         return True
 
@@ -143,8 +152,7 @@ class ControllerCore:
                 return self._hold(f"external stream silent for {age:.2f} s "
                                   f"(timeout {self.external_timeout_s:g} s)")
             if age > self.external_extrapolate_s:
-                d = self._hold("")  # late: brake, but do not report a hold before the timeout
-                return d
+                return self._hold("")  # late: brake, but do not report a hold before the timeout
             rho, v, a = (np.asarray(x, dtype=float) for x in (sp.rho, sp.rho_dot, sp.rho_ddot))
             return self._live(Desired(rho + v * age + 0.5 * a * age * age, v + a * age, a))
         sp = self.setpoints.get(tick)
@@ -161,7 +169,16 @@ class ControllerCore:
 
         ``self.last`` is the desired setpoint actually used (after the limiter).
         """
+        if self._first_tick:  # before any setpoint, hold where the robot is (not at the configured start)
+            self.limiter.reset(rho_m)
+            self._first_tick = False
+            if not self._adopt:  # the source was switched before the first tick: hand over from here
+                self.limiter.start(self.switch_time_s)
         target = self.desired(tick, t, now)
+        if not target.held and self._adopt:
+            if self.source == "trajectory":  # a (re)started controller joins the planned motion unchanged
+                self.limiter.reset(target.rho, target.rho_dot)
+            self._adopt = False
         pos, vel, acc = self.limiter.step(target.rho, target.rho_dot, target.rho_ddot)
         self.limited_ticks += self.limiter.limited
         self.last = Desired(pos, vel, acc, target.held)

@@ -200,7 +200,7 @@ def main(argv: list[str], prog: str = "clarkeflow inject") -> int:
         for sig in (signal.SIGINT, signal.SIGTERM):
             signal.signal(sig, lambda *_: inj.stop.set())
         inj.log(f"robot A (psi = {list(ROBOT_A_PSI_DEG)} deg, d = {ROBOT_A_D_M * 1e3:g} mm) -> "
-                f"clarke/{robot}/seg/{segments}: circle phi = {args.phi:g} rad, period {args.period:g} s, "
+                f"robot {robot!r} segment(s) {segments}: circle phi = {args.phi:g} rad, period {args.period:g} s, "
                 f"{args.rate:g} Hz for {args.seconds:g} s")
         inj.wait_for_listeners(args.wait_s)
         n = inj.stream(args.seconds, args.phi, args.period, args.rate, args.theta0, args.q_dot, not args.no_switch)
@@ -211,7 +211,7 @@ def main(argv: list[str], prog: str = "clarkeflow inject") -> int:
 # --- README snippet: begin --------------------------------------------------------------------
 # The body of this function is the README's "Driving the robot from another framework" client.
 def readme_client(endpoint="tcp/127.0.0.1:7447", robot="demo", segment=0, seconds=10.0):
-    import math, time, msgpack, zenoh  # noqa: E401  (self-contained for the README)
+    import math, time, msgpack, zenoh
     psi, d = [math.radians(a) for a in (90.0, -30.0, 210.0)], 0.008   # robot A: 3 tendons, 8 mm
     conf = zenoh.Config.from_json5('{mode: "client", scouting: {multicast: {enabled: false}}, '
                                    f'connect: {{endpoints: ["{endpoint}"]}}}}')

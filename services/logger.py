@@ -2,18 +2,23 @@
 
 Subscribes to ``clarke/<robot>/**`` and the ``@status``/``@errors`` spaces (``**`` does not match
 ``@`` chunks), decodes every message (a bad one is rejected on ``@errors`` like in every service),
-buffers rows per entity (:mod:`services.logger_rows`) and sends them as columns every
-``--flush-s`` (0.1 s), with the ``tick`` (sequence) and ``sim_time`` (duration) timelines taken
-from the messages. The robot is drawn in 3D for every tick (:mod:`services.logger_geometry`); the
-viewer layout is built in code (:mod:`services.logger_blueprint`).
+buffers rows per entity (:mod:`services.logger_rows`) and sends them with ``send_columns`` every
+``--flush-s`` (0.1 s with a viewer attached, 0.5 s when only writing a file; low-rate entities
+every 1 s), on the ``tick`` (sequence) and ``sim_time`` (duration) timelines taken from the
+messages, never from the logger's clock. The robot is drawn in 3D for every tick
+(:mod:`services.logger_geometry`); the viewer layout is built in code
+(:mod:`services.logger_blueprint`); :mod:`services.logger_read` reads a recording back.
 
 Sinks (any combination; none given = ``--rrd out/run.rrd``):
 
-- ``--rrd PATH``: an ``.rrd`` file, written as it goes (readable even if the logger is killed) and
-  closed with a footer on SIGINT/SIGTERM, so ``rerun rrd verify`` passes.
-- ``--serve-web``: hosts a gRPC server and the web viewer (prints the URL to open).
+- ``--rrd PATH``: an ``.rrd`` file, written as it goes (flushed every second, so it stays readable
+  if the logger is killed) and closed with a footer on SIGINT/SIGTERM (``rerun rrd verify`` passes).
+- ``--serve-web``: hosts a gRPC server and the web viewer on 127.0.0.1 (``--bind`` to change);
+  prints the URL to open.
 - ``--connect-viewer [URL]``: streams to a running viewer (``rerun``); skipped with a warning if
   nothing listens there, so a missing viewer never blocks or delays exit.
+
+Recording id: ``--recording-id``, else ``$CLARKEFLOW_RUN_ID``, else robot + time + pid.
 """
 
 from __future__ import annotations
@@ -42,6 +47,12 @@ APPLICATION_ID = "clarkeflow"
 DEFAULT_RRD = "out/run.rrd"
 DEFAULT_VIEWER_URL = "rerun+http://127.0.0.1:9876/proxy"
 FLUSH_S = 0.1
+"""Send buffered columns this often (s) when a viewer is attached (--serve-web, --connect-viewer)."""
+FLUSH_FILE_S = 0.5
+"""... and this often when only writing a file: 5x fewer, fuller chunks (a smaller file that loads
+faster; each chunk carries ~1.5 kB of schema). A killed logger loses at most this plus SINK_FLUSH_S."""
+SLOW_FLUSH_S = 1.0
+"""Low-rate entities (status, missed deadlines, errors, plan, goals) are sent this often."""
 SINK_FLUSH_S = 1.0
 CHANNEL = 1 << 17
 """Samples each subscription's FIFO channel holds: the logger must not drop a burst (lockstep runs
@@ -238,10 +249,11 @@ def close_recording(rec: rr.RecordingStream, say=print) -> None:
 class Logger:
     """The service: subscriptions, decode, buffer, periodic column writes."""
 
-    def __init__(self, node: Node, config: Config, rec: rr.RecordingStream, flush_s: float = FLUSH_S) -> None:
+    def __init__(self, node: Node, config: Config, rec: rr.RecordingStream, flush_s: float = FLUSH_S,
+                 robot_every: int = 1) -> None:
         self.node, self.config, self.rec, self.flush_s = node, config, rec, flush_s
         self.root = node.keys.robot
-        self.model = LogModel(config, self.root)
+        self.model = LogModel(config, self.root, robot_every=robot_every)
         self.writer = RerunWriter(rec, config, self.root)
         self.flushes = 0
         self.rejected = 0
@@ -289,13 +301,18 @@ class Logger:
         if m is None:
             self.rejected += 1
             return
-        self.model.add(key, m)
+        try:
+            self.model.add(key, m)
+        except Exception as e:  # no input may crash the logger: report it like a bad message
+            self.rejected += 1
+            self.node.reject(key, f"logger could not record it: {type(e).__name__}: {e}", m.seq)
+            return
         if kind == "clock":
             self.node.sim_time = m.t
             self.node.rate.mark()
 
-    def flush(self, final: bool = False) -> None:
-        self.writer.write(self.model.take(final=final))
+    def flush(self, final: bool = False, slow: bool = True) -> None:
+        self.writer.write(self.model.take(final=final, slow=slow))
         self.flushes += 1
 
     def run(self) -> None:
@@ -305,14 +322,18 @@ class Logger:
         node.set_state("running")
         cpu0, wall0 = time.process_time(), time.monotonic()
         next_flush = wall0 + self.flush_s
+        next_slow = wall0 + SLOW_FLUSH_S
         next_sink_flush = wall0 + SINK_FLUSH_S
         while node.running:
             if not self.poll():
                 node.stop_event.wait(IDLE_S)
             now = time.monotonic()
             if now >= next_flush:
-                self.flush()
+                slow = now >= next_slow
+                self.flush(slow=slow)
                 next_flush = now + self.flush_s
+                if slow:
+                    next_slow = now + SLOW_FLUSH_S
                 cpu, wall = time.process_time() - cpu0, now - wall0
                 node.detail.update(messages=self.model.count, duplicates=self.model.duplicates, rows=self.writer.rows,
                                    flushes=self.flushes, cpu_s=round(cpu, 3),
@@ -350,7 +371,10 @@ def main(argv: list[str], prog: str = "clarkeflow logger") -> int:
                    help=f"stream to a running viewer (default URL {DEFAULT_VIEWER_URL})")
     g.add_argument("--recording-id", help="Rerun recording id (default $CLARKEFLOW_RUN_ID, else robot + time + pid); "
                                           "processes with the same id merge into one recording")
-    g.add_argument("--flush-s", type=float, default=FLUSH_S, help="send buffered columns this often, s (default 0.1)")
+    g.add_argument("--flush-s", type=float, help=f"send buffered columns this often, s (default {FLUSH_S} with a "
+                                                 f"viewer sink, {FLUSH_FILE_S} when only writing a file)")
+    g.add_argument("--robot-every", type=int, default=1, metavar="N",
+                   help="draw the 3D robot on every N-th tick (default 1: every tick; plots keep every tick)")
     g.add_argument("--strict", action="store_true", help="Rerun strict mode: bad data raises (tests)")
     args, config, settings = load(p, argv)
     args.prog = prog
@@ -365,7 +389,8 @@ def main(argv: list[str], prog: str = "clarkeflow logger") -> int:
     rec = open_recording(args, config, settings.robot, say)
     try:
         with Node("logger", settings) as node:
-            Logger(node, config, rec, flush_s=args.flush_s).run()
+            flush_s = args.flush_s or (FLUSH_S if args.serve_web or args.connect_viewer else FLUSH_FILE_S)
+            Logger(node, config, rec, flush_s=flush_s, robot_every=args.robot_every).run()
     finally:
         close_recording(rec, say)
     return 0

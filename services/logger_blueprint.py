@@ -197,17 +197,17 @@ def blueprint(config: Config, root: str, active_tab: str = "Closed loop") -> rrb
     for k in range(K):
         s = f"{r}/seg/{k}"
         closed.append(rrb.Horizontal(
-            _ts(f"seg {k} open loop (m)", [f"{s}/setpoint/joints", f"{s}/setpoint/joints/open_loop"]),
-            _ts(f"seg {k} closed loop (m)", [f"{s}/setpoint/joints", f"{s}/joints/measured"]),
-            _ts(f"seg {k} velocity (m/s)", [f"{s}/setpoint/joints/velocity"]),
-            _ts(f"seg {k} acceleration (m/s²)", [f"{s}/setpoint/joints/acceleration"]),
+            _ts(f"open loop, seg {k} (m)", [f"{s}/setpoint/joints", f"{s}/setpoint/joints/open_loop"]),
+            _ts(f"closed loop, seg {k} (m)", [f"{s}/setpoint/joints", f"{s}/joints/measured"]),
+            _ts(f"velocity, seg {k} (m/s)", [f"{s}/setpoint/joints/velocity"]),
+            _ts(f"acceleration, seg {k} (m/s²)", [f"{s}/setpoint/joints/acceleration"]),
         ))
         clarke.append(rrb.Horizontal(
-            _ts(f"seg {k} Clarke Re, Im (m)",
+            _ts(f"Clarke Re, Im: seg {k} (m)",
                 [f"{s}/setpoint", f"{s}/measured", f"{s}/command", f"{s}/goal"], legend=k == 0),
-            _ts(f"seg {k} phi, theta (rad)", [f"{s}/setpoint/bending", f"{s}/measured/bending"],
+            _ts(f"phi, theta: seg {k} (rad)", [f"{s}/setpoint/bending", f"{s}/measured/bending"],
                 legend=k == 0),
-            _ts(f"seg {k} tracking error (m)", [f"{s}/error"], legend=k == 0),
+            _ts(f"tracking error: seg {k} (m)", [f"{s}/error"], legend=k == 0),
             column_shares=[2, 2, 1],
         ))
     plan = rrb.Vertical(

@@ -55,6 +55,11 @@ class Recording:
         ticks, times, values = self.column(entity, "Scalars:scalars")
         return ticks, times, np.array(values, dtype=np.float64)
 
+    def texts(self, entity: str) -> tuple[np.ndarray, np.ndarray, list[str]]:
+        """(ticks, sim_time s, text) of a TextLog entity (one entry per row)."""
+        ticks, times, values = self.column(entity, "TextLog:text")
+        return ticks, times, [v[0] if isinstance(v, list) else v for v in values]
+
     def static_value(self, entity: str, component: str) -> list:
         for c in self.static.get(entity.strip("/"), []):
             rb = c.to_record_batch()

@@ -30,6 +30,10 @@ from common.config import Config
 from common.trajectory import PointToPoint
 
 TICK_INDEXED = ("clock", "setpoint", "measured", "command", "joints/command", "joints/measured")
+SEGMENT_KINDS = ("setpoint", "measured", "command", "joints/command", "joints/measured", "joints/external",
+                 "external/setpoint", "goal", "source")
+MAX_PLAN_SAMPLES = 20_000
+"""A plan is sampled at every tick of its move, at most this many samples (then evenly spaced)."""
 THETA_NOISE_FACTOR = 3.0
 """theta is logged as NaN while phi < THETA_NOISE_FACTOR * [sim] noise / d_ref (straight: undefined)."""
 PENDING_TICKS = 400
@@ -77,8 +81,9 @@ class _Poses:
     from the previous row (a lost message must not stall the drawing).
     """
 
-    def __init__(self, start: np.ndarray) -> None:
+    def __init__(self, start: np.ndarray, every: int = 1) -> None:
         self.K = start.shape[0]
+        self.every = max(1, int(every))
         self.last = start.copy()
         self.pending: dict[int, tuple[float, list]] = {}
         self.emitted = -1
@@ -116,10 +121,13 @@ class _Poses:
                 if r is not None:
                     row[k] = r
             self.last = row
-            ticks.append(tk)
-            times.append(t)
-            rows.append(row)
-        self.emitted = ticks[-1]
+            if tk % self.every == 0 or (final and not self.pending):
+                ticks.append(tk)
+                times.append(t)
+                rows.append(row)
+        self.emitted = max(self.emitted, upto)
+        if not ticks:
+            return [], [], np.empty((0, self.K, 2))
         return ticks, times, np.array(rows)
 
 
@@ -130,9 +138,11 @@ class LogModel:
     ----------
     config : the system configuration (layouts, dt, tau, segment starts).
     robot : the root of every entity path (``<robot>``).
+    robot_every : draw the 3D robot on every n-th tick only (1 = every tick; the plots keep every
+        tick). The 3D drawing is ~80% of the recording's size: long runs may want 2-10.
     """
 
-    def __init__(self, config: Config, robot: str | None = None) -> None:
+    def __init__(self, config: Config, robot: str | None = None, robot_every: int = 1) -> None:
         self.root = robot or config.robot
         self.config = config
         self.K = config.K
@@ -154,10 +164,11 @@ class LogModel:
         self._last_seq: dict[str, int] = {}
         self._state: dict[str, str] = {}
         self._clock0: tuple[float, int] | None = None
-        self.measured = _Poses(starts)
-        self.desired = _Poses(starts)
+        self.measured = _Poses(starts, robot_every)
+        self.desired = _Poses(starts, robot_every)
         self.count = 0
         self.duplicates = 0
+        self.ignored = 0
         self.last_tick = -1
         self.last_t = 0.0
         self.services: set[str] = set()
@@ -181,6 +192,9 @@ class LogModel:
     def add(self, key: str, m: msg.Message) -> bool:
         """Record one decoded message that arrived on ``key``; False if it was a duplicate or unknown."""
         kind, k = key_kind(key)
+        if kind in SEGMENT_KINDS and (k is None or not 0 <= k < self.K):
+            self.ignored += 1  # a segment this robot does not have
+            return False
         last = self._last_seq.get(key)
         if last is not None and last == m.seq and kind not in ("source",):
             self.duplicates += 1
@@ -188,8 +202,6 @@ class LogModel:
         self._last_seq[key] = m.seq
         tick = self.tick_of(kind, m)
         t = float(m.t)
-        if k is not None and not (0 <= k < self.K) and kind not in ("@status", "@errors"):
-            return False
         handled = True
         if kind == "clock":
             self._clock(m, tick)
@@ -261,7 +273,8 @@ class LogModel:
                      f"goals {goals}", "INFO")
         i0 = int(round(p.t0 / self.dt))
         i1 = int(math.ceil(p.t_end / self.dt - 1e-9))
-        ticks = np.arange(i0, max(i1, i0) + 1)
+        ticks = np.arange(i0, max(i1, i0) + 1) if i1 - i0 < MAX_PLAN_SAMPLES else \
+            np.unique(np.linspace(i0, i1, MAX_PLAN_SAMPLES).round().astype(np.int64))
         times = ticks * self.dt
         for k, s in enumerate(p.segments[: self.K]):
             traj = PointToPoint(s.start, s.goal, p.T, t0=p.t0) if p.T > 0 else \
@@ -283,17 +296,19 @@ class LogModel:
             self._buf(f"status/{name}", "state").add(tick, t, m.state)
 
     # ------------------------------------------------------------------ take
-    def take(self, final: bool = False) -> list[Columns]:
+    def take(self, final: bool = False, slow: bool = True) -> list[Columns]:
         """Every buffered row as column batches, emptying the buffers.
 
         ``final`` also emits robot poses whose tick is not complete (carrying the missing segments).
+        ``slow=False`` keeps the low-rate entities (status, missed, errors, plan, goals, source) for a
+        later take: they arrive at <= 10 Hz, and sending them less often means fewer, fuller chunks.
         """
         out: list[Columns] = []
         for k in range(self.K):
             out += self._take_setpoints(k)
             out += self._take_measured(k)
         for (name, _), b in self._bufs.items():
-            if not b.ticks:
+            if not b.ticks or not (slow or final or not _is_slow(name)):
                 continue
             ticks, times = np.asarray(b.ticks, dtype=np.int64), np.asarray(b.times, dtype=np.float64)
             if b.kind == "scalars":
@@ -363,6 +378,14 @@ class LogModel:
         base = self._seg(k, "measured")
         return [Columns(base, "scalars", ticks, times, {"scalars": rho}),
                 Columns(f"{base}/bending", "scalars", ticks, times, {"scalars": np.stack([phi, theta], axis=1)})]
+
+
+SLOW_PREFIXES = ("status/", "missed/", "errors/", "plan")
+SLOW_LEAVES = ("/goal", "/source")
+
+
+def _is_slow(entity: str) -> bool:
+    return entity.startswith(SLOW_PREFIXES) or entity.endswith(SLOW_LEAVES)
 
 
 def _bending(rho: np.ndarray, d_ref: float, phi_min: float = 0.0) -> tuple[np.ndarray, np.ndarray]:

@@ -20,7 +20,9 @@ Faults (README, "Faults and recovery"):
 - **Safe hold.** A segment without a fresh command keeps its last command (never extrapolated). A
   hold longer than ``[sim] command_timeout_s`` is reported once on ``@errors`` and in Status
   ``detail["holding"]``; in lockstep the sim then reports whom it waits for (``detail["waiting_for"]``).
-- **Rate-limited resume.** When commands come back after a hold of two ticks or more, the applied
+- **Rate-limited resume.** When commands come back after a hold of ``[sim] resume_after_s`` or more
+  (default 50 ms; shorter misses are scheduling jitter whose jump is no larger than the K_P x noise
+  steps of normal operation), the applied
   command moves from the held one to the newest command along the straight line in joint space
   (so it stays on the manifold) with a speed profile bounded by ``[limits] v_max`` and ``a_max``
   (infinity norm over the joints), then passes commands through again.
@@ -148,6 +150,8 @@ class Sim:
         limits = config.limits
         self.limiters = [ResumeLimiter(limits.v_max, limits.a_max, self.dt) for _ in range(self.K)]
         self.resumes = 0
+        # a miss of a tick or two is jitter (its jump is K_P x noise sized); a longer hold is a fault
+        self.resume_after_ticks = max(2, round(config.sim.resume_after_s / self.dt))
         self.stale_ignored = 0
         self.max_applied_step = [0.0] * self.K
         self.max_state_step = [0.0] * self.K
@@ -199,7 +203,7 @@ class Sim:
                 self.stale_ignored += 1
                 continue  # duplicate or stale: never applied twice or out of order
             gap = joints.seq - self.plant.command_seq[k]
-            if gap >= 2 and self.plant.command_seq[k] >= 0:  # commands resume after a hold
+            if gap >= self.resume_after_ticks and self.plant.command_seq[k] >= 0:  # resume after a hold
                 self.limiters[k].start()
                 self.resumes += 1
             self.plant.command(k, np.asarray(joints.q), joints.seq)

@@ -26,6 +26,8 @@ from services.base import load, service_parser
 
 GOAL_TOL = 1e-9
 """Relative slack when checking a goal against phi_max and theta_max."""
+MAX_PENDING_GOAL_SETS = 64
+"""Incomplete or future goal sets kept at most (a flood of stray seqs cannot grow memory)."""
 START_TOL_S = 1e-9
 """A tick this close (s) before a goal set's start time counts as at it (float rounding of k dt)."""
 
@@ -66,6 +68,11 @@ class TrajectoryCore:
             return why  # also for an old seq: a bad goal is always reported
         if goal.seq <= self.goal_seq:
             return None  # already planned (a latched replay or a duplicate)
+        if goal.seq not in self.goals and len(self.goals) >= MAX_PENDING_GOAL_SETS:
+            if goal.seq > max(self.goals):
+                return f"seq: {MAX_PENDING_GOAL_SETS} goal sets are pending already; {goal.seq} dropped"
+            dropped = max(self.goals)  # keep the sets that come next
+            del self.goals[dropped], self.starts[dropped]
         self.goals.setdefault(goal.seq, {})[k] = goal.rho
         self.starts[goal.seq] = max(self.starts.get(goal.seq, goal.t), goal.t)
         return None

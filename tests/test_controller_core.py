@@ -224,3 +224,38 @@ def test_switch_time_config_slows_the_hand_over():
                 break
         ticks.append(k)
     assert ticks[0] * DT < 1.5 and ticks[1] * DT == pytest.approx(3.0, abs=0.3)
+
+
+def test_a_controller_restarted_mid_move_joins_the_trajectory_without_a_jump():
+    """Restart: the first trajectory setpoint is adopted as is (the stateless law's behaviour)."""
+    traj = PointToPoint(np.zeros(2), np.array([0.006, -0.003]), 3.0)
+    law = ClarkeController(kp=CONFIG.controller.kp, tau_ff=CONFIG.controller.tau_ff)
+    run = Run()
+    run.k = 150  # mid-move, far from the configured start pose
+    for _ in range(20):
+        sp = traj_setpoint(run.k, traj)
+        run.core.add_setpoint(sp)
+        rho_m = np.asarray(sp.rho)
+        u, _, d = run.tick(rho_m)
+        np.testing.assert_array_equal(d.rho, sp.rho)
+        np.testing.assert_array_equal(u, law.update(sp.rho, sp.rho_dot, rho_m))
+    assert run.within_limits()
+
+
+def test_before_any_setpoint_the_controller_holds_where_the_robot_is():
+    run = Run()
+    rho_m = np.array([0.002, 0.001])
+    u, _, d = run.tick(rho_m)
+    assert d.held and run.core.holding == "no setpoint yet"
+    np.testing.assert_array_equal(d.rho, rho_m)
+    np.testing.assert_allclose(u, rho_m, atol=1e-18)  # no error, no command jump
+
+
+def test_an_external_source_selected_before_the_first_tick_is_still_rate_limited():
+    run = Run()
+    run.core.set_source("external")
+    run.core.add_external(ext_setpoint(0, (0.006, 0.0)), now=0.0)
+    for k in range(50):
+        run.core.add_external(ext_setpoint(k, (0.006, 0.0)), now=k * DT)
+        _, _, d = run.tick(np.zeros(2))
+    assert run.within_limits() and not run.core.limiter.locked and d.rho[0] < 0.006

@@ -176,6 +176,7 @@ def fake(name, script, **kw):
 
 SLEEP_TERM_0 = ("import signal, sys, time\n"
                 "signal.signal(signal.SIGTERM, lambda *a: sys.exit(0))\n"
+                "print('ready', flush=True)\n"
                 "time.sleep(60)\n")
 
 
@@ -218,7 +219,8 @@ def test_supervisor_stops_everything_sigkills_the_stubborn():
     sup = Supervisor([fake("polite", SLEEP_TERM_0), fake("stubborn", stubborn)], "unused.toml",
                      log=lines.append, stdout=subprocess.PIPE)
     sup.start_all()
-    assert sup.procs[1].popen.stdout.readline().strip() == b"ready"  # SIGTERM is ignored from here on
+    for proc in sup.procs:  # both have set up their SIGTERM handling
+        assert proc.popen.stdout.readline().strip() == b"ready"
     sup.stop_all(grace_s=0.5, order=("polite",))
     for proc in sup.procs:
         proc_pid = proc.pids[0]

@@ -300,3 +300,26 @@ def test_writer_produces_a_readable_recording(tmp_path):
     strips = last.to_record_batch().column("LineStrips3D:strips").to_pylist()[-1]
     assert len(strips) == sum(s.n for s in config.segments)
     assert all(len(s) == RobotShape.from_config(config).disks + 1 for s in strips)
+
+
+def test_robot_every_n_ticks_keeps_the_last_pose():
+    run = synthetic_run(CONFIG, ticks=25)
+    model = LogModel(CONFIG, robot_every=10)
+    for key, m in run:
+        model.add(key, m)
+    rt, _, poses = rows_of(collect(model)[("robot/measured", "robot")])
+    assert rt.tolist() == [0, 10, 20, 24]
+    np.testing.assert_array_equal(poses[-1, 2], [m.rho for key, m in run if key == KEYS.measured(2)][-1])
+
+
+def test_keys_of_unknown_segments_and_huge_plans_are_harmless():
+    model = LogModel(CONFIG)
+    assert not model.add("clarke/demo/seg/9/measured", msg.Clarke(seq=1, t=0.01, rho=(0.0, 0.0)))
+    assert not model.add("clarke/demo/seg/x/measured", msg.Clarke(seq=1, t=0.01, rho=(0.0, 0.0)))
+    assert model.ignored == 2
+    huge = msg.Plan(seq=1, t=0.0, t0=0.0, T=1e7, mode="paper",
+                    segments=tuple(msg.PlanSegment(start=(0.0, 0.0), goal=(0.001, 0.0), T_own=1e7)
+                                   for _ in range(CONFIG.K)))
+    assert model.add(KEYS.plan, huge)
+    (c,) = [c for c in model.take() if c.entity == "plan/seg/0"]
+    assert len(c) <= 20_000 and c.ticks[-1] == round(1e7 / CONFIG.sim.dt)

@@ -245,3 +245,15 @@ def test_a_late_goal_set_starts_at_once():
     for k, rho in enumerate(GOALS):
         core.add_goal(k, msg.Clarke(seq=1, t=0.5, rho=tuple(rho)))
     assert core.maybe_plan(3.0).t0 == 3.0
+
+
+def test_pending_goal_sets_are_bounded():
+    from services.trajectory import MAX_PENDING_GOAL_SETS
+    core = TrajectoryCore(CONFIG)
+    for seq in range(100, 100 + MAX_PENDING_GOAL_SETS):
+        assert core.add_goal(0, goal(seq, GOALS[0])) is None
+    assert "pending already" in core.add_goal(0, goal(10_000, GOALS[0]))
+    assert core.add_goal(0, goal(1, GOALS[0])) is None, "a set that comes next is kept, the farthest dropped"
+    assert len(core.goals) == MAX_PENDING_GOAL_SETS and 1 in core.goals
+    goal_set(core, 1, GOALS)
+    assert core.maybe_plan(0.0).goal_seq == 1

@@ -63,6 +63,7 @@ def run(quick: bool = False, rtt_us: dict | None = None, log_dir: Path | None = 
     rows = []
     with tempfile.TemporaryDirectory(prefix="bench-lockstep-") as tmp:
         base = Path(log_dir) if log_dir else Path(tmp)
+        base.mkdir(parents=True, exist_ok=True)
         for segments, n in robots(quick):
             name = f"lockstep-{segments}x{n}"
             cfg = config_copy(base, name, robot={"segments": segments, "n": n})

@@ -41,7 +41,7 @@ REPEAT = 5
 
 FULL = {"n": (3, 4, 5, 8, 16, 32, 64), "batches": (1, 10, 100, 1_000, 10_000, 100_000, 1_000_000),
         "sampler": 1_000_000, "loop": 200_000, "rejection_draws": 10_000_000, "frames_batch": 100_000,
-        "backbone_batch": 1_000, "min_time": 0.2}
+        "backbone_batch": 1_000, "min_time": 0.1}
 QUICK = {"n": (3, 5, 64), "batches": (1, 100, 10_000), "sampler": 100_000, "loop": 20_000,
          "rejection_draws": 1_000_000, "frames_batch": 10_000, "backbone_batch": 100, "min_time": 0.003}
 
@@ -146,9 +146,8 @@ def run(quick: bool = False) -> dict:
             if b == 1:
                 rb = rb[0]
             q = lay.decode(rb)
-            big = b >= 100_000
-            te = best_time(lambda: lay.encode(q), mt, 3 if big else REPEAT)
-            td = best_time(lambda: lay.decode(rb), mt, 3 if big else REPEAT)
+            te = best_time(lambda: lay.encode(q), mt, 3)
+            td = best_time(lambda: lay.decode(rb), mt, 3)
             encode_per_s[str(n)][str(b)] = _rate(b, te)
             decode_per_s[str(n)][str(b)] = _rate(b, td)
             if n == 5 and b == 1:

@@ -41,6 +41,7 @@ def run(quick: bool = False, rtt_us: dict | None = None, log_dir: Path | None = 
     rows = []
     with tempfile.TemporaryDirectory(prefix="bench-realtime-") as tmp:
         base = Path(log_dir) if log_dir else Path(tmp)
+        base.mkdir(parents=True, exist_ok=True)
         for rate in RATES_HZ:
             dt = 1.0 / rate
             cfg = config_copy(base, f"realtime-{rate}hz", robot={"segments": SEGMENTS},

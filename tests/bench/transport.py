@@ -72,6 +72,7 @@ def run(quick: bool = False, log_dir: Path | None = None) -> dict:
     params = QUICK if quick else FULL
     with tempfile.TemporaryDirectory(prefix="bench-transport-") as tmp:
         base = Path(log_dir) if log_dir else Path(tmp)
+        base.mkdir(parents=True, exist_ok=True)
         section: dict = {"payload_bytes": None, "method": (
             "two processes, ping-pong of a 64-byte msgpack payload, express + REAL_TIME publishers, "
             "callback subscribers; back to back after a warm-up; router = both client mode via "

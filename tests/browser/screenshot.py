@@ -180,13 +180,14 @@ def tab_blueprint(tab: str, path: Path, config_path: str | None = None, robot: s
 
 
 def screenshot(rrd: str | Path, out: str | Path, width: int = 1600, height: int = 900, settle_s: float = 60.0,
-               timeout_s: float = 120.0, chromium: str = CHROMIUM, tab: str | None = None,
+               timeout_s: float = 120.0, chromium: str = CHROMIUM, tab: str | None = None, optimize: bool = True,
                log=lambda text: None) -> Path:
     """Serve ``rrd`` in the web viewer, open it in headless Chromium and save a PNG to ``out``.
 
     ``settle_s``: how long to let the viewer load and draw after it started (a software-rendered
     page ingests a 5 MB demo recording in about 40 s on two busy cores). ``tab``: show this tab of
-    the logger's blueprint instead of the recording's default.
+    the logger's blueprint instead of the recording's default. ``optimize``: serve a compacted copy
+    (``rerun rrd optimize``: far fewer chunks, so the page loads it several times faster).
     """
     rrd, out = Path(rrd).resolve(), Path(out)
     if not rrd.exists():
@@ -197,7 +198,12 @@ def screenshot(rrd: str | Path, out: str | Path, width: int = 1600, height: int 
     # proxy into a software-rendered page); `rerun --serve-web` only hosts the viewer itself.
     www = tmp / "www"
     www.mkdir()
-    (www / "recording.rrd").symlink_to(rrd)
+    if optimize:
+        with open(www / "recording.rrd", "wb") as f:
+            subprocess.run([rerun_executable(), "rrd", "optimize", str(rrd)], stdout=f, stderr=subprocess.DEVNULL,
+                           check=True, timeout=timeout_s)
+    else:
+        (www / "recording.rrd").symlink_to(rrd)
     files, base = serve_dir(www)
     urls = [f"{base}/recording.rrd"]
     if tab:
@@ -270,11 +276,13 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--tab", help="show this tab of the logger's blueprint (Closed loop, Clarke, Plan, Services, Setup)")
     p.add_argument("--thumb", type=int, metavar="W", help="also scale the PNG down to W pixels wide (in place)")
     p.add_argument("--chromium", default=CHROMIUM)
+    p.add_argument("--no-optimize", action="store_true", help="serve the file as it is (not compacted)")
     args = p.parse_args(argv)
     if not Path(args.chromium).exists():
         print(f"{args.chromium} not found: install Debian's chromium (apt-get install chromium)", file=sys.stderr)
         return 2
     out = screenshot(args.rrd, args.out, args.width, args.height, args.settle, chromium=args.chromium, tab=args.tab,
+                     optimize=not args.no_optimize,
                      log=lambda text: print(text, file=sys.stderr))
     if args.thumb:
         thumbnail(out, out, args.thumb)

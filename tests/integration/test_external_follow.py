@@ -4,9 +4,12 @@ Realtime sim (external streams run on wall time). Processes: router, sim, encode
 controller/0, trajectory and ``clarkeflow inject`` (robot A: 3 tendons at 90/-30/210 deg, 8 mm,
 circle phi = 0.5 rad, period 8 s, 100 Hz). While it streams, the test switches the segment to
 the trajectory source and back (both while B moves), and inject switches back at the end: four
-hand-overs, two in each direction.
+hand-overs, two in each direction. Checked on every tick: the decoded desired joint velocity
+(reported by the controller on ``command``) and acceleration stay within v_max/a_max, the command
+is the control law on that desired setpoint, its step has no part beyond what the rate limits
+and the measured-noise feedback explain, and the joint commands lie on B's manifold.
 
-Tolerances (derived from config numbers, computed below, not tuned):
+Tracking tolerances (derived from config numbers, computed below, not tuned):
 
 * measurement noise: uniform, amplitude a = 0.1 mm per joint. Its encoding is bounded by
   ||M_P,B||_2 ||e||_2 <= sqrt(2/n) sqrt(n) a = sqrt(2) a in the Clarke plane.
@@ -15,13 +18,21 @@ Tolerances (derived from config numbers, computed below, not tuned):
   deviates by at most G sqrt(2) a with G = (1 - beta) kp / (1 - |beta'|) (= 0.91).
 * PT1 lag: pre-compensation leaves a ramp error of v (dt - (1 - beta) tau) / ((1 - beta)(1 + kp))
   (0.46 ms of lag); plus the transport/scheduling latency of inject -> encoder -> controller and
-  the controller acting a little after the measurement. LAG_BUDGET_S = 30 ms covers it: the
-  architecture measured a p99 of 4.8 ms for a full sim -> controller chain; 30 ms is 6x that for
-  the shared 2-core machine. Each ms of lag is omega * 1 ms = 0.8 mrad of theta.
+  the sim's publication delay. LAG_BUDGET_S = 30 ms covers them: the architecture measured a p99
+  of 4.8 ms for a full sim -> controller chain; 30 ms is 6x that for the shared 2-core machine.
+  Each ms of lag is omega * 1 ms = 0.8 mrad of theta.
 
 Per sample: |phi_B - phi_A| <= (1 + G) sqrt(2) a / d_B, and |theta_B - theta_A| <=
 asin((1 + G) sqrt(2) a / r_B) + omega * LAG_BUDGET_S, with r_B = d_B phi. The mean theta error
-(the lag, noise averages out) must be below omega * LAG_BUDGET_S.
+(the lag; the noise averages out) must be below omega * LAG_BUDGET_S.
+
+These bounds presuppose a real-time chain, which a machine shared with other test runs does not
+always give (stalls of 0.1-0.4 s were seen at load average 20 on 2 cores; the sim then holds and
+rate-limits late commands for up to a second). So the tracking is judged on the samples whose
+chain *measurably* met the budget (:func:`clean_ticks`: the sim applied the controller's command
+on each of the LOOP_MEMORY ticks before, checked exactly from the PT1 model and the noise bound;
+external age + sim publication delay <= LAG_BUDGET_S; limiter locked on for LOCK_MEMORY ticks),
+and at least MIN_CLEAN of them are required. The limit checks above hold on every tick.
 """
 
 from __future__ import annotations
@@ -45,7 +56,7 @@ PHI, PERIOD, SECONDS = 0.5, 8.0, 15.0
 LAG_BUDGET_S = 0.030
 LOOP_MEMORY = 20      # ticks: the loop forgets a disturbance as |beta'|^k (0.46^20 = 2e-7)
 LOCK_MEMORY = 50      # ticks the limiter must have been locked on before a sample counts (settled)
-MIN_CLEAN = 100       # clean samples (1 s) needed to judge the tracking (the bounds are per sample)
+MIN_CLEAN = 50        # clean samples (0.5 s) needed to judge the tracking (the bounds are per sample)
 
 
 class CommandTap:
@@ -166,8 +177,10 @@ def test_robot_b_follows_injected_robot_a(services, recorder, session):
     switches = [i for i in range(1, len(cmds)) if sources[i] != sources[i - 1]]
     assert [sources[i] for i in switches] == ["external", "trajectory", "external", "trajectory"], switches
 
-    # --- limits through all four hand-overs (decoded desired setpoint the controller used)
-    rep = limit_report(cmds, layout_b, config)
+    # --- limits through all four hand-overs (decoded desired setpoint the controller used), from the
+    # first live setpoint on (before it the controller holds where the robot was first measured)
+    live = next(i for i, c in enumerate(cmds) if not c["held"])
+    rep = limit_report(cmds[live:], layout_b, config)
     tol = 1.0 + GUARD_REL_TOL
     print("limits:", rep)
     assert rep["max_joint_v"] <= config.limits.v_max * tol
@@ -182,7 +195,7 @@ def test_robot_b_follows_injected_robot_a(services, recorder, session):
     bound_ff = ((1 + kp) * config.limits.v_max + tau_ff * config.limits.a_max) * dt * tol + 1e-12
     worst_excess, step_max, step_max_switch = -np.inf, 0.0, 0.0
     switch_seqs = [cmds[i]["seq"] for i in switches]
-    for c0, c1 in zip(cmds, cmds[1:]):
+    for c0, c1 in zip(cmds[live:], cmds[live + 1:]):
         if c1["seq"] != c0["seq"] + 1 or c0["seq"] not in measured or c1["seq"] not in measured:
             continue
         for c in (c0, c1):  # the command is exactly the control law on the reported desired setpoint

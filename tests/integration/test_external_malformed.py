@@ -123,7 +123,8 @@ def test_malformed_external_input_is_rejected_and_segment_keeps_running(services
     cmds = sorted({c["seq"]: c for c in tap.get()}.values(), key=lambda c: c["seq"])
     gaps = np.diff([c["stamp_ns"] * 1e-9 for c in cmds])
     assert gaps.max() < MAX_GAP_S, gaps.max()
-    rep = limit_report(cmds, layout_b, config)
+    live = next(i for i, c in enumerate(cmds) if not c["held"])  # before it: a hold where the robot was
+    rep = limit_report(cmds[live:], layout_b, config)
     assert rep["max_joint_v"] <= config.limits.v_max * (1 + GUARD_REL_TOL)
     assert rep["max_joint_a"] <= config.limits.a_max * (1 + GUARD_REL_TOL)
     assert max(float(layout_b.residual(j.q)) for j in recorder.get("joints/command", 0)) <= 1e-9
@@ -134,10 +135,15 @@ def test_malformed_external_input_is_rejected_and_segment_keeps_running(services
     off_errors = [e for e in external_errors(recorder)[len(MALFORMED):]]
     assert len(off_errors) == 2 and all("off robot A's manifold" in e.reason for e in off_errors), \
         [e.reason for e in off_errors]
-    projected = [sp for sp in ext_tap.get() if sp.get("projected")]
-    assert len(projected) >= 50
-    for sp in projected:
+    phase2 = ext_tap.get()[len(phase1_ext):]
+    episodes = {0: set(), 1: set()}
+    for sp in phase2:  # off inputs are seq 30-59 and 90-119; a backlog sends only its newest sample
+        off = 30 <= sp["input_seq"] < 60 or 90 <= sp["input_seq"] < 120
+        assert sp["projected"] == off, sp
+        if off:
+            episodes[sp["input_seq"] >= 90].add(sp["input_seq"])
         np.testing.assert_allclose(sp["rho"], LAYOUT_A.encode(q_on) * scale, atol=1e-15)
+    assert episodes[0] and episodes[1], episodes
     # the hold: reported after the timeout, the setpoint came to rest and stayed there
     assert held and hold_after_s >= config.controller.external_timeout_s
     rest = [c for c in cmds if c["source"] == "external" and c["held"]]

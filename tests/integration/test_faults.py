@@ -64,13 +64,7 @@ def test_fault_free_baseline(endpoint, tmp_path):
     assert 0 < base["state"] < 2 * V_MAX * DT, base
 
 
-KILL_VICTIMS = [
-    pytest.param("controller/2", marks=pytest.mark.xfail(
-        strict=True, reason="services/controller.py: a restarted controller's SetpointLimiter starts at "
-        "the configured start pose and rate-limits from there, so its first command mid-move jumps "
-        "by K_P times the distance travelled (15 mm seen); fix: reset the limiter to the first "
-        "setpoint it receives")),
-    "encoder/1", "trajectory", "planner"]
+KILL_VICTIMS = ["controller/2", "encoder/1", "trajectory", "planner"]
 
 
 @pytest.mark.parametrize("victim", KILL_VICTIMS)

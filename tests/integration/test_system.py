@@ -235,15 +235,10 @@ def test_trajectory_restart_mid_move(services, recorder, endpoint, reference):
 
 
 def test_controller_restart_mid_move(services, recorder, endpoint, reference):
+    """The control law is stateless and a restarted controller joins the planned motion: no trace."""
     restart_mid_move(services, recorder, endpoint, "controller", 2, 1 / 2)
     end = run_end(recorder)
-    try:
-        assert_same_streams(streams(recorder, end), reference["streams"], end, "controller restart")
-    except AssertionError as e:
-        # services/controller.py (not ours): the restarted controller's SetpointLimiter starts at the
-        # configured start pose, so its first command ramps from there instead of the current
-        # setpoint (8 cm Clarke command on seg 2 mid-move). The run still ends at the goal (above).
-        pytest.xfail(f"controller restart perturbs the run (controller.py SetpointLimiter start): {e}"[:600])
+    assert assert_same_streams(streams(recorder, end), reference["streams"], end, "controller restart") > 0
 
 
 # ---------------------------------------------------------------- (d) bad input
