@@ -9,7 +9,7 @@ messages, never from the logger's clock. The robot is drawn in 3D for every tick
 (:mod:`services.logger_geometry`); the viewer layout is built in code
 (:mod:`services.logger_blueprint`); :mod:`services.logger_read` reads a recording back.
 
-Sinks (any combination; none given = ``--rrd out/run.rrd``):
+Sinks (any combination; none given, or only an unreachable viewer = ``--rrd out/run.rrd``):
 
 - ``--rrd PATH``: an ``.rrd`` file, written as it goes (flushed every second, so it stays readable
   if the logger is killed) and closed with a footer on SIGINT/SIGTERM (``rerun rrd verify`` passes).
@@ -222,8 +222,10 @@ def open_recording(args, config: Config, root: str, say=print) -> rr.RecordingSt
             sinks.append(rr.GrpcSink(args.connect_viewer))
         else:
             say(f"no viewer at {args.connect_viewer}: not streaming there (start `rerun` first)")
-    if not sinks:
-        raise SystemExit(f"{args.prog}: no sink to write to (give --rrd PATH or --serve-web)")
+    if not sinks:  # only --connect-viewer, and nobody there: keep the data in the default file
+        rrd = DEFAULT_RRD
+        Path(rrd).parent.mkdir(parents=True, exist_ok=True)
+        sinks.append(rr.FileSink(rrd))
     rec.set_sinks(*sinks, default_blueprint=blueprint(config, root))
     rec.send_recording_name(f"clarkeflow {root}")
     if server is not None:
@@ -315,6 +317,14 @@ class Logger:
         self.writer.write(self.model.take(final=final, slow=slow))
         self.flushes += 1
 
+    def _report(self, cpu0: float, wall0: float) -> tuple[float, float]:
+        """CPU (utime + stime of the whole process, s) and wall time since the loop started, on Status."""
+        cpu, wall = time.process_time() - cpu0, time.monotonic() - wall0
+        self.node.detail.update(messages=self.model.count, duplicates=self.model.duplicates,
+                                rejected=self.rejected, rows=self.writer.rows, flushes=self.flushes,
+                                cpu_s=round(cpu, 3), cpu_share=round(cpu / wall, 4) if wall > 0 else 0.0)
+        return cpu, wall
+
     def run(self) -> None:
         node = self.node
         self.writer.write_static()
@@ -334,10 +344,7 @@ class Logger:
                 next_flush = now + self.flush_s
                 if slow:
                     next_slow = now + SLOW_FLUSH_S
-                cpu, wall = time.process_time() - cpu0, now - wall0
-                node.detail.update(messages=self.model.count, duplicates=self.model.duplicates, rows=self.writer.rows,
-                                   flushes=self.flushes, cpu_s=round(cpu, 3),
-                                   cpu_share=round(cpu / wall, 4) if wall > 0 else 0.0)
+                self._report(cpu0, wall0)
             if now >= next_sink_flush:  # the file stays readable if the process is killed
                 try:
                     self.rec.flush(timeout_sec=0.5)
@@ -347,7 +354,7 @@ class Logger:
         self.poll()  # what arrived before the stop
         self.unsubscribe()
         self.flush(final=True)
-        cpu, wall = time.process_time() - cpu0, time.monotonic() - wall0
+        cpu, wall = self._report(cpu0, wall0)
         node.log(f"logged {self.model.count} messages ({self.model.duplicates} duplicates, {self.rejected} rejected) "
                  f"as {self.writer.rows} rows in {self.flushes} flushes; cpu {cpu:.2f} s over {wall:.1f} s wall "
                  f"({100 * cpu / max(wall, 1e-9):.1f}% of one core)")
@@ -365,7 +372,9 @@ def main(argv: list[str], prog: str = "clarkeflow logger") -> int:
     g.add_argument("--serve-web", action="store_true", help="host the web viewer and a gRPC server; prints the URL")
     g.add_argument("--web-port", type=int, default=9090, help="web viewer HTTP port (default 9090)")
     g.add_argument("--grpc-port", type=int, default=9876, help="gRPC server port of --serve-web (default 9876)")
-    g.add_argument("--bind", default="127.0.0.1", help="address the --serve-web servers bind (default 127.0.0.1)")
+    g.add_argument("--bind", default="127.0.0.1",
+                   help="address the --serve-web gRPC server binds (default 127.0.0.1; the web viewer's HTTP "
+                        "server itself binds every interface)")
     g.add_argument("--memory-limit", default="1GiB", help="--serve-web server memory limit (oldest data dropped)")
     g.add_argument("--connect-viewer", metavar="URL", nargs="?", const=DEFAULT_VIEWER_URL,
                    help=f"stream to a running viewer (default URL {DEFAULT_VIEWER_URL})")
@@ -377,7 +386,6 @@ def main(argv: list[str], prog: str = "clarkeflow logger") -> int:
                    help="draw the 3D robot on every N-th tick (default 1: every tick; plots keep every tick)")
     g.add_argument("--strict", action="store_true", help="Rerun strict mode: bad data raises (tests)")
     args, config, settings = load(p, argv)
-    args.prog = prog
     if args.recording_id is None:
         args.recording_id = default_recording_id(settings.robot)
     if args.strict:

@@ -214,7 +214,7 @@ def blueprint(config: Config, root: str, active_tab: str = "Closed loop") -> rrb
         _ts("planned Clarke coordinates", [f"{r}/plan/seg/{k}" for k in range(K)], legend=True),
         _ts("planned Clarke velocity", [f"{r}/plan/seg/{k}/rho_dot" for k in range(K)]),
         _ts("planned Clarke acceleration", [f"{r}/plan/seg/{k}/rho_ddot" for k in range(K)]),
-        rrb.TextLogView(origin=f"{r}/plan", name="plans"),
+        rrb.TextLogView(contents=[f"{r}/plan"], name="plans"),
         row_shares=[3, 2, 2, 1],
         name="Plan",
     )

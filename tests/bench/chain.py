@@ -32,13 +32,14 @@ class ChainRun:
     ticks: int
     missed: int
     pub_ns: list[int]
-    commands: list[tuple[int, int, int, int]]
+    commands: list[tuple[int, int, int, int, int]]
     end_ns: int
     cpu_percent: dict[str, float]
     cpu_seconds: dict[str, float]
     cpu_wall_s: float
     thread_seconds: dict[str, dict[str, float]] = field(default_factory=dict)
     idle_cpu_percent: dict[str, float] = field(default_factory=dict)
+    pub_wall_ns: list[int] = field(default_factory=list)
     exit_codes: dict[str, int | None] = field(default_factory=dict)
 
     def warmup(self, fraction: float = 0.1, minimum: int = 5) -> int:
@@ -55,7 +56,7 @@ class ChainRun:
         ticks with a command missing."""
         last: dict[int, int] = {}
         count: dict[int, int] = {}
-        for t, _, ns, _ in self.commands:
+        for t, _, ns, *_ in self.commands:
             last[t] = max(last.get(t, 0), ns)
             count[t] = count.get(t, 0) + 1
         out, incomplete = [], 0
@@ -65,6 +66,23 @@ class ChainRun:
             else:
                 incomplete += 1
         return out, incomplete
+
+    def latency_split_us(self, skip: int = 0) -> tuple[list[float], list[float]]:
+        """Per command: (sim publish -> controller publish, controller publish -> sim callback) in µs.
+
+        The first leg is two hops (sim -> encoder -> controller) plus the encoder's and the
+        controller's work; the second is one hop. Wall clocks of one host; commands without a
+        stamp are left out.
+        """
+        up, down = [], []
+        if not self.pub_wall_ns:
+            return up, down
+        for t, _, _, arrived, stamp in self.commands:
+            if skip <= t < len(self.pub_wall_ns) and stamp:
+                leg1 = (stamp - self.pub_wall_ns[t]) / 1e3
+                up.append(leg1)
+                down.append((arrived - self.pub_ns[t]) / 1e3 - leg1)
+        return up, down
 
     def ticks_per_s(self, skip: int) -> float:
         span = (self.pub_ns[-1] - self.pub_ns[skip]) / 1e9
@@ -105,22 +123,28 @@ class ChainRun:
 
 def run_chain(config_path: Path, log_dir: Path, *, lockstep: bool, max_ticks: int,
               run_timeout_s: float, on_start: Callable[[dict[str, int]], None] | None = None,
-              idle_s: float = 0.0) -> ChainRun:
+              idle_s: float = 0.0, env: dict[str, str] | None = None,
+              service_module: str = "services.cli") -> ChainRun:
     """Run the chain on ``config_path`` for ``max_ticks`` ticks; see the module docstring.
 
     ``on_start(pids)`` is called when tick 0 is out (the profiler attaches there). With
     ``idle_s`` > 0 the CPU of the services is also measured for that long before the sim starts
     (no ticks: heartbeats, health watching and the router only), in ``idle_cpu_percent``.
+    ``env`` and ``service_module`` start the services differently (tests.bench.experiment).
     """
     config = load_config(config_path)
     K = config.K
     probe = log_dir / "probe.json"
+    for stale in (probe, Path(f"{probe}.started"), Path(f"{probe}.tmp")):
+        stale.unlink(missing_ok=True)  # a reused log dir must not satisfy the waits below
     with System(log_dir, config_path) as system:
+        start = lambda service, *a, **kw: system.start_service(service, *a, module=service_module,  # noqa: E731
+                                                                env=env, **kw)
         for k in range(K):
-            system.start_service("encoder", segment=k)
-            system.start_service("controller", segment=k)
-        system.start_service("trajectory")
-        system.start_service("planner", "--moves", "0")
+            start("encoder", segment=k)
+            start("controller", segment=k)
+        start("trajectory")
+        start("planner", "--moves", "0")
         wanted = {f"encoder/{k}" for k in range(K)} | {f"controller/{k}" for k in range(K)} | {"trajectory", "planner"}
         system.wait_alive(wanted, timeout=START_TIMEOUT_S)
         idle: dict[str, float] = {}
@@ -132,7 +156,7 @@ def run_chain(config_path: Path, log_dir: Path, *, lockstep: bool, max_ticks: in
             idle = meter.stop()
         sim_args = ["--probe-out", str(probe), "--", "--config", str(config_path), "--connect", system.endpoint,
                     "--max-ticks", str(max_ticks)] + (["--lockstep"] if lockstep else [])
-        system.start_module("sim", "tests.bench.sim_probe", *sim_args)
+        system.start_module("sim", "tests.bench.sim_probe", *sim_args, env=env)
         if not wait_file(Path(f"{probe}.started"), START_TIMEOUT_S, system):
             raise RuntimeError(f"the sim published no tick: {system.tail('sim')}")
         cpu = CpuMeter(system.pids())
@@ -147,6 +171,6 @@ def run_chain(config_path: Path, log_dir: Path, *, lockstep: bool, max_ticks: in
     data = json.loads(probe.read_text())
     return ChainRun(segments=K, n=config.segments[0].n, dt=config.sim.dt, lockstep=lockstep, ticks=data["ticks"],
                     missed=data["missed"], pub_ns=data["pub_ns"], commands=[tuple(c) for c in data["commands"]],
-                    end_ns=data["end_ns"], cpu_percent=percent, cpu_seconds=dict(cpu.seconds), cpu_wall_s=cpu.wall_s,
+                    end_ns=data["end_ns"], pub_wall_ns=data.get("pub_wall_ns", []), cpu_percent=percent, cpu_seconds=dict(cpu.seconds), cpu_wall_s=cpu.wall_s,
                     thread_seconds=cpu.thread_seconds, idle_cpu_percent=idle,
                     exit_codes=codes)

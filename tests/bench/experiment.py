@@ -1,6 +1,6 @@
 """A/B experiments on the chain: run services with a patch applied in their own process.
 
-    python -m tests.bench.experiment ab [--segments 4] [--ticks 3000] [--variants base,no-health,...]
+    python -m tests.bench.experiment ab [--segments 4] [--ticks 3000] [--variants base,no-health,...] [--realtime]
     python -m tests.bench.experiment run <clarkeflow arguments>     (what the chain starts)
 
 Developer tool, not part of ``clarkeflow bench``: it measures what a suggested change to code
@@ -56,21 +56,28 @@ def apply_from_env() -> list[str]:
     return names
 
 
-def ab(segments: int, n: int, ticks: int, variants: list[str], out: Path) -> list[dict]:
-    """Run the lockstep chain once per variant (``a+b`` combines patches); figures per variant."""
+def ab(segments: int, n: int, ticks: int, variants: list[str], out: Path, realtime: bool = False) -> list[dict]:
+    """Run the chain (lockstep, or realtime at the config's 100 Hz) once per variant (``a+b``
+    combines patches); figures per variant."""
     from tests.bench.chain import run_chain
-    from tests.bench.system import config_copy
+    from tests.bench.system import config_copy, loadavg, summary
     cfg = config_copy(out, f"ab-{segments}x{n}", robot={"segments": segments, "n": n})
     rows = []
-    for variant in variants:
+    for i, variant in enumerate(variants):
         patches = ",".join(variant.split("+"))
-        r = run_chain(cfg, out / variant, lockstep=True, max_ticks=ticks, run_timeout_s=ticks * 0.3 + 120,
+        r = run_chain(cfg, out / f"{i}-{variant}", lockstep=not realtime, max_ticks=ticks, run_timeout_s=ticks * 0.3 + 120,
                       idle_s=2.0, env={ENV: patches}, service_module="tests.bench.experiment")
         skip = r.warmup()
-        rows.append({"variant": variant, "segments": segments, "n": n, "ticks_per_s": round(r.ticks_per_s(skip), 1),
-                     "cpu_ms_per_tick": r.cpu_ms_per_tick()["total"],
-                     "idle_cpu_percent_total": r.idle_cpu_percent.get("total"),
-                     "tick_ms_p50": r.tick_period_ms(skip)["p50"], "tick_ms_p99": r.tick_period_ms(skip)["p99"]})
+        row = {"variant": variant, "segments": segments, "n": n, "mode": "realtime" if realtime else "lockstep",
+               "cpu_ms_per_tick": r.cpu_ms_per_tick()["total"],
+               "idle_cpu_percent_total": r.idle_cpu_percent.get("total"), "loadavg": loadavg()}
+        if realtime:
+            lat = summary([x / 1e3 for x in r.tick_latency_us(1)[0]], 3)
+            row.update(missed=r.missed, latency_ms_p50=lat["p50"], latency_ms_p99=lat["p99"], latency_ms_max=lat["max"])
+        else:
+            row.update(ticks_per_s=round(r.ticks_per_s(skip), 1), tick_ms_p50=r.tick_period_ms(skip)["p50"],
+                       tick_ms_p99=r.tick_period_ms(skip)["p99"])
+        rows.append(row)
         print(json.dumps(rows[-1]), flush=True)
     return rows
 
@@ -86,6 +93,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--segments", type=int, default=4)
     p.add_argument("--n", type=int, default=5)
     p.add_argument("--ticks", type=int, default=3000)
+    p.add_argument("--realtime", action="store_true", help="realtime at the config's dt instead of lockstep")
     p.add_argument("--variants", default="base,no-health,status-1hz,no-health+status-1hz")
     p.add_argument("--out", help="directory for configs and logs (default: a temp dir)")
     args = p.parse_args(argv)
@@ -95,7 +103,7 @@ def main(argv: list[str] | None = None) -> int:
         p.error(f"unknown patch(es) {sorted(unknown)}; known: {sorted(PATCHES)}")
     out = Path(args.out or tempfile.mkdtemp(prefix="bench-ab-"))
     out.mkdir(parents=True, exist_ok=True)
-    ab(args.segments, args.n, args.ticks, variants, out)
+    ab(args.segments, args.n, args.ticks, variants, out, realtime=args.realtime)
     return 0
 
 

@@ -30,6 +30,7 @@ from pathlib import Path
 
 from tests.bench.chain import run_chain
 from tests.bench.messages import tick_traffic
+from tests.bench.realtime import _split
 from tests.bench.system import config_copy
 
 HOPS_PER_TICK = 3
@@ -81,6 +82,7 @@ def run(quick: bool = False, rtt_us: dict | None = None, log_dir: Path | None = 
                 "limit_ticks_per_s": round(limit, 1) if limit else None,
                 "hops_per_tick": HOPS_PER_TICK, "one_way_us": one_way_us,
                 "tick_ms": r.tick_period_ms(skip),
+                "latency_split_ms": _split(r, skip),
                 "cpu_ms_per_tick": cpu["total"],
                 "cpu_bound_ticks_per_s": round(CORES * 1000.0 / cpu["total"], 1) if cpu["total"] else None,
                 "cpu_ms_per_tick_by_service": r.cpu_ms_per_tick_by_service(),

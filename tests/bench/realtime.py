@@ -6,7 +6,9 @@ a probe in its own process (:mod:`tests.bench.sim_probe`). Figures per rate:
 - ``latency_ms``: per tick (from tick 1; tick 0 is the start handshake), measured joints published (just before the sim stamps and puts
   ``joints/measured``) -> the last of the K joint commands of that tick taken in by the sim's
   loop. ``command_latency_ms`` gives the same per command, ``arrival_latency_ms`` per command up
-  to the sim's Zenoh callback (before the inbox hand-over);
+  to the sim's Zenoh callback (before the inbox hand-over); ``latency_split_ms`` splits that per
+  command at the controller's publish (its ``stamp_ns``): sim -> encoder -> controller publish
+  (two hops and two services' work) and controller -> sim (one hop);
 - ``missed``: the sim's own missed-deadline count (segment-ticks whose command had not arrived by
   the next tick; the sim held the last command), ``missed_ticks`` the ticks with any such segment;
 - ``cpu_percent``: per process from /proc/<pid>/stat over the ticking window (100 = one core);
@@ -35,6 +37,11 @@ def _ms(stats: dict) -> dict:
     return {k: (round(v / 1e3, 3) if isinstance(v, float) else v) for k, v in stats.items()}
 
 
+def _split(run_, skip: int) -> dict:
+    up, down = run_.latency_split_us(skip)
+    return {"sim_to_controller_publish": _ms(summary(up, 1)), "controller_to_sim": _ms(summary(down, 1))}
+
+
 def run(quick: bool = False, rtt_us: dict | None = None, log_dir: Path | None = None) -> list[dict]:
     """The ``realtime`` section; ``rtt_us`` = the transport section's ``rtt_peer_us``."""
     seconds = QUICK_S if quick else FULL_S
@@ -59,6 +66,7 @@ def run(quick: bool = False, rtt_us: dict | None = None, log_dir: Path | None = 
                 "latency_ms": lat,
                 "command_latency_ms": _ms(summary(run_.command_latency_us(1), 1)),
                 "arrival_latency_ms": _ms(summary(run_.command_latency_us(1, arrival=True), 1)),
+                "latency_split_ms": _split(run_, 1),
                 "tick_period_ms": run_.tick_period_ms(1),
                 "latency_over_rtt": None, "latency_over_rtt_p99": None,
                 "cpu_percent": run_.cpu_percent,

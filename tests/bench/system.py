@@ -249,14 +249,18 @@ class System:
         return p
 
     def start_service(self, service: str, *args: str, segment: int | None = None,
-                      config: Path | None = None, module: str = "services.cli") -> subprocess.Popen:
-        """``clarkeflow <service> --config C --connect <router> [--segment k] args``."""
-        cmd = ([service] if module == "services.cli" else []) + ["--config", str(config or self.config),
-                                                                 "--connect", self.endpoint]
+                      config: Path | None = None, module: str = "services.cli",
+                      env: dict[str, str] | None = None) -> subprocess.Popen:
+        """``clarkeflow <service> --config C --connect <router> [--segment k] args``.
+
+        ``module`` may be a wrapper taking ``run <clarkeflow arguments>`` (tests.bench.experiment).
+        """
+        cmd = ([] if module == "services.cli" else ["run"]) + [service, "--config", str(config or self.config),
+                                                              "--connect", self.endpoint]
         if segment is not None:
             cmd += ["--segment", str(segment)]
         name = service if segment is None else f"{service}/{segment}"
-        return self.start_module(name, module, *cmd, *args)
+        return self.start_module(name, module, *cmd, *args, env=env)
 
     def pids(self, exclude: Iterable[str] = ()) -> dict[str, int]:
         skip = set(exclude)

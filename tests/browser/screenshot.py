@@ -158,13 +158,22 @@ def serve_dir(directory: Path) -> tuple[http.server.ThreadingHTTPServer, str]:
 
 
 def _stop(p: subprocess.Popen) -> None:
+    """Stop ``p`` and everything it started (``.venv/bin/rerun`` is a wrapper around the real
+    binary, ``/usr/bin/chromium`` a shell script around the browser): both run in their own session."""
     if p.poll() is None:
-        p.send_signal(signal.SIGTERM)
+        try:
+            os.killpg(p.pid, signal.SIGTERM)
+        except ProcessLookupError:
+            pass
         try:
             p.wait(5.0)
         except subprocess.TimeoutExpired:
-            p.kill()
+            os.killpg(p.pid, signal.SIGKILL)
             p.wait()
+    try:  # children that outlived the leader
+        os.killpg(p.pid, signal.SIGKILL)
+    except (ProcessLookupError, PermissionError):
+        pass
 
 
 def tab_blueprint(tab: str, path: Path, config_path: str | None = None, robot: str | None = None) -> Path:
@@ -180,14 +189,14 @@ def tab_blueprint(tab: str, path: Path, config_path: str | None = None, robot: s
 
 
 def screenshot(rrd: str | Path, out: str | Path, width: int = 1600, height: int = 900, settle_s: float = 60.0,
-               timeout_s: float = 120.0, chromium: str = CHROMIUM, tab: str | None = None, optimize: bool = True,
+               timeout_s: float = 120.0, chromium: str = CHROMIUM, tab: str | None = None, optimize: bool = False,
                log=lambda text: None) -> Path:
     """Serve ``rrd`` in the web viewer, open it in headless Chromium and save a PNG to ``out``.
 
     ``settle_s``: how long to let the viewer load and draw after it started (a software-rendered
     page ingests a 5 MB demo recording in about 40 s on two busy cores). ``tab``: show this tab of
     the logger's blueprint instead of the recording's default. ``optimize``: serve a compacted copy
-    (``rerun rrd optimize``: far fewer chunks, so the page loads it several times faster).
+    (``rerun rrd optimize``: fewer chunks, so the page loads it faster).
     """
     rrd, out = Path(rrd).resolve(), Path(out)
     if not rrd.exists():
@@ -211,7 +220,8 @@ def screenshot(rrd: str | Path, out: str | Path, width: int = 1600, height: int 
         urls.append(f"{base}/tab.rbl")
     server = subprocess.Popen([rerun_executable(), "--serve-web", "--bind", "127.0.0.1", "--web-viewer-port",
                                str(web_port), "--port", str(grpc_port)],
-                              stdin=subprocess.DEVNULL, stdout=open(tmp / "rerun.log", "w"), stderr=subprocess.STDOUT)
+                              stdin=subprocess.DEVNULL, stdout=open(tmp / "rerun.log", "w"), stderr=subprocess.STDOUT,
+                              start_new_session=True)
     browser = None
     try:
         wait_http(f"http://127.0.0.1:{web_port}/", 30.0)
@@ -221,7 +231,7 @@ def screenshot(rrd: str | Path, out: str | Path, width: int = 1600, height: int 
                                     f"--remote-debugging-port={cdp_port}", f"--window-size={width},{height}",
                                     "about:blank"],
                                    stdin=subprocess.DEVNULL, stdout=open(tmp / "chromium.log", "w"),
-                                   stderr=subprocess.STDOUT)
+                                   stderr=subprocess.STDOUT, start_new_session=True)
         wait_http(f"http://127.0.0.1:{cdp_port}/json/version", 30.0)
         with urllib.request.urlopen(f"http://127.0.0.1:{cdp_port}/json/list", timeout=5.0) as r:
             pages = [t for t in json.load(r) if t.get("type") == "page"]
@@ -276,13 +286,14 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--tab", help="show this tab of the logger's blueprint (Closed loop, Clarke, Plan, Services, Setup)")
     p.add_argument("--thumb", type=int, metavar="W", help="also scale the PNG down to W pixels wide (in place)")
     p.add_argument("--chromium", default=CHROMIUM)
-    p.add_argument("--no-optimize", action="store_true", help="serve the file as it is (not compacted)")
+    p.add_argument("--optimize", action="store_true",
+                   help="serve a compacted copy (rerun rrd optimize): fewer chunks, loads faster")
     args = p.parse_args(argv)
     if not Path(args.chromium).exists():
         print(f"{args.chromium} not found: install Debian's chromium (apt-get install chromium)", file=sys.stderr)
         return 2
     out = screenshot(args.rrd, args.out, args.width, args.height, args.settle, chromium=args.chromium, tab=args.tab,
-                     optimize=not args.no_optimize,
+                     optimize=args.optimize,
                      log=lambda text: print(text, file=sys.stderr))
     if args.thumb:
         thumbnail(out, out, args.thumb)
