@@ -198,6 +198,11 @@ class ControllerCore:
                 "limited_ticks": self.limited_ticks, "external_age_s": age}
 
 
+CLOCK_LEAD_TICKS = 2
+"""A measurement may arrive this many ticks ahead of the clock message (they travel separately);
+one further ahead is forged or from another run, and would otherwise make every real tick stale."""
+
+
 class ControllerService:
     """The loop: route inbox events to the core, act once per tick, publish."""
 
@@ -214,6 +219,7 @@ class ControllerService:
         node.subscribe(keys.external_setpoint(k), "external", depth=4)
         node.subscribe(keys.source(k), "source", depth=4)
         self.lockstep: bool | None = None  # unknown until the first Tick
+        self.clock_seq = -1  # newest tick seen on the clock
         self.pending: msg.Clarke | None = None
         self.pending_since = 0.0
         self.last_tick = -1
@@ -223,11 +229,14 @@ class ControllerService:
         node, core = self.node, self.core
         if ev.tag == "clock":
             tick = node.decode(ev, msg.Tick)
-            if tick is not None:
-                self.lockstep = tick.lockstep
+            if tick is not None and tick.seq >= self.clock_seq:
+                self.lockstep, self.clock_seq = tick.lockstep, tick.seq
         elif ev.tag == "measured":
             m = node.decode(ev, msg.Clarke)
             if m is None:
+                return
+            if self.clock_seq >= 0 and m.seq > self.clock_seq + CLOCK_LEAD_TICKS:
+                node.reject(ev.key, f"seq: {m.seq} is ahead of the clock (tick {self.clock_seq})", m.seq)
                 return
             if m.seq == self.last_tick and self.last_payloads:  # the sim re-sent this tick
                 self.joints_pub.put_raw(self.last_payloads[0])
