@@ -22,7 +22,7 @@ from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Sequence
 
-from common.bus import BusSettings, Node, alive_services, service_id
+from common.bus import Node, alive_services, service_id
 from common.config import ConfigError
 from services.base import load, service_parser
 

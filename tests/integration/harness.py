@@ -7,6 +7,7 @@ teardown stops every process with SIGTERM and checks that it exited 0 (no proces
 
 from __future__ import annotations
 
+import contextlib
 import json
 import signal
 import subprocess
@@ -79,23 +80,32 @@ class Services:
         return "\n".join(f.read_text() for f in sorted(self.log_dir.glob(f"{name_prefix}*.log")))
 
 
-@pytest.fixture
-def endpoint(tmp_path: Path):
-    """A real ``clarkeflow router`` on a free loopback port; yields its endpoint."""
+@contextlib.contextmanager
+def router(log_dir: Path):
+    """A real ``clarkeflow router`` on a free loopback port; yields its endpoint, stops it (exit 0)."""
     ep = f"tcp/127.0.0.1:{free_port()}"
-    log = open(tmp_path / "router.log", "w")
+    log = open(log_dir / "router.log", "w")
     p = subprocess.Popen([sys.executable, "-m", "services.cli", "router", "--config", str(DEMO_CONFIG),
                           "--listen", ep], cwd=ROOT, stdin=subprocess.DEVNULL, stdout=log, stderr=subprocess.STDOUT)
     log.close()
-    assert wait_port(ep), (tmp_path / "router.log").read_text()
-    yield ep
-    p.terminate()
     try:
-        assert p.wait(STOP_TIMEOUT_S) == 0
-    except subprocess.TimeoutExpired:
-        p.kill()
-        p.wait()
-        raise
+        assert wait_port(ep), (log_dir / "router.log").read_text()
+        yield ep
+    finally:
+        p.terminate()
+        try:
+            assert p.wait(STOP_TIMEOUT_S) == 0
+        except subprocess.TimeoutExpired:
+            p.kill()
+            p.wait()
+            raise
+
+
+@pytest.fixture
+def endpoint(tmp_path: Path):
+    """A real ``clarkeflow router`` on a free loopback port; yields its endpoint."""
+    with router(tmp_path) as ep:
+        yield ep
 
 
 @pytest.fixture

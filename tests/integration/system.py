@@ -6,12 +6,9 @@ the test's own Zenoh session, never on stdout.
 
 from __future__ import annotations
 
-import contextlib
 import os
 import subprocess
-import sys
 import threading
-from pathlib import Path
 
 import numpy as np
 import zenoh
@@ -20,9 +17,8 @@ from common import messages as msg
 from common.bus import BusSettings, Keys, zenoh_config
 from common.clarke import residual
 from common.config import load_config
-from services.demo import free_port, wait_port
 from services.monitor import Recorder
-from tests.integration.harness import DEMO_CONFIG, ROOT, STOP_TIMEOUT_S, Services, wait_until
+from tests.integration.harness import DEMO_CONFIG, Services, router, wait_until  # noqa: F401 (router re-exported)
 
 CONFIG = load_config(DEMO_CONFIG)
 K = CONFIG.K
@@ -46,27 +42,6 @@ STREAMS = {
     "joints/command": lambda m: m.q,
     "joints/measured": lambda m: m.q,
 }
-
-
-@contextlib.contextmanager
-def router(log_dir: Path):
-    """A real ``clarkeflow router`` on a free loopback port (for module-scoped runs)."""
-    ep = f"tcp/127.0.0.1:{free_port()}"
-    log = open(log_dir / "router.log", "w")
-    p = subprocess.Popen([sys.executable, "-m", "services.cli", "router", "--config", str(DEMO_CONFIG),
-                          "--listen", ep], cwd=ROOT, stdin=subprocess.DEVNULL, stdout=log, stderr=subprocess.STDOUT)
-    log.close()
-    try:
-        assert wait_port(ep), (log_dir / "router.log").read_text()
-        yield ep
-    finally:
-        p.terminate()
-        try:
-            assert p.wait(STOP_TIMEOUT_S) == 0
-        except subprocess.TimeoutExpired:
-            p.kill()
-            p.wait()
-            raise
 
 
 def planner_issued(rec: Recorder) -> bool:
