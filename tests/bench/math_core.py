@@ -153,7 +153,6 @@ def run(quick: bool = False) -> dict:
             if n == 5 and b == 1:
                 out["encode_us_batch1"] = _us(te)
                 out["decode_us_batch1"] = _us(td)
-            del q, rb
     if "encode_us_batch1" not in out:  # n = 5 not in the list
         lay = layout5
         q1 = lay.decode([0.003, 0.001])

@@ -5,7 +5,8 @@
 
 Starts the chain of :mod:`tests.bench.chain` in lockstep, attaches ``py-spy record`` (raw
 collapsed stacks, on-CPU samples only, GIL-holding or not) to the sim, encoder 0, controller 0,
-the trajectory generator and the planner for ``--seconds``, and prints per process the functions
+the trajectory generator and the planner for ``--seconds`` (``--gil``: only the thread holding the
+GIL, i.e. Python work; without it waiting threads can show up as busy in ``Condition.wait``), and prints per process the functions
 with the largest self and inclusive sample share. The collapsed stacks stay in ``DIR`` (feed them
 to a flame-graph tool if you like).
 """
@@ -21,10 +22,15 @@ import tempfile
 from pathlib import Path
 
 from tests.bench.chain import run_chain
-from tests.bench.system import DEMO_CONFIG, config_copy
+from tests.bench.system import config_copy
 
-NATIVE: list[str] = []
 TARGETS = ("sim", "encoder/0", "controller/0", "trajectory", "planner")
+
+
+def _function(frame: str) -> str:
+    """``name (file:line)`` -> ``name (file)``: one entry per function, not per line."""
+    name, sep, where = frame.partition(" (")
+    return f"{name} ({where.split(':')[0].rstrip(')')})" if sep else frame
 
 
 def top_functions(collapsed: Path, limit: int = 12) -> tuple[int, list[tuple[str, float]], list[tuple[str, float]]]:
@@ -38,8 +44,7 @@ def top_functions(collapsed: Path, limit: int = 12) -> tuple[int, list[tuple[str
             continue
         c = int(count)
         total += c
-        frames = [f.split(" (")[0] + " (" + f.split(" (")[1].split(":")[0] + ")" if " (" in f else f
-                  for f in stack.split(";")]
+        frames = [_function(f) for f in stack.split(";")]
         own[frames[-1]] += c
         for f in set(frames):
             incl[f] += c
@@ -64,7 +69,7 @@ def main(argv: list[str] | None = None) -> int:
         print("py-spy is not installed (pip install py-spy)", file=sys.stderr)
         return 2
     pyspy = shutil.which("py-spy") or str(Path(sys.executable).parent / "py-spy")
-    NATIVE[:] = (["--native"] if args.native else ["--nonblocking"]) + (["--gil"] if args.gil else [])
+    flags = (["--native"] if args.native else ["--nonblocking"]) + (["--gil"] if args.gil else [])
     out = Path(args.out or tempfile.mkdtemp(prefix="bench-profile-"))
     out.mkdir(parents=True, exist_ok=True)
     cfg = config_copy(out, "profile", robot={"segments": args.segments, "n": args.n})
@@ -77,7 +82,7 @@ def main(argv: list[str] | None = None) -> int:
                 dest = out / f"{name.replace('/', '-')}.txt"
                 spied.append((name, dest, subprocess.Popen(
                     [pyspy, "record", "--pid", str(pids[name]), "--duration", str(int(args.seconds)),
-                     "--rate", str(args.rate), "--format", "raw", "--output", str(dest), *NATIVE],
+                     "--rate", str(args.rate), "--format", "raw", "--output", str(dest), *flags],
                     stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)))
 
     run = run_chain(cfg, out / "chain", lockstep=True, max_ticks=args.ticks, run_timeout_s=600, on_start=attach)

@@ -25,7 +25,7 @@ import tempfile
 from pathlib import Path
 
 from tests.bench.chain import run_chain
-from tests.bench.system import DEMO_CONFIG, config_copy, summary
+from tests.bench.system import config_copy, summary
 
 RATES_HZ = (100, 500)
 SEGMENTS = 4
