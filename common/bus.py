@@ -335,12 +335,15 @@ class Node:
     service : the service name (``sim``, ``controller``, ...).
     settings : where to connect; ``settings.robot`` names the key tree.
     segment : the segment index for per-segment services, else None.
-    watch_peers : run a :class:`common.health.PeerHealth` watcher; dead and frozen peers then
-        appear in this node's Status ``detail["peers"]`` (published at once on every change).
+    watch_peers : the peers to watch with a :class:`common.health.PeerHealth` (instance names or
+        patterns such as ``"controller/*"``; services pass the peers they depend on), ``True`` for
+        every service, ``False`` for none. Dead and frozen peers appear in this node's Status
+        ``detail["peers"]`` (published at once on every change).
     """
 
     def __init__(self, service: str, settings: BusSettings, segment: int | None = None,
-                 status_hz: float = STATUS_HZ, handle_signals: bool = True, watch_peers: bool = True) -> None:
+                 status_hz: float = STATUS_HZ, handle_signals: bool = True,
+                 watch_peers: bool | Sequence[str] = True) -> None:
         self.service = service
         self.segment = segment
         self.name = service_id(service, segment)
@@ -376,9 +379,10 @@ class Node:
         self.rejected = 0
         self._status_now = threading.Event()
         self.health: PeerHealth | None = None
-        if watch_peers:
+        if watch_peers is not False:
             self.health = PeerHealth(self.session, self.keys.root, self.name,
-                                     settings.heartbeat_timeout_s, self._on_peer_change)
+                                     settings.heartbeat_timeout_s, self._on_peer_change,
+                                     peers=None if watch_peers is True else tuple(watch_peers))
         self._start_thread(self._heartbeat, "heartbeat")
 
     # ---- lifecycle

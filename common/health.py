@@ -22,7 +22,7 @@ import collections
 import threading
 import time
 from dataclasses import dataclass
-from typing import Any, Callable
+from typing import Any, Callable, Sequence
 
 import msgpack
 import zenoh
@@ -80,11 +80,15 @@ class PeerHealth:
     self_name : this process's own instance name (ignored as a peer), or None.
     timeout_s : heartbeat timeout, s (> 0).
     on_change : called with each :class:`HealthEvent` (from a Zenoh or the checker thread).
+    peers : instance names or key patterns to watch (``"sim"``, ``"encoder/2"``, ``"controller/*"``);
+        None watches every service. A service watches the peers it depends on, so the heartbeat
+        traffic each process receives grows with its inputs, not with the square of the process count.
     """
 
     def __init__(self, session: zenoh.Session, root: str, self_name: str | None = None,
                  timeout_s: float = HEARTBEAT_TIMEOUT_S,
-                 on_change: Callable[[HealthEvent], None] | None = None) -> None:
+                 on_change: Callable[[HealthEvent], None] | None = None,
+                 peers: Sequence[str] | None = None) -> None:
         if not timeout_s > 0:
             raise ValueError(f"timeout_s: must be > 0, got {timeout_s}")
         self.timeout_s = float(timeout_s)
@@ -96,9 +100,10 @@ class PeerHealth:
         self._stop = threading.Event()
         self._alive_prefix = f"{root}/@alive/"
         self._status_prefix = f"{root}/@status/"
-        self._status_sub = session.declare_subscriber(f"{root}/@status/**", self._on_status)
-        self._alive_sub = session.liveliness().declare_subscriber(f"{root}/@alive/**", self._on_alive,
-                                                                  history=True)
+        patterns = ["**"] if peers is None else list(peers)
+        self._subs = [session.declare_subscriber(f"{root}/@status/{p}", self._on_status) for p in patterns]
+        self._subs += [session.liveliness().declare_subscriber(f"{root}/@alive/{p}", self._on_alive, history=True)
+                       for p in patterns]
         self._thread = threading.Thread(target=self._check_loop, name="peer-health", daemon=True)
         self._thread.start()
 
@@ -188,12 +193,12 @@ class PeerHealth:
                 "events": [e.as_detail() for e in list(self.events)[-recent:]]}
 
     def close(self) -> None:
-        """Stop the checker and undeclare both subscribers (idempotent)."""
+        """Stop the checker and undeclare the subscribers (idempotent)."""
         if self._stop.is_set():
             return
         self._stop.set()
         self._thread.join(timeout=1.0)
-        for sub in (self._alive_sub, self._status_sub):
+        for sub in self._subs:
             try:
                 sub.undeclare()
             except zenoh.ZError:

@@ -302,6 +302,7 @@ class ControllerService:
 def main(argv: list[str], prog: str = "clarkeflow controller") -> int:
     p = service_parser(prog, __doc__.splitlines()[0], segment=True)
     args, config, settings = load(p, argv)
-    with Node("controller", settings, segment=args.segment) as node:
+    with Node("controller", settings, segment=args.segment,
+              watch_peers=("sim", f"encoder/{args.segment}", "trajectory", f"external/{args.segment}")) as node:
         ControllerService(node, config, args.segment).run()
     return 0

@@ -138,7 +138,7 @@ def run_demo(config_path: str, out: Path, lockstep: bool, seed: int | None, move
             raise RuntimeError(f"the router did not come up on {endpoint} (see {log_path})")
         with Recorder(endpoint, config.robot) as rec, \
                 Node("demo", BusSettings(mode="client", connect=(endpoint,), robot=config.robot),
-                     handle_signals=True) as node:
+                     handle_signals=True, watch_peers=False) as node:
             start_logger_first(sup, node, log_path, planner_ready=lambda: first_goals_out(rec))
             missing = sup.wait_alive(node, timeout=60.0)
             if missing:

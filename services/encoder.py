@@ -72,6 +72,6 @@ def main(argv: list[str], prog: str = "clarkeflow encoder") -> int:
     if args.external:
         from services import external_encoder
         return external_encoder.run_from_args(args, config, settings)
-    with Node("encoder", settings, segment=args.segment) as node:
+    with Node("encoder", settings, segment=args.segment, watch_peers=("sim", f"controller/{args.segment}")) as node:
         run(node, config.segments[args.segment].layout(), args.segment)
     return 0

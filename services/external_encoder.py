@@ -338,7 +338,7 @@ def run_from_args(args, config: Config, settings: BusSettings) -> int:
     core = ExternalEncoderCore(config.segments[k].layout(), tolerance_m=ext.tolerance_m, phi_max=ext.phi_max,
                                window_s=ext.velocity_window_s, d_ref=ext.d_ref or None,
                                config_layout=config_layout)
-    with Node("external", settings, segment=k) as node:
+    with Node("external", settings, segment=k, watch_peers=(f"controller/{k}",)) as node:
         where = (f"[external] psi/d (n = {config_layout.n}) unless a message carries its own"
                  if config_layout is not None else "each message's layout")
         node.log(f"encoding external joint streams for segment {k}; robot A's layout: {where}")

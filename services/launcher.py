@@ -182,7 +182,8 @@ class Supervisor:
         self.procs = [Proc(s) for s in specs]
         self.config_path, self.robot = config_path, robot
         self.log = log or (lambda text: print(f"[up] {text}", file=sys.stderr, flush=True))
-        self.env = {**os.environ, **(env or {})}
+        # tiny matrix products on a few cores: BLAS threads only contend with the other services
+        self.env = {"OPENBLAS_NUM_THREADS": "1", "OMP_NUM_THREADS": "1", **os.environ, **(env or {})}
         self.stdout = stdout
         self.stopping = False
 

@@ -18,13 +18,17 @@ from common import messages as msg
 from common.bus import BusSettings, Keys, key_kind, message_type, zenoh_config
 
 
+CHANNEL_DEPTH = 1 << 17
+"""Samples a subscription holds before Zenoh's receive thread waits for the drainer."""
+
+
 class Recorder:
     """Records messages per (kind, segment); a context manager that closes its session.
 
-    The Zenoh callback only stores the raw payload (Status is decoded at once, for
-    :meth:`latest_status`); everything else is decoded on first access. A light callback keeps
-    the recorder's GIL share small, so a busy lockstep run (about 10^4 messages/s) is recorded
-    without the transport dropping samples on the way to this session.
+    A drainer thread takes samples from FIFO channels and only stores the raw payload (Status is
+    decoded at once, for :meth:`latest_status`); everything else is decoded on first access. This
+    keeps the recorder's GIL share small, so a busy lockstep run (about 10^4 messages/s) is
+    recorded without the transport dropping samples on the way to this session.
     """
 
     def __init__(self, endpoint: str, robot: str = "demo", mode: str = "client") -> None:
@@ -38,8 +42,26 @@ class Recorder:
         self.count = 0
         self.last_at = time.monotonic()
         self.status: dict[tuple[str, int | None], msg.Status] = {}
-        self._subs = [self.session.declare_subscriber(k, self._on_sample)
+        # FIFO channels drained by one thread (as the logger does): Zenoh's receive path only
+        # enqueues, so a busy Python side does not make the transport drop samples.
+        self._subs = [self.session.declare_subscriber(k, zenoh.handlers.FifoChannel(CHANNEL_DEPTH))
                       for k in (f"{self.keys.root}/**", self.keys.status(), self.keys.errors())]
+        self._stop = threading.Event()
+        self._drainer = threading.Thread(target=self._drain, name="recorder", daemon=True)
+        self._drainer.start()
+
+    def _drain(self) -> None:
+        while not self._stop.is_set():
+            got = 0
+            for sub in self._subs:
+                try:
+                    while (sample := sub.try_recv()) is not None:
+                        self._on_sample(sample)
+                        got += 1
+                except zenoh.ZError:
+                    return  # session closed
+            if not got:
+                self._stop.wait(0.002)
 
     def _on_sample(self, sample: zenoh.Sample) -> None:
         if sample.kind != zenoh.SampleKind.PUT:
@@ -123,6 +145,8 @@ class Recorder:
 
     def close(self) -> None:
         if not self.session.is_closed():
+            self._stop.set()
+            self._drainer.join(timeout=2.0)
             for s in self._subs:
                 s.undeclare()
             self.session.close()

@@ -146,6 +146,6 @@ def main(argv: list[str], prog: str = "clarkeflow planner") -> int:
     moves = config.planner.moves if args.moves is None else args.moves
     if moves < 0:
         p.exit(2, f"{prog}: --moves {moves} must be >= 0\n")
-    with Node("planner", settings) as node:
+    with Node("planner", settings, watch_peers=("trajectory",)) as node:
         run(node, config, seed, moves)
     return 0

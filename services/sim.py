@@ -368,7 +368,7 @@ def main(argv: list[str], prog: str = "clarkeflow sim") -> int:
     p.add_argument("--lockstep", action="store_true", help="step only when every command of the tick is in")
     p.add_argument("--max-ticks", type=int, default=0, help="stop after this many ticks (0 = run until stopped)")
     args, config, settings = load(p, argv)
-    with Node("sim", settings) as node:
+    with Node("sim", settings, watch_peers=("controller/*", "encoder/*")) as node:
         node.detail["mode"] = "lockstep" if args.lockstep else "realtime"
         Sim(node, config, args.lockstep, args.max_ticks).run()
         while node.running and args.max_ticks:

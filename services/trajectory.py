@@ -181,6 +181,6 @@ def run(node: Node, config: Config) -> None:
 def main(argv: list[str], prog: str = "clarkeflow trajectory") -> int:
     p = service_parser(prog, __doc__.splitlines()[0])
     args, config, settings = load(p, argv)
-    with Node("trajectory", settings) as node:
+    with Node("trajectory", settings, watch_peers=("sim", "planner", "controller/*")) as node:
         run(node, config)
     return 0
