@@ -101,11 +101,15 @@ class FaultRun:
     """A supervised lockstep system plus the observers; a context manager that stops everything."""
 
     def __init__(self, endpoint: str, tmp_path: Path, backoff_s: float = 0.2,
-                 sim_args: tuple[str, ...] = (), moves: int = 1) -> None:
+                 sim_args: tuple[str, ...] = (), moves: int = 1, rrd: Path | None = None) -> None:
         self.endpoint = endpoint
         self.log_path = tmp_path / "supervised.log"
         self._log = open(self.log_path, "w")
-        self.sup = Supervisor(system_specs(endpoint, backoff_s, sim_args, moves), str(DEMO_CONFIG),
+        specs = system_specs(endpoint, backoff_s, sim_args, moves)
+        if rrd is not None:  # a logger, started (and alive) before the rest, like `clarkeflow demo`
+            specs.insert(0, ProcessSpec("logger", None, args=("--rrd", str(rrd)), connect=(endpoint,),
+                                        restart="never"))
+        self.sup = Supervisor(specs, str(DEMO_CONFIG),
                               log=lambda text: (self._log.write(f"[up] {text}\n"), self._log.flush()),
                               stdout=self._log, env={"PYTHONPATH": str(ROOT)})
         self.rec = Recorder(endpoint)
@@ -121,7 +125,15 @@ class FaultRun:
         cwd = os.getcwd()
         os.chdir(ROOT)
         try:
-            self.sup.start_all()
+            first = [p for p in self.sup.procs if p.spec.service == "logger"]
+            for p in first:
+                self.sup.start(p)
+            if first:
+                wait_until(lambda: "logger" in alive_services(self.rec.session, self.rec.keys, 0.5), 60,
+                           what="the logger alive")
+            for p in self.sup.procs:
+                if p not in first:
+                    self.sup.start(p)
         finally:
             os.chdir(cwd)
         wanted = {p.spec.alive_name for p in self.sup.procs}

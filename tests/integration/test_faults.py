@@ -26,6 +26,8 @@ import time
 
 import pytest
 
+from services.logger_read import read_recording
+
 from tests.integration.faults import DT, V_MAX, FaultRun
 from tests.integration.harness import wait_until
 
@@ -70,7 +72,8 @@ KILL_VICTIMS = ["controller/2", "encoder/1", "trajectory", "planner"]
 @pytest.mark.parametrize("victim", KILL_VICTIMS)
 def test_sigkill_mid_move_restart_and_recover(endpoint, tmp_path, victim):
     base = baseline(endpoint, tmp_path)
-    with FaultRun(endpoint, tmp_path) as run:
+    rrd = tmp_path / "run.rrd"
+    with FaultRun(endpoint, tmp_path, rrd=rrd) as run:
         run.wait_mid_move(0.3)
         ticks_before = len(run.rec.get("clock"))
         fault = run.inject(victim, signal.SIGKILL)
@@ -90,6 +93,7 @@ def test_sigkill_mid_move_restart_and_recover(endpoint, tmp_path, victim):
         steps = check_steps(run, base)
         run.check_no_crash(allowed={victim})
         assert proc.exits == [-signal.SIGKILL]
+    check_logger_has_every_tick(rrd, last)
     FIGURES[f"SIGKILL {victim}"] = dict(detected_s=round(fault.detected_s, 4), by=by,
                                         recovered_s=round(fault.recovered_s, 3), ticks=last, **steps)
 
@@ -156,3 +160,12 @@ def test_zz_print_figures():
     """Not a check: prints the figures of this module for the README (run with -s)."""
     for name, fig in FIGURES.items():
         print(f"FIGURE {name}: {fig}")
+
+
+def check_logger_has_every_tick(rrd, last_tick: int) -> None:
+    """Nothing lost: the logger's recording holds every tick the sim published, across the fault."""
+    recording = read_recording(rrd)
+    for k in range(4):
+        ticks, _, _ = recording.scalars(f"demo/seg/{k}/joints/measured")
+        missing = set(range(last_tick + 1)) - set(ticks.tolist())
+        assert not missing, f"segment {k}: the recording lacks ticks {sorted(missing)[:10]}"
