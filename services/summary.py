@@ -8,7 +8,8 @@ Definitions (all in SI units; joint values from decoding Clarke setpoints with t
   over 0.1 s removes the zero-mean measurement noise, so this is the tracking error, not the noise.
 - ``final_error_joint``: the same in joint space, inf-norm over joints (m).
 - ``rmse_tracking_clarke``: RMS over all ticks of |rho_d - rho_m| (m), noise included.
-- ``max_constraint_residual``: max over every joint command of its distance from the manifold (m).
+- ``max_constraint_residual``: max over every joint command of the run (up to the last move's end plus
+  ``settle_s``, like every other figure) of its distance from the manifold (m).
 - ``t_end``: sim time of the first tick at rest after the last plan's motion (the tick after the
   last setpoint with nonzero velocity); ``synchronised_end`` checks that every moving segment's
   ``t_end`` is the same and lies within one tick after the plan's ``t0 + T``.
@@ -46,7 +47,7 @@ def segment_figures(rec, config: Config, k: int) -> dict:
     setpoints = _by_seq(m for m in rec.get("setpoint", k) if m.t <= end)
     measured = _by_seq(rec.get("measured", k))
     jmeasured = _by_seq(rec.get("joints/measured", k))
-    commands = rec.get("joints/command", k)
+    commands = list(_by_seq(m for m in rec.get("joints/command", k) if m.t <= end).values())
     plans = rec.get("plan")
     ticks = sorted(set(setpoints) & set(measured))
     out = {"segment": k, "n": layout.n, "ticks": len(ticks)}

@@ -208,8 +208,7 @@ def test_non_finite_vector_entry_is_rejected(name, field, length, bad):
 @pytest.mark.parametrize("name", sorted(EXAMPLES))
 @pytest.mark.parametrize("bad", [math.nan, math.inf])
 def test_non_finite_time_is_rejected(name, bad):
-    if name == "Source":
-        pytest.skip("t is optional on Source")
+    """Also on Source, whose ``t`` is optional: given, it must be finite."""
     with pytest.raises(MessageError, match="t: must be finite"):
         decode(msg.MESSAGE_TYPES[name], pack({**wire(name), "t": bad}))
 
