@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import shutil
 import socket
 import subprocess
 import sys
@@ -148,6 +149,7 @@ def run_demo(config_path: str, out: Path, lockstep: bool, seed: int | None, move
             node.set_state("running")
             deadline = time.monotonic() + timeout_s
             last_line = 0.0
+            live = sys.stderr.isatty()  # one updating line on a terminal, a line every 2 s in a log
             while node.running:
                 sup.poll()
                 status = rec.latest_status("planner")
@@ -155,12 +157,13 @@ def run_demo(config_path: str, out: Path, lockstep: bool, seed: int | None, move
                     break
                 if time.monotonic() > deadline:
                     raise RuntimeError(f"demo did not finish within {timeout_s} s (see {log_path})")
-                if not quiet and time.monotonic() - last_line > 0.5:
-                    print("\r" + progress(rec, config, t_start), end="", file=sys.stderr, flush=True)
+                if not quiet and time.monotonic() - last_line > (0.5 if live else 2.0):
+                    print(("\r" if live else "") + progress(rec, config, t_start), end="" if live else "\n",
+                          file=sys.stderr, flush=True)
                     last_line = time.monotonic()
                 time.sleep(0.05)
             if not quiet:
-                print("\r" + progress(rec, config, t_start), file=sys.stderr, flush=True)
+                print(("\r" if live else "") + progress(rec, config, t_start), file=sys.stderr, flush=True)
             sim_status = rec.latest_status("sim")
             sup.stop_all(order=("sim", "planner", "trajectory"))
             rec.wait_quiet(0.3, timeout=5.0)
@@ -209,7 +212,8 @@ def print_summary(summary: dict, out: Path) -> None:
         print(f"  failed checks: {', '.join(failed)}")
     print(f"  summary: {out / 'summary.json'}")
     if "recording" in summary:
-        print(f"  recording: {summary['recording']}   (view it with: rerun {summary['recording']})")
+        viewer = shutil.which("rerun") or str(Path(sys.executable).with_name("rerun"))
+        print(f"  recording: {summary['recording']}   (view it with: {viewer} {summary['recording']})")
 
 
 def main(argv: list[str], prog: str = "clarkeflow demo") -> int:
