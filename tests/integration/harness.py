@@ -26,7 +26,6 @@ ROOT = Path(__file__).resolve().parents[2]
 DEMO_CONFIG = ROOT / "deploy" / "demo.toml"
 STOP_TIMEOUT_S = 10.0
 
-pytestmark = pytest.mark.integration
 
 
 class Services:
