@@ -557,8 +557,11 @@ class Node:
         finally:
             done.set()
 
-    def wait_latched(self, timeout: float = LATCH_QUERY_TIMEOUT_S + 1.0) -> bool:
-        """Wait until every latched subscription has fetched what its publishers hold."""
+    def wait_latched(self, timeout: float = 3 * LATCH_QUERY_TIMEOUT_S + LATCH_RETRY_S + 1.0) -> bool:
+        """Wait until every latched subscription has fetched what its publishers hold.
+
+        The default covers a whole fetch (link wait, query, retry, query): a service that went on
+        before its fetch ended would act without the state it is meant to catch up on."""
         deadline = time.monotonic() + timeout
         return all(e.wait(max(0.0, deadline - time.monotonic())) for e in self._fetches)
 

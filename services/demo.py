@@ -1,10 +1,10 @@
 """``clarkeflow demo``: the paper's four-segment demonstration, end to end, on one machine.
 
 Starts an embedded Zenoh router on a free loopback port, every service of the launch descriptor
-as its own process (supervised like ``clarkeflow up``), runs ``--moves`` point-to-point moves to
-goals sampled with the seed, stops everything, writes ``DIR/summary.json`` and ``DIR/demo.rrd``
-and prints a short summary. Exit status 0 only when every check in the summary holds.
-``--lockstep`` makes the run deterministic for a seed.
+as its own process (supervised and started in order like ``clarkeflow up``), runs ``--moves``
+point-to-point moves to goals sampled with the seed, stops everything, writes
+``DIR/summary.json`` and ``DIR/demo.rrd`` and prints a short summary. Exit status 0 only when
+every check in the summary holds. ``--lockstep`` makes the run deterministic for a seed.
 """
 
 from __future__ import annotations
@@ -17,9 +17,8 @@ import subprocess
 import sys
 import time
 from pathlib import Path
-from typing import Callable
 
-from common.bus import BusSettings, Node, alive_services
+from common.bus import BusSettings, Node
 from common.config import ConfigError, default_config_path, load_config
 from services.launcher import ProcessSpec, Supervisor, default_launch_path, load_launch
 from services.monitor import Recorder
@@ -67,43 +66,6 @@ def progress(rec: Recorder, config, t_start: float) -> str:
     return f"t = {t:6.2f} s  wall {time.monotonic() - t_start:5.1f} s  {move}  {e}"
 
 
-def start_logger_first(sup: Supervisor, node: Node, log_path: Path, timeout: float = 30.0,
-                       planner_ready: Callable[[], bool] | None = None) -> None:
-    """Start the logger, wait for its liveliness token, then every other process: the recording starts at tick 0.
-
-    With ``planner_ready``, the planner comes next and the rest only once ``planner_ready()`` holds
-    (its first goal set is out): the first move then starts at tick 0 whatever the start-up timing,
-    which makes a lockstep run a function of the config and the seed.
-    """
-    loggers = [p for p in sup.procs if p.spec.service == "logger"]
-    for p in loggers:
-        sup.start(p)
-    deadline = time.monotonic() + timeout
-    while loggers and "logger" not in alive_services(node.session, node.keys, timeout=0.5):
-        sup.poll()
-        if time.monotonic() > deadline:
-            raise RuntimeError(f"the logger is not alive after {timeout} s (see {log_path})")
-        time.sleep(0.05)
-    planners = [p for p in sup.procs if p.spec.service == "planner"] if planner_ready else []
-    for p in planners:
-        sup.start(p)
-    while planners and not planner_ready():
-        sup.poll()
-        if time.monotonic() > deadline:
-            raise RuntimeError(f"the planner issued no goals within {timeout} s (see {log_path})")
-        time.sleep(0.02)
-    for p in sup.procs:
-        if p not in loggers and p not in planners:
-            sup.start(p)
-    sup.log(f"started {len(sup.procs)} processes: {', '.join(p.spec.name for p in sup.procs)}")
-
-
-def first_goals_out(rec: Recorder) -> bool:
-    """The planner's Status says its first goal set is published (latched, so nobody can miss it)."""
-    status = rec.latest_status("planner")
-    return status is not None and status.detail.get("moves_issued", 0) >= 1
-
-
 def run_demo(config_path: str, out: Path, lockstep: bool, seed: int | None, moves: int | None,
              launch_path: str, rrd: bool = True, timeout_s: float = 600.0, quiet: bool = False) -> dict:
     """Run the demo; returns the summary (also written to ``out/summary.json``)."""
@@ -140,7 +102,12 @@ def run_demo(config_path: str, out: Path, lockstep: bool, seed: int | None, move
         with Recorder(endpoint, config.robot) as rec, \
                 Node("demo", BusSettings(mode="client", connect=(endpoint,), robot=config.robot),
                      handle_signals=True, watch_peers=False) as node:
-            start_logger_first(sup, node, log_path, planner_ready=lambda: first_goals_out(rec))
+            try:  # the logger first (recording from tick 0), the planner until its first goals are out, the rest
+                started = sup.start_ordered(node)
+            except RuntimeError as e:
+                raise RuntimeError(f"{e} (see {log_path})") from None
+            if not started:
+                raise RuntimeError("interrupted while starting the services")
             missing = sup.wait_alive(node, timeout=60.0)
             if missing:
                 raise RuntimeError(f"services not alive after 60 s: {sorted(missing)} (see {log_path})")

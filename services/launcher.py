@@ -2,9 +2,12 @@
 
 Reads the launch descriptor (``deploy/launch.toml``: which services, how many encoders and
 controllers, which endpoints they connect to, restart policy), starts the entries placed on
-``--host``, waits until each one's liveliness token is up, restarts crashed processes with
-exponential back-off, and on SIGINT/SIGTERM stops them all (SIGTERM, then SIGKILL after a grace
-period). Children also get SIGTERM from the kernel if the launcher itself dies, so no orphans.
+``--host`` in stages (:data:`START_STAGES`: the logger first, so its recording starts at tick 0;
+then the planner, until its first goal set is out, so a lockstep run plans its first move at the
+tick the goals name; then the rest), waits until each one's liveliness token is up, restarts
+crashed processes with exponential back-off, and on SIGINT/SIGTERM stops them all (SIGTERM, then
+SIGKILL after a grace period). Children also get SIGTERM from the kernel if the launcher itself
+dies, so no orphans.
 """
 
 from __future__ import annotations
@@ -16,12 +19,14 @@ import shlex
 import signal
 import subprocess
 import sys
+import threading
 import time
 import tomllib
 from dataclasses import dataclass, field, replace
 from pathlib import Path
-from typing import Sequence
+from typing import Callable, Sequence
 
+from common import messages as msg
 from common.bus import Node, alive_services, service_id
 from common.config import ConfigError
 from services.base import load, service_parser
@@ -35,6 +40,9 @@ RESTART_ENV = "CLARKEFLOW_RESTART"
 MAX_BACKOFF_S = 8.0
 DEFAULTS = {"host": "local", "restart": "on-failure", "max_restarts": 5, "backoff_s": 0.5, "connect": []}
 ENTRY_KEYS = {"name", "segments", "args", "external", *DEFAULTS}
+START_STAGES = ("logger", "planner")
+"""Services started one stage after the other, each waited for (see :class:`StartGates`), before the rest."""
+START_TIMEOUT_S = 30.0
 
 
 def default_launch_path() -> Path:
@@ -174,6 +182,58 @@ class Proc:
     given_up: bool = False
 
 
+def start_stages(procs: Sequence[Proc]) -> list[tuple[str | None, list[Proc]]]:
+    """The start order: one ``(service, procs)`` stage per :data:`START_STAGES` entry present, then
+    ``(None, everything else)``; the descriptor's order is kept within a stage."""
+    stages = [(name, [p for p in procs if p.spec.service == name]) for name in START_STAGES]
+    stages = [(name, group) for name, group in stages if group]
+    rest = [p for p in procs if p.spec.service not in START_STAGES]
+    return stages + ([(None, rest)] if rest else [])
+
+
+class StartGates:
+    """When a start stage is done, seen through the launcher's own Zenoh session.
+
+    ``logger``: every logger's liveliness token is up. ``planner``: the planner's Status says its
+    first goal set is out (``detail.moves_issued >= 1``; the goals are latched, so a service started
+    afterwards cannot miss them). Subscribes at construction: create it before starting the planner.
+    """
+
+    def __init__(self, node: Node) -> None:
+        self.node = node
+        self._goals_out = threading.Event()
+
+        def on_status(sample) -> None:
+            try:
+                status = msg.decode(msg.Status, sample.payload.to_bytes())
+            except msg.MessageError:
+                return
+            if status.detail.get("moves_issued", 0) >= 1:
+                self._goals_out.set()
+
+        self._sub = node.session.declare_subscriber(node.keys.status("planner"), on_status)
+
+    def ready(self, stage: str, procs: Sequence[Proc]) -> bool:
+        if stage == "logger":
+            wanted = {p.spec.alive_name for p in procs}
+            return wanted <= alive_services(self.node.session, self.node.keys, timeout=0.5)
+        if stage == "planner":
+            return self._goals_out.is_set()
+        raise ValueError(f"no start gate for {stage!r}")
+
+    def close(self) -> None:
+        self._sub.undeclare()
+
+    def __enter__(self) -> "StartGates":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
+STAGE_READY = {"logger": "the liveliness token is up", "planner": "the first goal set is out"}
+
+
 class Supervisor:
     """Starts, watches, restarts and stops a set of service processes."""
 
@@ -196,9 +256,46 @@ class Supervisor:
         proc.pids.append(proc.popen.pid)
 
     def start_all(self) -> None:
+        """Start every process at once (no order: see :meth:`start_ordered`)."""
         for proc in self.procs:
             self.start(proc)
         self.log(f"started {len(self.procs)} processes: {', '.join(p.spec.name for p in self.procs)}")
+
+    def start_ordered(self, node: Node, timeout: float = START_TIMEOUT_S) -> bool:
+        """Start in :func:`start_stages` order, gated by :class:`StartGates` on ``node``'s session:
+        the loggers (until alive), the planner (until its first goal set is out), then the rest.
+
+        Raises RuntimeError when a stage is not ready within ``timeout`` s (each) or its process
+        exits for good; returns False (the rest not started) when ``node`` is stopped meanwhile.
+        """
+        with StartGates(node) as gates:
+            return self.start_in_stages(gates.ready, timeout, running=lambda: node.running)
+
+    def start_in_stages(self, ready: Callable[[str, list[Proc]], bool], timeout: float = START_TIMEOUT_S,
+                        running: Callable[[], bool] = lambda: True) -> bool:
+        """:meth:`start_ordered` with the gate ``ready(stage, procs)`` given (tests pass their own)."""
+        for stage, procs in start_stages(self.procs):
+            for proc in procs:
+                self.start(proc)
+            if stage is None:
+                break
+            names = ", ".join(p.spec.name for p in procs)
+            self.log(f"started {names}; the next once {STAGE_READY[stage]}")
+            deadline = time.monotonic() + timeout
+            while not ready(stage, procs):
+                self.poll()
+                if not running():
+                    return False
+                dead = [p.spec.name for p in procs if p.given_up]
+                if dead:
+                    raise RuntimeError(f"{', '.join(dead)} exited and is not restarted before "
+                                       f"{STAGE_READY[stage]}: the rest not started")
+                if time.monotonic() > deadline:
+                    raise RuntimeError(f"{names}: not ready after {timeout:g} s (waiting until "
+                                       f"{STAGE_READY[stage]}): the rest not started")
+                time.sleep(0.02)
+        self.log(f"started {len(self.procs)} processes: {', '.join(p.spec.name for p in self.procs)}")
+        return True
 
     def wait_alive(self, node: Node, timeout: float) -> set[str]:
         """Wait until every process's liveliness token is up; the names still missing."""
@@ -291,13 +388,17 @@ def main(argv: list[str], prog: str = "clarkeflow up") -> int:
     p.add_argument("--host", default="local", help="start the entries placed on this host")
     p.add_argument("--check", action="store_true", help="validate the config and descriptor, start nothing")
     p.add_argument("--lockstep", action="store_true", help="start the sim in lockstep mode")
+    p.add_argument("--seed", type=int, help="passed on to the planner (overrides the descriptor's args)")
+    p.add_argument("--moves", type=int, help="passed on to the planner (overrides the descriptor's args)")
     args, config, settings = load(p, argv)
     try:
         specs = [s for s in load_launch(args.launch, config.K) if s.host == args.host]
     except ConfigError as e:
         p.exit(2, f"{prog}: {e}\n")
     connect = tuple(args.connect or ())
-    specs = [_with(s, connect, args.lockstep, args.mode) for s in specs]
+    planner_args = (("--seed", str(args.seed)) if args.seed is not None else ()) + \
+        (("--moves", str(args.moves)) if args.moves is not None else ())
+    specs = [_with(s, connect, args.lockstep, args.mode, planner_args) for s in specs]
     if args.check:  # one line per process, as a user would type it
         from services.cli import COMMANDS
         absent = sorted({s.service for s in specs if importlib.util.find_spec(COMMANDS[s.service][0]) is None})
@@ -309,27 +410,33 @@ def main(argv: list[str], prog: str = "clarkeflow up") -> int:
               f"{args.host!r}", file=sys.stderr)
         return 0
     sup = Supervisor(specs, args.config, args.robot)
+    failed = False
     with Node("launcher", settings) as node:
-        sup.start_all()
-        missing = sup.wait_alive(node, timeout=30.0)
-        if missing:
-            sup.log(f"not alive after 30 s: {sorted(missing)}")
-        else:
-            sup.log("all services alive")
-        node.set_state("running")
-        while node.running:
-            sup.poll()
-            node.detail["processes"] = [{"name": pr.spec.name, "pid": pr.popen.pid if pr.popen else None,
-                                         "restarts": pr.restarts} for pr in sup.procs]
-            node.stop_event.wait(0.1)
+        try:
+            started = sup.start_ordered(node)
+        except RuntimeError as e:
+            sup.log(str(e))
+            node.set_state("failed")
+            started, failed = False, True
+        if started:
+            missing = sup.wait_alive(node, timeout=30.0)
+            sup.log(f"not alive after 30 s: {sorted(missing)}" if missing else "all services alive")
+            node.set_state("running")
+            while node.running:
+                sup.poll()
+                node.detail["processes"] = [{"name": pr.spec.name, "pid": pr.popen.pid if pr.popen else None,
+                                             "restarts": pr.restarts} for pr in sup.procs]
+                node.stop_event.wait(0.1)
         sup.log("stopping")
         sup.stop_all(order=("planner", "trajectory"))
     bad = [r for r in sup.report() if r["exit"] not in (0, None)]
-    return 1 if bad else 0
+    return 1 if bad or failed else 0
 
 
-def _with(spec: ProcessSpec, connect: tuple[str, ...], lockstep: bool, mode: str | None) -> ProcessSpec:
-    """The spec with the launcher's own --connect/--mode/--lockstep passed on."""
+def _with(spec: ProcessSpec, connect: tuple[str, ...], lockstep: bool, mode: str | None,
+          planner_args: tuple[str, ...] = ()) -> ProcessSpec:
+    """The spec with the launcher's own --connect/--mode/--lockstep (and --seed/--moves) passed on."""
     args = spec.args + (("--lockstep",) if lockstep and spec.service == "sim" else ())
+    args += planner_args if spec.service == "planner" else ()
     args += ("--mode", mode) if mode else ()
     return replace(spec, connect=spec.connect or connect, args=args)

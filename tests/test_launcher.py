@@ -267,3 +267,83 @@ def test_deploy_launch_toml_parses_as_toml():
     raw = tomllib.loads(LAUNCH.read_text())
     assert set(raw) <= {"defaults", "service"}
     assert launcher.SERVICES
+
+
+# ---------------------------------------------------------------- start order (logger, planner, the rest)
+
+def test_start_stages_logger_then_planner_then_the_rest():
+    specs = parse_launch(entries({"name": "sim"}, {"name": "encoder"}, {"name": "planner"},
+                                 {"name": "trajectory"}, {"name": "logger"}), 2)
+    stages = launcher.start_stages([launcher.Proc(s) for s in specs])
+    assert [(stage, [p.spec.name for p in procs]) for stage, procs in stages] == [
+        ("logger", ["logger"]), ("planner", ["planner"]),
+        (None, ["sim", "encoder/0", "encoder/1", "trajectory"])]
+    no_gates = launcher.start_stages([launcher.Proc(s) for s in parse_launch(entries({"name": "sim"}), 2)])
+    assert [(stage, [p.spec.name for p in procs]) for stage, procs in no_gates] == [(None, ["sim"])]
+    assert launcher.start_stages([]) == []
+
+
+def ordered_supervisor(planner_script=SLEEP_TERM_0, **planner_kw):
+    return Supervisor([fake("sim", SLEEP_TERM_0), fake("planner", planner_script, **planner_kw),
+                       fake("trajectory", SLEEP_TERM_0), fake("logger", SLEEP_TERM_0)],
+                      "unused.toml", log=lambda text: None)
+
+
+def started(sup):
+    return {p.spec.service for p in sup.procs if p.pids}
+
+
+def test_start_in_stages_waits_for_each_gate_before_the_next():
+    sup = ordered_supervisor()
+    seen = []
+
+    def ready(stage, procs):
+        seen.append((stage, started(sup)))
+        return sum(s == stage for s, _ in seen) >= 3  # ready on the third look
+
+    try:
+        assert sup.start_in_stages(ready, timeout=10.0) is True
+        assert seen == [("logger", {"logger"})] * 3 + [("planner", {"logger", "planner"})] * 3
+        assert started(sup) == {"sim", "planner", "trajectory", "logger"}
+    finally:
+        sup.stop_all(grace_s=2.0)
+
+
+def test_start_in_stages_times_out_with_a_clear_error_and_starts_nothing_more():
+    sup = ordered_supervisor()
+    try:
+        with pytest.raises(RuntimeError, match=r"planner: not ready after 0.2 s \(waiting until the first goal set "
+                                               r"is out\): the rest not started"):
+            sup.start_in_stages(lambda stage, procs: stage == "logger", timeout=0.2)
+        assert started(sup) == {"logger", "planner"}
+    finally:
+        sup.stop_all(grace_s=2.0)
+
+
+def test_start_in_stages_fails_fast_when_a_gated_process_exits_for_good():
+    sup = ordered_supervisor("import sys; sys.exit(4)", restart="never")
+    t0 = time.monotonic()
+    try:
+        with pytest.raises(RuntimeError, match="planner exited and is not restarted before the first goal set"):
+            sup.start_in_stages(lambda stage, procs: stage == "logger", timeout=30.0)
+        assert time.monotonic() - t0 < 15.0 and started(sup) == {"logger", "planner"}
+    finally:
+        sup.stop_all(grace_s=2.0)
+    assert sup.procs[1].exits == [4]
+
+
+def test_start_in_stages_stops_waiting_when_the_launcher_is_stopped():
+    sup = ordered_supervisor()
+    try:
+        assert sup.start_in_stages(lambda stage, procs: False, timeout=30.0, running=lambda: False) is False
+        assert started(sup) == {"logger"}
+    finally:
+        sup.stop_all(grace_s=2.0)
+
+
+def test_up_passes_seed_and_moves_on_to_the_planner(tmp_path):
+    lt = write_launch(tmp_path, '[[service]]\nname = "sim"\n[[service]]\nname = "planner"\nargs = ["--moves", "2"]\n')
+    r = run_check("--launch", str(lt), "--seed", "7", "--moves", "1")
+    assert r.returncode == 0, r.stderr
+    assert r.stdout.splitlines() == [f"clarkeflow sim --config {DEMO}",
+                                     f"clarkeflow planner --config {DEMO} --moves 2 --seed 7 --moves 1"]

@@ -369,3 +369,39 @@ def test_up_runs_the_chain_and_stops_it_cleanly(services, recorder, endpoint, tm
     recorder.wait_quiet(0.3, timeout=5.0)
     assert not recorder.invalid
     check_run(recorder)
+
+
+def up_lockstep_run(d: Path, seed: int) -> dict:
+    """One ``clarkeflow up --lockstep --seed S --moves 1`` run (logger included) on its own router."""
+    d.mkdir()
+    launch = d / "launch.toml"
+    launch.write_text("\n".join(f'[[service]]\nname = "{n}"' for n in
+                                ("sim", "encoder", "controller", "trajectory", "planner")) +
+                      f'\n[[service]]\nname = "logger"\nargs = ["--rrd", "{d / "up.rrd"}"]\n')
+    with router(d) as ep, Recorder(ep) as rec:
+        s = Services(ep, d)
+        try:
+            up = s.start("up", "--lockstep", "--launch", str(launch), "--seed", str(seed), "--moves", "1")
+            wait_until(lambda: planner_done(rec), RUN_TIMEOUT_S, what="planner done")
+            assert up.poll() is None
+        finally:
+            stop_and_check_all(s, ep)
+        rec.wait_quiet(0.3, timeout=5.0)
+        assert not rec.invalid
+        check_run(rec)
+        log = s.log("up")
+        order = [log.index(f"[up] started {what}") for what in ("logger;", "planner;", f"{2 * K + 4} processes")]
+        assert order == sorted(order), log
+        return {"streams": streams(rec, run_end(rec)), "plans": rec.get("plan"),
+                "goals": [rec.get("goal", k)[-1] for k in range(K)]}
+
+
+def test_up_lockstep_is_deterministic(tmp_path):
+    """``clarkeflow up`` starts the logger, then the planner until its goals are out, then the chain:
+    two lockstep runs with one seed plan the move at tick 0 and agree bit for bit on every tick."""
+    a, b = (up_lockstep_run(tmp_path / name, seed=4) for name in ("a", "b"))
+    for run in (a, b):
+        assert [(p.goal_seq, p.t0) for p in run["plans"]] == [(1, 0.0)], run["plans"]
+    assert [g.rho for g in a["goals"]] == [g.rho for g in b["goals"]]
+    end = a["plans"][-1].t_end + CONFIG.planner.settle_s
+    assert assert_same_streams(a["streams"], b["streams"], end, "two clarkeflow up --lockstep runs") > 0
