@@ -18,6 +18,14 @@ from common.bus import BusSettings, zenoh_config
 from common.config import ConfigError, default_config_path, load_config
 
 
+WAIT_BEFORE_DROP_KEY = "transport/link/tx/queue/congestion_control/drop/wait_before_drop"
+ROUTER_WAIT_BEFORE_DROP_US = 20_000
+"""How long the router waits for room in a link's queue before dropping a sample (µs; Zenoh's
+default is 1000). On one machine the services link directly, so the router carries only observers
+(recorders, viewers, clients) and other machines' traffic: a client that stalls for a few ms on a
+loaded core then loses nothing, and nobody's control loop waits on it."""
+
+
 def main(argv: list[str], prog: str = "clarkeflow router") -> int:
     p = argparse.ArgumentParser(prog=prog, description=__doc__.splitlines()[0])
     p.add_argument("--config", default=str(default_config_path()), help="system configuration TOML")
@@ -38,8 +46,11 @@ def main(argv: list[str], prog: str = "clarkeflow router") -> int:
     stop = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())
+    conf = zenoh_config(settings)
+    if not args.zenoh_config:
+        conf.insert_json5(WAIT_BEFORE_DROP_KEY, str(ROUTER_WAIT_BEFORE_DROP_US))
     try:
-        session = zenoh.open(zenoh_config(settings))
+        session = zenoh.open(conf)
     except zenoh.ZError as e:
         print(f"[router] cannot open router on {list(listen)}: {e}", file=sys.stderr)
         return 1

@@ -9,6 +9,8 @@ Per tick k (sim time t_k = k dt) it publishes ``joints/measured`` for every segm
 
 - realtime: ticks on wall time every dt. A segment whose command for tick k has not arrived by
   the next tick is a missed deadline (counted, reported on Status); the sim holds its last command.
+  A command is on time iff it arrived (``Event.at``) by its tick's deadline, whichever inbox batch
+  it is drained in; a later one is a miss and is applied, as the newest command, from the next tick on.
 - lockstep (``--lockstep``): waits until every segment's command for tick k has arrived, then steps.
   A tick left unanswered for ``[sim] resend_s`` is published again (same values), so services that
   join late catch up. Deterministic for a seed.
@@ -59,6 +61,12 @@ LATENCY_SAMPLES = 100_000
 
 RESTART_ENV = "CLARKEFLOW_RESTART"
 """Set by the launcher to the restart count of the process it starts (0 or unset: first start)."""
+
+
+def on_time(arrival: float, deadline: float) -> bool:
+    """Realtime: a command counts for its tick iff it arrived (``Event.at``, s) by the tick's
+    ``deadline`` (same clock); an unknown arrival (0) counts as on time."""
+    return not arrival or arrival <= deadline
 
 
 @dataclass
@@ -158,6 +166,7 @@ class Sim:
         self.layouts = config.layouts()
         self.latencies: collections.deque[float] = collections.deque(maxlen=LATENCY_SAMPLES)
         self._published_at = 0.0
+        self._late: list = []  # realtime: commands that arrived after their tick's deadline
 
     # ---- publishing
     def publish_tick(self) -> None:
@@ -312,18 +321,30 @@ class Sim:
                 sent = time.monotonic()
         return False
 
+    def take_on_time(self, events: list, deadline: float) -> None:
+        """Take the commands that arrived by ``deadline``; keep later ones for the next tick."""
+        taken = []
+        for ev in events:
+            (taken if on_time(ev.at, deadline) else self._late).append(ev)
+        self.take_commands(taken)
+
     def run_realtime(self) -> None:
-        """Tick on wall time, starting once the whole chain has answered tick 0."""
+        """Tick on wall time, starting once the whole chain has answered tick 0.
+
+        Deadlines are on ``time.perf_counter()``, the clock of ``Event.at``."""
         if not self.handshake():
             return
-        start = time.monotonic()
+        start = time.perf_counter()
         while self.node.running and not self.done():
             deadline = start + (self.tick + 1) * self.dt
+            late, self._late = self._late, []
+            self.take_commands(late)  # arrived after the previous deadline: newest for this tick
             while self.node.running:
-                remaining = deadline - time.monotonic()
+                remaining = deadline - time.perf_counter()
                 if remaining <= 0:
                     break
-                self.take_commands(self.node.events(timeout=remaining))
+                self.take_on_time(self.node.events(timeout=remaining), deadline)
+            self.take_on_time(self.node.events(timeout=0.0), deadline)  # queued while the loop was busy
             self.account_misses()
             self.step()
             self.publish_tick()

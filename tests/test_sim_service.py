@@ -4,6 +4,7 @@ The sim's intake is driven through a stand-in for ``common.bus.Node`` that recor
 rejections, so no Zenoh session is needed.
 """
 
+import time
 from pathlib import Path
 
 import numpy as np
@@ -15,7 +16,7 @@ from common.bus import Event, Keys
 from common.clarke import JointLayout, residual
 from common.config import load_config, parse_config
 from services.encoder import RESIDUAL_TOL_M, MeasuredEncoder
-from services.sim import Plant, Sim
+from services.sim import Plant, Sim, on_time
 
 ROOT = Path(__file__).resolve().parents[1]
 CONFIG = load_config(ROOT / "deploy" / "demo.toml")
@@ -209,6 +210,63 @@ def test_realtime_deadline_misses_are_counted_per_segment():
     s.step()
     s.account_misses()
     assert s.node.missed == 5
+
+
+@pytest.mark.parametrize("arrival,deadline,expected", [
+    (9.99, 10.0, True), (10.0, 10.0, True), (10.0 + 1e-6, 10.0, False), (0.0, 10.0, True),
+])
+def test_on_time_is_decided_by_arrival_not_by_drain(arrival, deadline, expected):
+    assert on_time(arrival, deadline) is expected
+
+
+def test_realtime_a_late_command_in_an_on_time_batch_is_a_miss_applied_next_tick():
+    s = Sim(FakeNode(), CONFIG, lockstep=False)
+    s.publish_tick()
+    held = s.plant.commands[3].copy()
+    q = LAYOUT.decode([1e-3, 0.0])
+    deadline = 10.0
+    s.take_on_time([command_event(k, 0, q, at=deadline - 1e-3) for k in range(3)]
+                   + [command_event(3, 0, q, at=deadline + 1e-4)], deadline)  # one batch
+    s.account_misses()
+    assert s.node.missed == 1 and s.plant.command_seq == [0, 0, 0, -1]
+    s.step()
+    np.testing.assert_array_equal(s.plant.applied[3], held)  # tick 0 applied the held command
+    # tick 1: the late command is the newest one for segment 3, which still misses tick 1
+    late, s._late = s._late, []
+    s.take_commands(late)
+    deadline += s.dt
+    s.take_on_time([command_event(k, 1, q, at=deadline - 1e-3) for k in range(3)], deadline)
+    s.account_misses()
+    assert s.node.missed == 2 and s.plant.command_seq == [1, 1, 1, 0]
+    s.step()
+    np.testing.assert_array_equal(s.plant.applied[3], q)
+    assert s.resumes == 0 and s.node.rejected == []
+
+
+def test_run_realtime_counts_late_arrivals_as_missed():
+    """The real loop (wall time, 3 ticks of 10 ms) with a scripted inbox: on tick 1 segment 3's
+    command is in the batch but stamped after the deadline."""
+    node = FakeNode()
+    s = Sim(node, CONFIG, lockstep=False, max_ticks=3)
+    q = LAYOUT.decode([1e-3, 0.0])
+    served, applied_seq = set(), []
+
+    def events(timeout=0.1):
+        if s.tick in served:
+            time.sleep(timeout or 0.0)
+            return []
+        served.add(s.tick)
+        now = time.perf_counter()
+        return [command_event(k, s.tick, q, order=k, at=now + (1.0 if (s.tick, k) == (1, 3) else 0.0))
+                for k in range(4)]
+    node.events = events
+    step = s.step
+    s.step = lambda: (step(), applied_seq.append(s.plant.command_seq[3]))
+    s.run_realtime()
+    assert s.tick == 3 and node.missed == 1, (s.tick, node.missed)
+    # segment 3 applied tick 0's command at tick 0, still tick 0's at tick 1 (the late one not yet
+    # in), then tick 2's (the late tick-1 command was superseded within tick 2's batch)
+    assert applied_seq == [0, 0, 2]
 
 
 # ---------------------------------------------------------------- MeasuredEncoder

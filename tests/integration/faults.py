@@ -74,9 +74,9 @@ def peers_field(status: dict, field_name: str) -> list[str]:
 
 
 def system_specs(endpoint: str, backoff_s: float = 0.2, sim_args: tuple[str, ...] = (),
-                 moves: int = 1) -> list[ProcessSpec]:
+                 moves: int = 1, lockstep: bool = True) -> list[ProcessSpec]:
     common = dict(connect=(endpoint,), restart="on-failure", max_restarts=3, backoff_s=backoff_s)
-    specs = [ProcessSpec("sim", None, args=("--lockstep", *sim_args), **common)]
+    specs = [ProcessSpec("sim", None, args=(*(("--lockstep",) if lockstep else ()), *sim_args), **common)]
     for k in range(K):
         specs.append(ProcessSpec("encoder", k, **common))
         specs.append(ProcessSpec("controller", k, **common))
@@ -98,14 +98,16 @@ class Fault:
 
 
 class FaultRun:
-    """A supervised lockstep system plus the observers; a context manager that stops everything."""
+    """A supervised lockstep system (``lockstep=False``: realtime) plus the observers; a context
+    manager that stops everything."""
 
     def __init__(self, endpoint: str, tmp_path: Path, backoff_s: float = 0.2,
-                 sim_args: tuple[str, ...] = (), moves: int = 1, rrd: Path | None = None) -> None:
+                 sim_args: tuple[str, ...] = (), moves: int = 1, rrd: Path | None = None,
+                 lockstep: bool = True) -> None:
         self.endpoint = endpoint
         self.log_path = tmp_path / "supervised.log"
         self._log = open(self.log_path, "w")
-        specs = system_specs(endpoint, backoff_s, sim_args, moves)
+        specs = system_specs(endpoint, backoff_s, sim_args, moves, lockstep)
         if rrd is not None:  # a logger, started (and alive) before the rest, like `clarkeflow demo`
             specs.insert(0, ProcessSpec("logger", None, args=("--rrd", str(rrd)), connect=(endpoint,),
                                         restart="never"))
