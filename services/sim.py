@@ -387,7 +387,8 @@ class Sim:
 def main(argv: list[str], prog: str = "clarkeflow sim") -> int:
     p = service_parser(prog, __doc__.splitlines()[0])
     p.add_argument("--lockstep", action="store_true", help="step only when every command of the tick is in")
-    p.add_argument("--max-ticks", type=int, default=0, help="stop after this many ticks (0 = run until stopped)")
+    p.add_argument("--max-ticks", type=int, default=0, help="stop ticking after this many ticks and keep reporting Status "
+                        "until stopped (0 = tick until stopped)")
     args, config, settings = load(p, argv)
     with Node("sim", settings, watch_peers=("controller/*", "encoder/*")) as node:
         node.detail["mode"] = "lockstep" if args.lockstep else "realtime"
