@@ -140,8 +140,11 @@ def run(node: Node, config: Config) -> None:
     last_tick = -1
     cached: list[bytes] = []
     while node.running:
-        # a latched plan that arrived with a tick is adopted before that tick is served (restart)
-        for ev in sorted(node.events(timeout=0.2), key=lambda e: e.tag != "plan"):
+        # Within a batch: plans first (a restart adopts the latched plan before serving a tick), then
+        # goals, then ticks. At start-up the clock runs while the latched fetch is still out, so the
+        # first batch holds early ticks ahead of the fetched goals: a goal set named for tick 0 must
+        # still start at tick 0, or a lockstep run would depend on that race.
+        for ev in sorted(node.events(timeout=0.2), key=lambda e: (e.tag == "clock", e.tag != "plan")):
             if ev.tag == "plan":
                 p = node.decode(ev, msg.Plan)
                 if p is not None and core.adopt(p):
