@@ -330,11 +330,7 @@ class LogModel:
         if not rows:
             return []
         self._sp[k] = []
-        ticks = np.array([r[0] for r in rows], dtype=np.int64)
-        times = np.array([r[1] for r in rows], dtype=np.float64)
-        rho = np.array([r[2] for r in rows], dtype=np.float64)
-        vel = np.array([r[3] for r in rows], dtype=np.float64)
-        acc = np.array([r[4] for r in rows], dtype=np.float64)
+        ticks, times, rho, vel, acc = _unzip(rows)
         lay = self.layouts[k]
         q_d = lay.decode(rho)
         phi, theta = _bending(rho, self.d_ref[k], self.phi_min[k])
@@ -371,9 +367,7 @@ class LogModel:
         if not rows:
             return []
         self._me[k] = []
-        ticks = np.array([r[0] for r in rows], dtype=np.int64)
-        times = np.array([r[1] for r in rows], dtype=np.float64)
-        rho = np.array([r[2] for r in rows], dtype=np.float64)
+        ticks, times, rho = _unzip(rows)
         phi, theta = _bending(rho, self.d_ref[k], self.phi_min[k])
         base = self._seg(k, "measured")
         return [Columns(base, "scalars", ticks, times, {"scalars": rho}),
@@ -448,3 +442,9 @@ def entity_tree(config: Config, robot: str | None = None) -> dict[str, str]:
             f"{root}/plan/seg/{k}/rho_ddot": "Scalars [Re, Im] planned acceleration, m/s^2",
         })
     return tree
+
+
+def _unzip(rows: list[tuple]) -> list[np.ndarray]:
+    """Buffered rows ``(tick, sim_time, value, ...)`` as columns: ticks int64, then float64 arrays."""
+    columns = list(zip(*rows))
+    return [np.asarray(columns[0], dtype=np.int64)] + [np.asarray(c, dtype=np.float64) for c in columns[1:]]
