@@ -9,9 +9,11 @@ rank-deficient layouts, NaN/inf, negative limits).
 
 Modules: :mod:`~common.clarke` (layouts, encoder/decoder, transcoding), :mod:`~common.kinematics`
 (arc parameters, frames), :mod:`~common.sampling`, :mod:`~common.trajectory`,
-:mod:`~common.control`, :mod:`~common.actuator`. This package deliberately imports no middleware
-(zenoh, msgpack, rerun); ``common.bus``, ``common.messages`` and ``common.config`` are imported
-explicitly by the services that need them.
+:mod:`~common.control`, :mod:`~common.actuator`, :mod:`~common.switching`. This package imports no
+middleware (zenoh, msgpack, rerun). Its subpackages, imported explicitly by whoever needs them:
+:mod:`common.wire` (messages, keys, config: msgpack and tomllib, no zenoh) and
+:mod:`common.runtime` (node, publisher, health, session, CLI: the only importers of zenoh).
+Dependencies point one way: math <- wire <- runtime <- services <- tools.
 """
 
 from .actuator import PT1, UniformNoise

@@ -6,7 +6,7 @@ Array rule (for the whole of :mod:`common`): the last axis holds one object. Joi
 new float64 arrays and raises :class:`ValueError` on invalid input; the message names the
 quantity, the index, the value and the bound.
 
-Conventions (``/work/shared/reference/clarke_math.md`` section 1, stated again in the README):
+Conventions (``docs/clarke_math.md`` section 1, stated again in the README):
 
 * A positive joint value is a **shortening** of the joint; the segment bends toward the joint with
   the largest ``rho`` (toward the bending-plane angle ``theta = arg(rho_bar)``).

@@ -12,11 +12,11 @@ COMMANDS = {
     "controller": ("services.controller", "P controller with pre-compensation on the manifold, one per segment"),
     "trajectory": ("services.trajectory", "synchronised heptic trajectories on the manifold"),
     "planner": ("services.planner", "samples feasible goals with the paper's sampler"),
-    "logger": ("services.logger", "Rerun recording of every stream"),
-    "up": ("services.launcher", "start every service as its own process, supervised"),
-    "demo": ("services.demo", "the paper's four-segment demonstration on an embedded router"),
-    "inject": ("services.inject", "example external client: joint streams of another robot design"),
-    "bench": ("services.bench", "benchmarks, JSON report"),
+    "logger": ("services.logger.service", "Rerun recording of every stream"),
+    "up": ("services.tools.launcher", "start every service as its own process, supervised"),
+    "demo": ("services.tools.demo", "the paper's four-segment demonstration on an embedded router"),
+    "inject": ("services.tools.inject", "example external client: joint streams of another robot design"),
+    "bench": ("services.tools.bench.report", "benchmarks, JSON report"),
 }
 
 

@@ -40,13 +40,13 @@ from dataclasses import dataclass
 import msgpack
 import numpy as np
 
-from common import messages as msg
-from common.bus import Node, clarke
+from common.wire import messages as msg
+from common.runtime.node import Node
 from common.clarke import JointLayout
-from common.config import Config
+from common.wire.config import Config
 from common.control import ClarkeController
 from common.switching import SetpointLimiter
-from services.base import load, service_parser
+from common.runtime.cli import load, service_parser
 
 SETPOINT_CACHE = 8
 _ZERO = np.zeros(2)
@@ -188,7 +188,7 @@ class ControllerCore:
     def command_extras(self) -> dict:
         """The extra fields of the ``command`` message (what the controller tracked)."""
         d = self.last
-        return {"desired": {"rho": clarke(d.rho), "rho_dot": clarke(d.rho_dot), "rho_ddot": clarke(d.rho_ddot)},
+        return {"desired": {"rho": msg.vec2(d.rho), "rho_dot": msg.vec2(d.rho_dot), "rho_ddot": msg.vec2(d.rho_ddot)},
                 "source": self.source, "locked": bool(self.limiter.locked), "held": bool(d.held)}
 
     def status_detail(self, now: float) -> dict:
@@ -273,7 +273,7 @@ class ControllerService:
         u, q = self.core.command(m.seq, m.t, np.asarray(m.rho), time.monotonic())
         stamp = msg.now_ns()
         jp = self.joints_pub.put(msg.Joints(seq=m.seq, t=m.t, stamp_ns=stamp, q=tuple(q.tolist())))
-        wire = msg.Clarke(seq=m.seq, t=m.t, stamp_ns=stamp, rho=clarke(u)).to_wire()
+        wire = msg.Clarke(seq=m.seq, t=m.t, stamp_ns=stamp, rho=msg.vec2(u)).to_wire()
         wire.update(self.core.command_extras())
         cp = msgpack.packb(wire, use_bin_type=True)
         self.command_pub.put_raw(cp)

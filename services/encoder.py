@@ -12,10 +12,10 @@ from __future__ import annotations
 
 import numpy as np
 
-from common import messages as msg
-from common.bus import Node, clarke
+from common.wire import messages as msg
+from common.runtime.node import Node
 from common.clarke import JointLayout, residual
-from services.base import load, service_parser
+from common.runtime.cli import load, service_parser
 
 RESIDUAL_TOL_M = 1e-3
 """Measured joints farther than this (m, Euclidean) from the manifold are rejected (10x noise)."""
@@ -41,7 +41,7 @@ class MeasuredEncoder:
             return f"seq: {joints.seq} is older than the last encoded {self.last_seq}"
         self.last_seq = joints.seq
         return msg.Clarke(seq=joints.seq, t=joints.t, stamp_ns=joints.stamp_ns,
-                          rho=clarke(self.layout.encode(q)))
+                          rho=msg.vec2(self.layout.encode(q)))
 
 
 def run(node: Node, layout: JointLayout, k: int) -> None:

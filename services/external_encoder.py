@@ -45,10 +45,11 @@ from typing import Any
 import msgpack
 import numpy as np
 
-from common import messages as msg
-from common.bus import BusSettings, Node, clarke
+from common.wire import messages as msg
+from common.runtime.node import Node
+from common.wire.config import BusSettings
 from common.clarke import JointLayout
-from common.config import Config
+from common.wire.config import Config
 
 MAX_HISTORY = 64
 """At most this many samples enter the velocity fit (a fast sender's window is capped)."""
@@ -272,8 +273,8 @@ class ExternalEncoderCore:
         self.last_seq, self.last_t = joints.seq, joints.t
         self.out_seq += 1
         self.accepted += 1
-        out.setpoint = msg.Setpoint(seq=self.out_seq, t=float(t_clock), stamp_ns=int(stamp_ns), rho=clarke(rho),
-                                    rho_dot=clarke(v), rho_ddot=clarke(a), source="external")
+        out.setpoint = msg.Setpoint(seq=self.out_seq, t=float(t_clock), stamp_ns=int(stamp_ns), rho=msg.vec2(rho),
+                                    rho_dot=msg.vec2(v), rho_ddot=msg.vec2(a), source="external")
         out.extras = {"input_seq": joints.seq, "input_t": joints.t, "input_stamp_ns": joints.stamp_ns,
                       "projected": projected}
         return out

@@ -19,11 +19,12 @@ from __future__ import annotations
 import numpy as np
 import zenoh
 
-from common import messages as msg
-from common.bus import ENCODING, Node, clarke
-from common.config import Config
+from common.wire import messages as msg
+from common.runtime.node import Node
+from common.wire.keys import ENCODING
+from common.wire.config import Config
 from common.sampling import sample_clarke
-from services.base import load, service_parser
+from common.runtime.cli import load, service_parser
 from services.trajectory import goal_error
 
 
@@ -127,7 +128,7 @@ def run(node: Node, config: Config, seed: int, moves: int) -> None:
         if move is not None:
             stamp, start = msg.now_ns(), core.start_time(move)
             for k, (pub, rho) in enumerate(zip(goal_pubs, core.goals(move))):
-                pub.put(msg.Clarke(seq=move, t=start, stamp_ns=stamp, rho=clarke(rho)))
+                pub.put(msg.Clarke(seq=move, t=start, stamp_ns=stamp, rho=msg.vec2(rho)))
             core.saw_goal(move)
             node.set_state("running")
             node.log(f"move {move}{'/' + str(moves) if moves else ''}: goals issued at t = "

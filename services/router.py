@@ -14,8 +14,9 @@ import threading
 
 import zenoh
 
-from common.bus import BusSettings, zenoh_config
-from common.config import ConfigError, default_config_path, load_config
+from common.runtime.session import zenoh_config
+from common.wire.config import BusSettings
+from common.wire.config import ConfigError, default_config_path, load_config
 
 
 WAIT_BEFORE_DROP_KEY = "transport/link/tx/queue/congestion_control/drop/wait_before_drop"

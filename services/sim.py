@@ -47,12 +47,12 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from common import messages as msg
+from common.wire import messages as msg
 from common.actuator import PT1, UniformNoise
-from common.bus import Node, alive_services
+from common.runtime.node import Node, alive_services
 from common.clarke import residual
-from common.config import Config
-from services.base import load, service_parser
+from common.wire.config import Config
+from common.runtime.cli import load, service_parser
 
 COMMAND_RESIDUAL_TOL_M = 1e-9
 """A joint command farther than this (m, Euclidean) from its segment's manifold is rejected."""

@@ -18,11 +18,11 @@ import math
 
 import numpy as np
 
-from common import messages as msg
-from common.bus import Node, clarke
-from common.config import Config
+from common.wire import messages as msg
+from common.runtime.node import Node
+from common.wire.config import Config
 from common.trajectory import PointToPoint, plan, segment_durations
-from services.base import load, service_parser
+from common.runtime.cli import load, service_parser
 
 GOAL_TOL = 1e-9
 """Relative slack when checking a goal against phi_max and theta_max."""
@@ -121,7 +121,7 @@ class TrajectoryCore:
         self.starts = {s: v for s, v in self.starts.items() if s in self.goals}
         self.plan_msg = msg.Plan(
             seq=self.plan_seq, t=t, stamp_ns=msg.now_ns(), t0=t, T=float(T), mode=self.mode, goal_seq=g,
-            segments=tuple(msg.PlanSegment(start=clarke(s), goal=clarke(e), T_own=float(T_own))
+            segments=tuple(msg.PlanSegment(start=msg.vec2(s), goal=msg.vec2(e), T_own=float(T_own))
                            for s, e, T_own in zip(starts, goals, own)))
         return self.plan_msg
 
@@ -173,8 +173,8 @@ def run(node: Node, config: Config) -> None:
                 stamp = msg.now_ns()
                 cached = []
                 for pub, (pos, vel, acc) in zip(setpoint_pubs, core.setpoints_at(tick.t)):
-                    cached.append(pub.put(msg.Setpoint(seq=tick.seq, t=tick.t, stamp_ns=stamp, rho=clarke(pos),
-                                                       rho_dot=clarke(vel), rho_ddot=clarke(acc))))
+                    cached.append(pub.put(msg.Setpoint(seq=tick.seq, t=tick.t, stamp_ns=stamp, rho=msg.vec2(pos),
+                                                       rho_dot=msg.vec2(vel), rho_ddot=msg.vec2(acc))))
                 last_tick = tick.seq
                 node.sim_time = tick.t
                 node.rate.mark()

@@ -1,4 +1,4 @@
-"""Tests for common.config: deploy/demo.toml holds Table I; bad files fail with a clear ConfigError."""
+"""Tests for common.wire.config: deploy/demo.toml holds Table I; bad files fail with a clear ConfigError."""
 
 import math
 import tomllib
@@ -7,7 +7,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from common.config import SCHEMA, ConfigError, default_config_path, load_config, parse_config
+from common.wire.config import SCHEMA, ConfigError, default_config_path, load_config, parse_config
 
 ROOT = Path(__file__).resolve().parents[1]
 DEMO = ROOT / "deploy" / "demo.toml"

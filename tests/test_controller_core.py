@@ -8,8 +8,8 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from common import messages as msg
-from common.config import load_config
+from common.wire import messages as msg
+from common.wire.config import load_config
 from common.control import ClarkeController
 from common.switching import GUARD_REL_TOL
 from common.trajectory import PointToPoint

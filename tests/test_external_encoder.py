@@ -9,9 +9,9 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from common import messages as msg
+from common.wire import messages as msg
 from common.clarke import JointLayout
-from common.config import load_config
+from common.wire.config import load_config
 from services.external_encoder import ExternalEncoderCore, VelocityEstimator, layout_from_config, wire
 
 CONFIG = load_config(Path(__file__).resolve().parents[1] / "deploy" / "external.toml")

@@ -14,9 +14,9 @@ import numpy as np
 import pytest
 import zenoh
 
-from common import messages as msg
+from common.wire import messages as msg
 from common.clarke import JointLayout
-from services import inject
+from services.tools import inject
 from services.external_encoder import ExternalEncoderCore
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -24,12 +24,12 @@ LAYOUT_A = JointLayout(inject.robot_a_layout()["psi"], inject.robot_a_layout()["
 
 
 def test_inject_imports_only_zenoh_msgpack_and_the_standard_library():
-    code = ("import sys, services.inject; "
+    code = ("import sys, services.tools.inject; "
             "bad = sorted(m for m in sys.modules if m == 'common' or m.startswith('common.') or m == 'numpy'); "
             "print(bad)")
     out = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "[]", out.stdout
-    source = (ROOT / "services" / "inject.py").read_text()
+    source = (ROOT / "services" / "tools" / "inject.py").read_text()
     assert not re.search(r"^\s*(from|import)\s+(common|services)\b", source, re.M)
 
 
@@ -65,7 +65,7 @@ def readme_snippet() -> str:
 
 
 def test_readme_snippet_is_short_self_contained_and_in_the_readme_if_documented():
-    source = (ROOT / "services" / "inject.py").read_text()
+    source = (ROOT / "services" / "tools" / "inject.py").read_text()
     assert "# --- README snippet: begin" in source and "# --- README snippet: end" in source
     snippet = readme_snippet()
     assert len(snippet.splitlines()) <= 21

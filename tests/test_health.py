@@ -1,4 +1,4 @@
-"""common.health.PeerHealth on two real Zenoh sessions (no router): dead, frozen, resumed, stopped."""
+"""common.runtime.health.PeerHealth on two real Zenoh sessions (no router): dead, frozen, resumed, stopped."""
 
 from __future__ import annotations
 
@@ -8,9 +8,12 @@ import msgpack
 import pytest
 import zenoh
 
-from common.bus import BusSettings, Keys, wait_for, zenoh_config
-from common.health import PeerHealth
-from services.demo import free_port
+from common.runtime.node import wait_for
+from common.runtime.session import zenoh_config
+from common.wire.config import BusSettings
+from common.wire.keys import Keys
+from common.runtime.health import PeerHealth
+from services.tools.demo import free_port
 
 ROOT = Keys("healthtest").root
 

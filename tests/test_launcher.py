@@ -1,4 +1,4 @@
-"""Tests for services.launcher without Zenoh: descriptor validation, per-segment expansion,
+"""Tests for services.tools.launcher without Zenoh: descriptor validation, per-segment expansion,
 ``clarkeflow up --check``, and the supervisor's restart/stop logic on stand-in processes."""
 
 import subprocess
@@ -9,9 +9,9 @@ from pathlib import Path
 
 import pytest
 
-from common.config import ConfigError
-from services import launcher
-from services.launcher import ProcessSpec, Supervisor, load_launch, parse_launch
+from common.wire.config import ConfigError
+from services.tools import launcher
+from services.tools.launcher import ProcessSpec, Supervisor, load_launch, parse_launch
 
 ROOT = Path(__file__).resolve().parents[1]
 LAUNCH = ROOT / "deploy" / "launch.toml"
@@ -238,7 +238,7 @@ def test_children_die_with_the_launcher(tmp_path):
     pidfile = tmp_path / "child.pid"
     script = (
         "import subprocess, sys, time\n"
-        "from services.launcher import _die_with_parent\n"
+        "from services.tools.launcher import _die_with_parent\n"
         f"c = subprocess.Popen([sys.executable, '-c', {SLEEP_TERM_0!r}], preexec_fn=_die_with_parent)\n"
         f"open({str(pidfile)!r}, 'w').write(str(c.pid))\n"
         "time.sleep(60)\n")

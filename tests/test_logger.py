@@ -9,14 +9,14 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from common import messages as msg
-from common.bus import Keys
-from common.config import load_config
+from common.wire import messages as msg
+from common.wire.keys import Keys
+from common.wire.config import load_config
 from common.kinematics import backbone, segment_transform
 from common.trajectory import PointToPoint
-from services.logger_geometry import (RobotShape, joint_offsets, polyline_length, quaternions_xyzw,
+from services.logger.geometry import (RobotShape, joint_offsets, polyline_length, quaternions_xyzw,
                                       robot_geometry)
-from services.logger_rows import LogModel, entity_tree
+from services.logger.rows import LogModel, entity_tree
 
 ROOT = Path(__file__).resolve().parents[1]
 CONFIG = load_config(ROOT / "deploy" / "demo.toml")
@@ -262,8 +262,8 @@ def test_writer_produces_a_readable_recording(tmp_path):
     import rerun as rr
     from rerun.chunk import RrdReader
 
-    from services.logger import RerunWriter
-    from services.logger_blueprint import blueprint
+    from services.logger.service import RerunWriter
+    from services.logger.blueprint import blueprint
 
     config = mixed_config()
     rr.set_strict_mode(True)

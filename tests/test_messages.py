@@ -1,4 +1,4 @@
-"""Tests for common.messages: every message type round-trips; every kind of bad payload is rejected.
+"""Tests for common.wire.messages: every message type round-trips; every kind of bad payload is rejected.
 
 Contract: ARCHITECTURE.md "Messages" (msgpack maps, header v/seq/t/stamp_ns, extra fields allowed)
 and the bad-input list (not msgpack, wrong version, missing field, wrong length, NaN/inf).
@@ -12,8 +12,8 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from common import messages as msg
-from common.messages import MessageError, decode, encode
+from common.wire import messages as msg
+from common.wire.messages import MessageError, decode, encode
 
 PROPERTY = settings(max_examples=60, deadline=None)
 

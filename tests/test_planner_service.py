@@ -6,8 +6,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from common import messages as msg
-from common.config import load_config, parse_config
+from common.wire import messages as msg
+from common.wire.config import load_config, parse_config
 from common.sampling import is_feasible
 from services.planner import PlannerCore
 

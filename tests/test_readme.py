@@ -4,10 +4,10 @@ import dataclasses
 import re
 from pathlib import Path
 
-from common import messages
-from common.config import SCHEMA, SEGMENT_KEYS, reference_table
+from common.wire import messages
+from common.wire.config import SCHEMA, SEGMENT_KEYS, reference_table
 from services.cli import COMMANDS
-from services.launcher import DEFAULTS, ENTRY_KEYS
+from services.tools.launcher import DEFAULTS, ENTRY_KEYS
 
 ROOT = Path(__file__).resolve().parents[1]
 README = (ROOT / "README.md").read_text()
@@ -20,7 +20,7 @@ def test_quick_start_has_the_two_commands_and_ci_runs_the_test_one():
 
 
 def test_config_reference_is_generated_from_the_schema():
-    """Regenerate the table with ``python -m common.config`` when the schema changes."""
+    """Regenerate the table with ``python -m common.wire.config`` when the schema changes."""
     assert reference_table() in README
 
 

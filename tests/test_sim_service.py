@@ -1,6 +1,6 @@
 """Tests for the sim's and the encoder's pure parts: Plant, the sim's command intake, MeasuredEncoder.
 
-The sim's intake is driven through a stand-in for ``common.bus.Node`` that records publications and
+The sim's intake is driven through a stand-in for ``common.runtime.node.Node`` that records publications and
 rejections, so no Zenoh session is needed.
 """
 
@@ -10,11 +10,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from common import messages as msg
+from common.wire import messages as msg
 from common.actuator import PT1
-from common.bus import Event, Keys
+from common.runtime.node import Event
+from common.wire.keys import Keys
 from common.clarke import JointLayout, residual
-from common.config import load_config, parse_config
+from common.wire.config import load_config, parse_config
 from services.encoder import RESIDUAL_TOL_M, MeasuredEncoder
 from services.sim import Plant, Sim, on_time
 
@@ -71,7 +72,7 @@ def test_noise_free_plant_measures_exactly():
 # ---------------------------------------------------------------- the sim's command intake
 
 class FakeNode:
-    """Just enough of common.bus.Node for Sim's intake and stepping."""
+    """Just enough of common.runtime.node.Node for Sim's intake and stepping."""
 
     def __init__(self):
         self.keys = Keys("demo")

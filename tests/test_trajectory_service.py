@@ -6,8 +6,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from common import messages as msg
-from common.config import load_config
+from common.wire import messages as msg
+from common.wire.config import load_config
 from services.trajectory import GOAL_TOL, TrajectoryCore, goal_error
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -186,7 +186,7 @@ def test_arbitrary_layouts_plan_within_their_limits():
     raw = {k: dict(v) for k, v in CONFIG.raw.items()}
     raw["segments"] = {"1": {"psi": [0.1, 1.9, 3.0, 4.4], "d": [0.010, 0.012, 0.009, 0.011]},
                        "2": {"n": 3, "d": 0.008}}
-    from common.config import parse_config
+    from common.wire.config import parse_config
     cfg = parse_config(raw)
     core = TrajectoryCore(cfg)
     goals = np.array([[0.01, 0.0], [0.0, -0.012], [-0.004, 0.008], [0.002, 0.001]])

@@ -1,6 +1,2 @@
-"""The benchmark suite behind ``clarkeflow bench`` (issue 6): one module per report section.
-
-``math_core``, ``transport``, ``realtime``, ``lockstep`` and ``messages`` each expose
-``run(quick: bool, ...) -> dict``, the JSON section of ``out/bench.json``. ``services.bench``
-orchestrates them. Benchmarks report figures; nothing here asserts on a time.
-"""
+"""Benchmarks: the suite ships with the package (:mod:`services.tools.bench`, run by ``clarkeflow
+bench``); this folder holds its smoke test and ``python -m tests.bench`` for a checkout."""

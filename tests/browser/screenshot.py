@@ -179,9 +179,9 @@ def _stop(p: subprocess.Popen) -> None:
 def tab_blueprint(tab: str, path: Path, config_path: str | None = None, robot: str | None = None) -> Path:
     """Write an ``.rbl`` with the logger's blueprint showing ``tab`` (it replaces the recording's own)."""
     sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
-    from common.config import default_config_path, load_config
-    from services.logger import APPLICATION_ID
-    from services.logger_blueprint import blueprint
+    from common.wire.config import default_config_path, load_config
+    from services.logger.service import APPLICATION_ID
+    from services.logger.blueprint import blueprint
 
     config = load_config(config_path or default_config_path())
     blueprint(config, robot or config.robot, active_tab=tab).save(APPLICATION_ID, path)

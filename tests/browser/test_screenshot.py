@@ -24,9 +24,9 @@ pytestmark = [pytest.mark.slow,
 def synthetic_recording(path: Path) -> Path:
     import rerun as rr
 
-    from services.logger import APPLICATION_ID, RerunWriter
-    from services.logger_blueprint import blueprint
-    from services.logger_rows import LogModel
+    from services.logger.service import APPLICATION_ID, RerunWriter
+    from services.logger.blueprint import blueprint
+    from services.logger.rows import LogModel
     from tests.test_logger import CONFIG, synthetic_run
 
     rec = rr.RecordingStream(APPLICATION_ID, recording_id="browser-check")

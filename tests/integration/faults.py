@@ -1,7 +1,7 @@
 """Fault injection on a supervised lockstep system: shared by ``test_faults*.py`` and friends.
 
 :class:`FaultRun` starts the whole chain (lockstep sim, K encoders, K controllers, trajectory,
-planner with one move) under :class:`services.launcher.Supervisor`, exactly like ``clarkeflow up
+planner with one move) under :class:`services.tools.launcher.Supervisor`, exactly like ``clarkeflow up
 --lockstep``; :class:`StatusLog` keeps every Status with its arrival time, so detection and
 recovery times are measured on the survivors' own Status messages.
 """
@@ -19,10 +19,13 @@ import msgpack
 import numpy as np
 import zenoh
 
-from common.bus import BusSettings, Keys, alive_services, zenoh_config
-from common.config import load_config
-from services.launcher import ProcessSpec, Supervisor
-from services.monitor import Recorder
+from common.runtime.node import alive_services
+from common.runtime.session import zenoh_config
+from common.wire.config import BusSettings
+from common.wire.keys import Keys
+from common.wire.config import load_config
+from services.tools.launcher import ProcessSpec, Supervisor
+from services.tools.recorder import Recorder
 from tests.integration.harness import DEMO_CONFIG, ROOT, planner_done, wait_until
 
 K = 4

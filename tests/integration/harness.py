@@ -1,7 +1,7 @@
 """Fixtures for multi-process tests: a real router on a free loopback port, real service processes.
 
 Every process is started with the same command line a user types (``python -m services.cli
-<service> --config ... --connect <endpoint>``), multicast scouting is off (``common.bus``), and
+<service> --config ... --connect <endpoint>``), multicast scouting is off (``common.runtime.session``), and
 teardown stops every process with SIGTERM and checks that it exited 0 (no process is left behind).
 """
 
@@ -18,9 +18,11 @@ from pathlib import Path
 import pytest
 import zenoh
 
-from common.bus import BusSettings, Keys, zenoh_config
-from services.demo import free_port, wait_port
-from services.monitor import Recorder
+from common.runtime.session import zenoh_config
+from common.wire.config import BusSettings
+from common.wire.keys import Keys
+from services.tools.demo import free_port, wait_port
+from services.tools.recorder import Recorder
 
 ROOT = Path(__file__).resolve().parents[2]
 DEMO_CONFIG = ROOT / "deploy" / "demo.toml"
@@ -120,7 +122,7 @@ def services(endpoint: str, tmp_path: Path):
 
 @pytest.fixture
 def recorder(endpoint: str):
-    """A :class:`services.monitor.Recorder` on the router (decodes everything it sees)."""
+    """A :class:`services.tools.recorder.Recorder` on the router (decodes everything it sees)."""
     with Recorder(endpoint) as rec:
         yield rec
 

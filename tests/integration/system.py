@@ -1,6 +1,6 @@
 """Helpers for the issue-3 system tests: deterministic start, per-tick streams, run checks, @errors log.
 
-Everything here asserts on decoded messages recorded by :class:`services.monitor.Recorder` through
+Everything here asserts on decoded messages recorded by :class:`services.tools.recorder.Recorder` through
 the test's own Zenoh session, never on stdout.
 """
 
@@ -13,11 +13,13 @@ import threading
 import numpy as np
 import zenoh
 
-from common import messages as msg
-from common.bus import BusSettings, Keys, zenoh_config
+from common.wire import messages as msg
+from common.runtime.session import zenoh_config
+from common.wire.config import BusSettings
+from common.wire.keys import Keys
 from common.clarke import residual
-from common.config import load_config
-from services.monitor import Recorder
+from common.wire.config import load_config
+from services.tools.recorder import Recorder
 from tests.integration.harness import DEMO_CONFIG, Services, router, wait_until  # noqa: F401 (router re-exported)
 
 CONFIG = load_config(DEMO_CONFIG)

@@ -46,7 +46,7 @@ import msgpack
 import numpy as np
 
 from common.clarke import JointLayout
-from common.config import load_config
+from common.wire.config import load_config
 from common.switching import GUARD_REL_TOL
 from tests.integration.harness import wait_until
 

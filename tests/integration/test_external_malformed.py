@@ -1,7 +1,7 @@
 """Malformed external input is rejected with an Error and does not disturb the running segment.
 
 Real processes on the realtime sim (``deploy/external.toml``: robot B, one segment). Phase 1 runs
-the README's minimal client (``services.inject.readme_client``, executed here verbatim) while the
+the README's minimal client (``services.tools.inject.readme_client``, executed here verbatim) while the
 test interleaves malformed messages on the same key; phase 2 streams a fixed pose from the test
 with two off-manifold episodes, then falls silent so the controller must hold and say so.
 """
@@ -16,9 +16,9 @@ import msgpack
 import numpy as np
 
 from common.clarke import JointLayout
-from common.config import load_config
+from common.wire.config import load_config
 from common.switching import GUARD_REL_TOL
-from services import inject
+from services.tools import inject
 from tests.integration.harness import wait_until
 from tests.integration.test_external_follow import CONFIG_PATH, CommandTap, limit_report, put_source, start_segment
 

@@ -1,6 +1,6 @@
 """Kill or freeze each service mid-move under supervision: detected, restarted, the move completes.
 
-Every test runs the whole lockstep chain under :class:`services.launcher.Supervisor` (what
+Every test runs the whole lockstep chain under :class:`services.tools.launcher.Supervisor` (what
 ``clarkeflow up --lockstep`` runs), injects one fault a third of the way into the move, and checks:
 
 - detection on a *survivor's* Status: SIGKILL via liveliness within 200 ms, SIGSTOP via the missing
@@ -26,7 +26,7 @@ import time
 
 import pytest
 
-from services.logger_read import read_recording
+from services.logger.read import read_recording
 
 from tests.integration.faults import DT, V_MAX, FaultRun
 from tests.integration.harness import wait_until

@@ -1,7 +1,7 @@
 """Freeze a controller in a *realtime* run: the sim holds, then resumes rate-limited; the move completes.
 
 The whole realtime chain (sim on wall time, not ``--lockstep``) runs under
-:class:`services.launcher.Supervisor` (:class:`tests.integration.faults.FaultRun`); a third of
+:class:`services.tools.launcher.Supervisor` (:class:`tests.integration.faults.FaultRun`); a third of
 the way into the move ``controller/2`` is stopped (SIGSTOP) and continued (SIGCONT) after
 ``freeze_s``. Two durations, both far above ``[sim] resume_after_s`` (50 ms = 5 ticks: the sim
 must resume rate-limited, not treat it as jitter): 0.3 s stays below ``[sim] command_timeout_s``
@@ -56,7 +56,7 @@ import time
 import numpy as np
 import pytest
 
-from common import messages as msg
+from common.wire import messages as msg
 from services.sim import ResumeLimiter
 from tests.integration.faults import CONFIG, DT, K, V_MAX, FaultRun
 from tests.integration.harness import wait_until

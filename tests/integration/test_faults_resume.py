@@ -2,7 +2,7 @@
 
 import numpy as np
 
-from common.config import load_config
+from common.wire.config import load_config
 from services.sim import ResumeLimiter
 from tests.integration.harness import DEMO_CONFIG
 

@@ -26,8 +26,10 @@ import zenoh
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from common import messages as msg
-from common.bus import BusSettings, Keys, zenoh_config
+from common.wire import messages as msg
+from common.runtime.session import zenoh_config
+from common.wire.config import BusSettings
+from common.wire.keys import Keys
 from tests.integration.faults import CONFIG, K, FaultRun
 from tests.integration.harness import wait_until
 

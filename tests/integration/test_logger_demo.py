@@ -1,6 +1,6 @@
 """A short lockstep demo with the logger (real processes), its ``.rrd`` read back in Python.
 
-One module-scoped run of ``services.demo.run_demo`` (the logger started first, Rerun strict mode in
+One module-scoped run of ``services.tools.demo.run_demo`` (the logger started first, Rerun strict mode in
 every process through ``RERUN_STRICT=1``); the demo's own recorder is captured so the recording is
 compared with what was published.
 """
@@ -16,14 +16,14 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 
-from common.config import load_config
+from common.wire.config import load_config
 from common.kinematics import segment_transform
-from services import demo
-from services.launcher import default_launch_path
-from services.logger_geometry import RobotShape
-from services.logger_read import read_recording
-from services.logger_rows import entity_tree
-from services.monitor import Recorder
+from services.tools import demo
+from services.tools.launcher import default_launch_path
+from services.logger.geometry import RobotShape
+from services.logger.read import read_recording
+from services.logger.rows import entity_tree
+from services.tools.recorder import Recorder
 from tests.integration.harness import DEMO_CONFIG
 
 pytestmark = pytest.mark.integration

@@ -13,10 +13,10 @@ import numpy as np
 import pytest
 import zenoh
 
-from common import messages as msg
-from common.bus import alive_services
-from services.demo import free_port
-from services.logger_read import read_recording
+from common.wire import messages as msg
+from common.runtime.node import alive_services
+from services.tools.demo import free_port
+from services.logger.read import read_recording
 from tests.integration.harness import DEMO_CONFIG, wait_until
 from tests.test_logger import synthetic_run
 
@@ -42,6 +42,14 @@ def publish(session, items, rate_hz: float | None = None):
             delay = t0 + (m.seq + 1) * period - time.monotonic()
             if delay > 0:
                 time.sleep(delay)
+
+
+def wait_logged(recorder, count: int) -> None:
+    """Wait until the logger's Status says it has handled ``count`` messages (all of them arrived)."""
+    def logged() -> int:
+        status = recorder.latest_status("logger")
+        return (status.detail or {}).get("messages", 0) if status else 0
+    wait_until(lambda: logged() >= count, 30, what=f"the logger handling {count} messages")
 
 
 def stop_timed(services, p, sig=signal.SIGTERM) -> tuple[int, float]:
@@ -103,7 +111,9 @@ def test_no_viewer_does_not_block_or_delay_exit(services, recorder, session, tmp
     rrd = tmp_path / "noviewer.rrd"
     nobody = f"rerun+http://127.0.0.1:{free_port()}/proxy"
     p = start_logger(services, recorder, "--rrd", str(rrd), "--connect-viewer", nobody)
-    publish(session, synthetic_run(services_config(), ticks=20))
+    items = list(synthetic_run(services_config(), ticks=20))
+    publish(session, items)
+    wait_logged(recorder, len(items))
     code, took = stop_timed(services, p)
     assert code == 0 and took < 3.0, (took, services.log("logger"))
     assert "no viewer at" in services.log("logger")
@@ -123,5 +133,5 @@ def test_serve_web_prints_the_viewer_url_and_exits_quickly(services, recorder, s
 
 
 def services_config():
-    from common.config import load_config
+    from common.wire.config import load_config
     return load_config(DEMO_CONFIG)

@@ -4,7 +4,7 @@ The services are peers: told of each other by the router's gossip they have dire
 lockstep chain keeps running while the router is down (a peer without a router still reaches the
 peers it already knows). What needs the router is everything that goes through it: client sessions
 (the test's recorder, a remote logger) and discovery of newcomers. ``connect/retry`` in
-``common.bus.TRANSPORT_DEFAULTS`` (100 ms, doubling, at most 1 s) makes every session dial the router
+``common.runtime.session.TRANSPORT_DEFAULTS`` (100 ms, doubling, at most 1 s) makes every session dial the router
 again; the test proves it with a *fresh* client session on the restarted router that must see every
 service's liveliness token, and with the run completing after the restart.
 """
@@ -20,9 +20,12 @@ import numpy as np
 import pytest
 import zenoh
 
-from common import messages as msg
-from common.bus import BusSettings, Keys, alive_services, zenoh_config
-from services.demo import free_port, wait_port
+from common.wire import messages as msg
+from common.runtime.node import alive_services
+from common.runtime.session import zenoh_config
+from common.wire.config import BusSettings
+from common.wire.keys import Keys
+from services.tools.demo import free_port, wait_port
 from tests.integration.faults import K, FaultRun
 from tests.integration.harness import DEMO_CONFIG, ROOT, planner_done, wait_until
 

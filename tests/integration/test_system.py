@@ -27,12 +27,13 @@ from pathlib import Path
 import msgpack
 import pytest
 
-from common import messages as msg
-from common.bus import Keys, alive_services
+from common.wire import messages as msg
+from common.runtime.node import alive_services
+from common.wire.keys import Keys
 from common.trajectory import PointToPoint
-from services.demo import run_demo
-from services.launcher import default_launch_path
-from services.monitor import Recorder
+from services.tools.demo import run_demo
+from services.tools.launcher import default_launch_path
+from services.tools.recorder import Recorder
 from tests.integration.harness import DEMO_CONFIG, Services, wait_until
 from tests.integration.system import (CONFIG, DT, INJECTED_SEQ, K, NOISE, RUN_TIMEOUT_S, ErrorLog,
                                       assert_same_streams, check_run, planner_done, process,

@@ -6,9 +6,9 @@ import sys
 
 import numpy as np
 
-from services.demo import free_port, wait_port
-from services.launcher import load_launch
-from services.monitor import Recorder
+from services.tools.demo import free_port, wait_port
+from services.tools.launcher import load_launch
+from services.tools.recorder import Recorder
 from tests.integration.harness import DEMO_CONFIG, ROOT, Services, planner_done, wait_until
 
 

@@ -1,0 +1,414 @@
+"""Wire messages of clarkeflow (schema version 1): msgpack maps, validated on decode.
+
+Every message carries the header ``v`` (schema version, int), ``seq`` (int), ``t`` (sim time, s)
+and ``stamp_ns`` (wall clock, ns). Vectors are lists of floats: ``[re, im]`` for Clarke
+coordinates (m), ``[q_1 .. q_n]`` for joint values (m, positive = shortening). Extra fields are
+allowed on the wire and ignored on decode, so newer senders stay readable.
+
+``decode(cls, payload)`` raises :class:`MessageError` (a ``ValueError``) whose text names the field,
+the index, the value and the bound; services publish that text as the ``reason`` of an ``Error``.
+The README's message table is tested against :data:`MESSAGE_TYPES`.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import asdict, dataclass, field, fields
+from typing import Any, ClassVar, TypeVar
+
+import msgpack
+
+SCHEMA_VERSION = 1
+MAX_PAYLOAD_BYTES = 1 << 20
+MAX_JOINTS = 1024
+SOURCES = ("trajectory", "external")
+PLAN_MODES = ("paper", "exact")
+
+T = TypeVar("T", bound="Message")
+
+
+class MessageError(ValueError):
+    """A payload that is not a valid message of the expected type."""
+
+
+def now_ns() -> int:
+    """Wall clock in ns (the ``stamp_ns`` of outgoing messages)."""
+    return time.time_ns()
+
+
+def _finite(name: str, value: Any) -> float:
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        raise MessageError(f"{name}: expected a number, got {type(value).__name__} {value!r:.40}")
+    value = float(value)
+    if not math.isfinite(value):
+        raise MessageError(f"{name}: must be finite, got {value}")
+    return value
+
+
+_FLOAT_ONLY = frozenset((float,))
+
+
+def _vector(name: str, value: Any, length: int | None = None) -> tuple[float, ...]:
+    if not isinstance(value, (list, tuple)):
+        raise MessageError(f"{name}: expected a list of floats, got {type(value).__name__}")
+    if length is not None and len(value) != length:
+        raise MessageError(f"{name}: expected {length} values, got {len(value)}")
+    if len(value) > MAX_JOINTS:
+        raise MessageError(f"{name}: {len(value)} values exceed the bound {MAX_JOINTS}")
+    # Fast path (what every well-formed message takes): only plain floats and a finite sum, so no
+    # NaN/inf. Anything else (ints, bools, strings, a NaN, a sum that overflows) goes through the
+    # element-wise check, which names the first bad index; the result is the same either way.
+    if _FLOAT_ONLY.issuperset(map(type, value)) and math.isfinite(sum(value)):
+        return tuple(value)
+    return tuple(_finite(f"{name}[{i}]", x) for i, x in enumerate(value))
+
+
+def _int(name: str, value: Any, minimum: int | None = None) -> int:
+    if isinstance(value, bool) or not isinstance(value, int):
+        raise MessageError(f"{name}: expected an int, got {type(value).__name__} {value!r:.40}")
+    if minimum is not None and value < minimum:
+        raise MessageError(f"{name}: {value} is below the bound {minimum}")
+    return value
+
+
+def _str(name: str, value: Any, choices: tuple[str, ...] | None = None) -> str:
+    if not isinstance(value, str):
+        raise MessageError(f"{name}: expected a string, got {type(value).__name__}")
+    if choices is not None and value not in choices:
+        raise MessageError(f"{name}: {value!r} is not one of {list(choices)}")
+    return value
+
+
+@dataclass(frozen=True, slots=True)
+class Message:
+    """Header shared by every message."""
+
+    seq: int = 0
+    t: float = 0.0
+    stamp_ns: int = 0
+
+    TYPE: ClassVar[str] = "Message"
+
+    def to_wire(self) -> dict[str, Any]:
+        wire = {"v": SCHEMA_VERSION}
+        for name in _field_names(type(self)):
+            wire[name] = _plain(getattr(self, name))
+        return wire
+
+    @classmethod
+    def _body(cls, m: dict[str, Any]) -> dict[str, Any]:  # overridden per type
+        return {}
+
+    @classmethod
+    def from_wire(cls: type[T], m: Any) -> T:
+        if not isinstance(m, dict):
+            raise MessageError(f"{cls.TYPE}: expected a msgpack map, got {type(m).__name__}")
+        if "v" not in m:
+            raise MessageError(f"{cls.TYPE}: missing field 'v' (schema version)")
+        if type(m["v"]) is not int or m["v"] != SCHEMA_VERSION:  # 1.0 and True are not versions
+            raise MessageError(f"{cls.TYPE}: schema version v={m['v']!r}, expected {SCHEMA_VERSION}")
+        required = _REQUIRED.get(cls)
+        if required is None:
+            required = _REQUIRED[cls] = cls.required()
+        for name in required:
+            if name not in m:
+                raise MessageError(f"{cls.TYPE}: missing field {name!r}")
+        header = dict(
+            seq=_int("seq", m["seq"], 0),
+            t=_finite("t", m["t"]),
+            stamp_ns=_int("stamp_ns", m.get("stamp_ns", 0)),
+        )
+        return cls(**header, **cls._body(m))
+
+    @classmethod
+    def required(cls) -> tuple[str, ...]:
+        """Field names a valid message must carry (``stamp_ns`` is optional on input)."""
+        return tuple(f.name for f in fields(cls) if f.name != "stamp_ns" and not _optional(f))
+
+
+_REQUIRED: dict[type, tuple[str, ...]] = {}
+"""``cls.required()`` per message class, computed once (it only depends on the class)."""
+_FIELD_NAMES: dict[type, tuple[str, ...]] = {}
+
+
+def _field_names(cls: type) -> tuple[str, ...]:
+    """The dataclass field names of ``cls`` in order, computed once per class."""
+    names = _FIELD_NAMES.get(cls)
+    if names is None:
+        names = _FIELD_NAMES[cls] = tuple(f.name for f in fields(cls))
+    return names
+
+
+def _optional(f: Any) -> bool:
+    return f.metadata.get("optional", False)
+
+
+def _opt(default: Any = None) -> Any:
+    return field(default=default, metadata={"optional": True})
+
+
+def _plain(value: Any) -> Any:
+    kind = type(value)
+    if kind is float or kind is int or kind is str or value is None:
+        return value  # the common case, before the general checks below
+    if kind is tuple and _FLOAT_ONLY.issuperset(map(type, value)):
+        return list(value)
+    if isinstance(value, (tuple, list)):
+        return [_plain(v) for v in value]
+    if isinstance(value, dict):
+        return {k: _plain(v) for k, v in value.items()}
+    if hasattr(value, "tolist") and not isinstance(value, (str, bytes)):
+        return value.tolist()  # numpy scalar or array -> Python float / list of floats
+    return value
+
+
+@dataclass(frozen=True, slots=True)
+class Tick(Message):
+    """Sim clock: tick ``seq`` at sim time ``t`` (s), step ``dt`` (s); ``lockstep`` mode flag."""
+
+    dt: float = 0.01
+    lockstep: bool = _opt(False)
+    TYPE: ClassVar[str] = "Tick"
+
+    @classmethod
+    def _body(cls, m):
+        dt = _finite("dt", m["dt"])
+        if dt <= 0:
+            raise MessageError(f"dt: {dt} must be > 0")
+        lockstep = m.get("lockstep", False)
+        if not isinstance(lockstep, bool):
+            raise MessageError(f"lockstep: expected a bool, got {type(lockstep).__name__} {lockstep!r:.40}")
+        return {"dt": dt, "lockstep": lockstep}
+
+
+@dataclass(frozen=True, slots=True)
+class Clarke(Message):
+    """Clarke coordinates ``rho = [re, im]`` (m)."""
+
+    rho: tuple[float, float] = (0.0, 0.0)
+    TYPE: ClassVar[str] = "Clarke"
+
+    @classmethod
+    def _body(cls, m):
+        return {"rho": _vector("rho", m["rho"], 2)}
+
+
+@dataclass(frozen=True, slots=True)
+class Setpoint(Message):
+    """Desired Clarke position (m), velocity (m/s), acceleration (m/s^2), and where it comes from."""
+
+    rho: tuple[float, float] = (0.0, 0.0)
+    rho_dot: tuple[float, float] = (0.0, 0.0)
+    rho_ddot: tuple[float, float] = (0.0, 0.0)
+    source: str = "trajectory"
+    TYPE: ClassVar[str] = "Setpoint"
+
+    @classmethod
+    def _body(cls, m):
+        return {
+            "rho": _vector("rho", m["rho"], 2),
+            "rho_dot": _vector("rho_dot", m["rho_dot"], 2),
+            "rho_ddot": _vector("rho_ddot", m["rho_ddot"], 2),
+            "source": _str("source", m["source"], SOURCES),
+        }
+
+
+@dataclass(frozen=True, slots=True)
+class Joints(Message):
+    """Joint values ``q`` (m, one per joint); optional sender layout ``{psi: [rad], d: [m]}``.
+
+    Optional ``q_dot`` (m/s) lets an external sender give velocities instead of having them
+    estimated.
+    """
+
+    q: tuple[float, ...] = ()
+    layout: dict[str, tuple[float, ...]] | None = _opt(None)
+    q_dot: tuple[float, ...] | None = _opt(None)
+    TYPE: ClassVar[str] = "Joints"
+
+    def to_wire(self) -> dict[str, Any]:
+        wire = {"v": SCHEMA_VERSION, "seq": self.seq, "t": self.t, "stamp_ns": self.stamp_ns,
+                "q": _plain(self.q)}
+        if self.layout is not None:
+            wire["layout"] = _plain(self.layout)
+        if self.q_dot is not None:
+            wire["q_dot"] = _plain(self.q_dot)
+        return wire
+
+    @classmethod
+    def _body(cls, m):
+        q = _vector("q", m["q"])
+        if len(q) < 3:
+            raise MessageError(f"q: {len(q)} joints, a segment needs at least 3")
+        layout = m.get("layout")
+        if layout is not None:
+            if not isinstance(layout, dict) or "psi" not in layout or "d" not in layout:
+                raise MessageError("layout: expected a map {psi: [n floats], d: [n floats]}")
+            layout = {
+                "psi": _vector("layout.psi", layout["psi"], len(q)),
+                "d": _vector("layout.d", layout["d"], len(q)),
+            }
+        q_dot = m.get("q_dot")
+        if q_dot is not None:
+            q_dot = _vector("q_dot", q_dot, len(q))
+        return {"q": q, "layout": layout, "q_dot": q_dot}
+
+
+@dataclass(frozen=True, slots=True)
+class PlanSegment:
+    """One segment of a Plan: Clarke start and goal (m) and the segment's own duration (s)."""
+
+    start: tuple[float, float]
+    goal: tuple[float, float]
+    T_own: float
+
+
+@dataclass(frozen=True, slots=True)
+class Plan(Message):
+    """A synchronised move: starts at sim time ``t0`` (s), lasts ``T`` (s) for every segment."""
+
+    t0: float = 0.0
+    T: float = 0.0
+    mode: str = "paper"
+    segments: tuple[PlanSegment, ...] = ()
+    goal_seq: int = _opt(0)
+    TYPE: ClassVar[str] = "Plan"
+
+    def to_wire(self) -> dict[str, Any]:
+        wire = {"v": SCHEMA_VERSION, "seq": self.seq, "t": self.t, "stamp_ns": self.stamp_ns,
+                "t0": self.t0, "T": self.T, "mode": self.mode, "goal_seq": self.goal_seq}
+        wire["segments"] = [
+            {"start": list(s.start), "goal": list(s.goal), "T_own": s.T_own} for s in self.segments
+        ]
+        return _plain(wire)
+
+    @property
+    def t_end(self) -> float:
+        return self.t0 + self.T
+
+    @classmethod
+    def _body(cls, m):
+        segs = m["segments"]
+        if not isinstance(segs, list) or not segs:
+            raise MessageError("segments: expected a non-empty list")
+        out = []
+        for k, s in enumerate(segs):
+            if not isinstance(s, dict):
+                raise MessageError(f"segments[{k}]: expected a map")
+            for name in ("start", "goal", "T_own"):
+                if name not in s:
+                    raise MessageError(f"segments[{k}]: missing field {name!r}")
+            out.append(PlanSegment(
+                start=_vector(f"segments[{k}].start", s["start"], 2),
+                goal=_vector(f"segments[{k}].goal", s["goal"], 2),
+                T_own=_finite(f"segments[{k}].T_own", s["T_own"]),
+            ))
+        T_ = _finite("T", m["T"])
+        if T_ < 0:
+            raise MessageError(f"T: {T_} must be >= 0")
+        return {"t0": _finite("t0", m["t0"]), "T": T_, "mode": _str("mode", m["mode"], PLAN_MODES),
+                "segments": tuple(out), "goal_seq": _int("goal_seq", m.get("goal_seq", 0), 0)}
+
+
+@dataclass(frozen=True, slots=True)
+class Source(Message):
+    """Setpoint source selection for one segment: ``"trajectory"`` or ``"external"``."""
+
+    source: str = "trajectory"
+    TYPE: ClassVar[str] = "Source"
+
+    @classmethod
+    def _body(cls, m):
+        return {"source": _str("source", m["source"], SOURCES)}
+
+    @classmethod
+    def required(cls) -> tuple[str, ...]:
+        return ("source",)  # a bare {"v":1,"source":..} from a user's script is accepted
+
+    @classmethod
+    def from_wire(cls, m: Any) -> "Source":
+        if isinstance(m, dict):
+            m = {"seq": 0, "t": 0.0, **m}
+        return super(Source, cls).from_wire(m)
+
+
+@dataclass(frozen=True, slots=True)
+class Status(Message):
+    """Heartbeat of one service (1-10 Hz): lifecycle ``state``, loop ``rate_hz``, ``missed``."""
+
+    service: str = ""
+    segment: int | None = None
+    state: str = "starting"
+    rate_hz: float = 0.0
+    missed: int = 0
+    last_error: str = ""
+    detail: dict[str, Any] = field(default_factory=dict, metadata={"optional": True})
+    TYPE: ClassVar[str] = "Status"
+
+    @classmethod
+    def _body(cls, m):
+        segment = m["segment"]
+        if segment is not None:
+            segment = _int("segment", segment, 0)
+        detail = m.get("detail", {})
+        if not isinstance(detail, dict):
+            raise MessageError("detail: expected a map")
+        return {"service": _str("service", m["service"]), "segment": segment,
+                "state": _str("state", m["state"]), "rate_hz": _finite("rate_hz", m["rate_hz"]),
+                "missed": _int("missed", m["missed"], 0),
+                "last_error": _str("last_error", m["last_error"]), "detail": detail}
+
+
+@dataclass(frozen=True, slots=True)
+class Error(Message):
+    """One rejected input: the key it came on and why.
+
+    ``seq`` counts the reporting service's errors; ``input_seq`` is the rejected message's own
+    ``seq`` when it could be read, else -1.
+    """
+
+    key: str = ""
+    reason: str = ""
+    input_seq: int = _opt(-1)
+    TYPE: ClassVar[str] = "Error"
+
+    @classmethod
+    def _body(cls, m):
+        input_seq = m.get("input_seq", -1)
+        return {"key": _str("key", m["key"]), "reason": _str("reason", m["reason"]),
+                "input_seq": _int("input_seq", input_seq, -1)}
+
+
+MESSAGE_TYPES: dict[str, type[Message]] = {
+    c.TYPE: c for c in (Tick, Clarke, Setpoint, Joints, Plan, Source, Status, Error)
+}
+
+
+def vec2(rho: Any) -> tuple[float, float]:
+    """A Clarke 2-vector ``[re, im]`` (m) as the plain float pair messages carry."""
+    re, im = rho
+    return (float(re), float(im))
+
+
+def encode(msg: Message) -> bytes:
+    """msgpack bytes of ``msg`` (a plain map with the schema version ``v``)."""
+    return msgpack.packb(msg.to_wire(), use_bin_type=True)
+
+
+def decode(cls: type[T], payload: bytes | bytearray | memoryview) -> T:
+    """Decode and validate ``payload`` as a ``cls`` message; raise :class:`MessageError`."""
+    if len(payload) > MAX_PAYLOAD_BYTES:
+        raise MessageError(f"{cls.TYPE}: payload of {len(payload)} bytes exceeds {MAX_PAYLOAD_BYTES}")
+    try:
+        m = msgpack.unpackb(payload, raw=False, strict_map_key=True)
+    except (msgpack.ExtraData, msgpack.FormatError, msgpack.StackError, ValueError, TypeError) as e:
+        raise MessageError(f"{cls.TYPE}: not msgpack ({type(e).__name__}: {e})") from None
+    except Exception as e:  # msgpack raises a few more (UnpackValueError, OutOfData, ...)
+        raise MessageError(f"{cls.TYPE}: not msgpack ({type(e).__name__})") from None
+    return cls.from_wire(m)
+
+
+def as_dict(msg: Message) -> dict[str, Any]:
+    """The message as a plain dict (for JSON summaries and logs)."""
+    return asdict(msg)

@@ -1,0 +1,405 @@
+"""``clarkeflow logger``: records every stream of the robot into a Rerun recording and draws the robot.
+
+Subscribes to ``clarke/<robot>/**`` and the ``@status``/``@errors`` spaces (``**`` does not match
+``@`` chunks), decodes every message (a bad one is rejected on ``@errors`` like in every service),
+buffers rows per entity (:mod:`services.logger.rows`) and sends them with ``send_columns`` every
+``--flush-s`` (0.1 s with a viewer attached, 0.5 s when only writing a file; low-rate entities
+every 1 s), on the ``tick`` (sequence) and ``sim_time`` (duration) timelines taken from the
+messages, never from the logger's clock. The robot is drawn in 3D for every tick
+(:mod:`services.logger.geometry`); the viewer layout is built in code
+(:mod:`services.logger.blueprint`); :mod:`services.logger.read` reads a recording back.
+
+Sinks (any combination; none given, or only an unreachable viewer = ``--rrd out/run.rrd``):
+
+- ``--rrd PATH``: an ``.rrd`` file, written as it goes (flushed every second, so it stays readable
+  if the logger is killed) and closed with a footer on SIGINT/SIGTERM (``rerun rrd verify`` passes).
+- ``--serve-web``: hosts a gRPC server and the web viewer on 127.0.0.1 (``--bind`` to change);
+  prints the URL to open.
+- ``--connect-viewer [URL]``: streams to a running viewer (``rerun``); skipped with a warning if
+  nothing listens there, so a missing viewer never blocks or delays exit.
+
+Recording id: ``--recording-id``, else ``$CLARKEFLOW_RUN_ID``, else robot + time + pid.
+"""
+
+from __future__ import annotations
+
+import os
+import socket
+import sys
+import time
+import urllib.parse
+from pathlib import Path
+
+import numpy as np
+import pyarrow as pa
+import rerun as rr
+import rerun.components as rrc
+import zenoh
+
+from common.runtime.node import Event, INBOX_DEPTH, Node
+from common.wire.keys import key_kind, message_type
+from common.wire.config import Config
+from common.runtime.cli import load, service_parser
+from services.logger.blueprint import blueprint, service_style, static_entities
+from services.logger.geometry import RobotShape, robot_geometry
+from services.logger.rows import Columns, LogModel
+
+APPLICATION_ID = "clarkeflow"
+DEFAULT_RRD = "out/run.rrd"
+DEFAULT_VIEWER_URL = "rerun+http://127.0.0.1:9876/proxy"
+FLUSH_S = 0.1
+"""Send buffered columns this often (s) when a viewer is attached (--serve-web, --connect-viewer)."""
+FLUSH_FILE_S = 0.5
+"""... and this often when only writing a file: 5x fewer, fuller chunks (a smaller file that loads
+faster; each chunk carries ~1.5 kB of schema). A killed logger loses at most this plus SINK_FLUSH_S."""
+SLOW_FLUSH_S = 1.0
+"""Low-rate entities (status, missed deadlines, errors, plan, goals) are sent this often."""
+SINK_FLUSH_S = 1.0
+CHANNEL = 1 << 17
+"""Samples each subscription's FIFO channel holds: the logger must not drop a burst (lockstep runs
+~6x real time, ~13 k messages/s for 4 segments)."""
+IDLE_S = 0.004
+"""Sleep between polls of the channels when they are empty."""
+
+
+# ---------------------------------------------------------------------------------- writer
+
+def _flat(values: np.ndarray, dtype, arrow_type) -> pa.Array:
+    return pa.array(np.ascontiguousarray(values, dtype=dtype).reshape(-1), type=arrow_type)
+
+
+def _fixed(values: np.ndarray, batch) -> pa.Array:
+    """(N, w) floats as the fixed-size-list arrow array of a Rerun component batch class."""
+    t = batch._ARROW_DATATYPE
+    return pa.FixedSizeListArray.from_arrays(_flat(values, np.float32, pa.float32()), type=t)
+
+
+def _strips(points: np.ndarray) -> pa.Array:
+    """(M, P, 3) points as M LineStrip3D values (one arrow array, no per-strip Python loop)."""
+    M, P, _ = points.shape
+    t = rrc.LineStrip3DBatch._ARROW_DATATYPE
+    inner = pa.FixedSizeListArray.from_arrays(_flat(points, np.float32, pa.float32()), type=t.value_type)
+    return pa.ListArray.from_arrays(pa.array(np.arange(0, M * P + 1, P, dtype=np.int32)), inner, type=t)
+
+
+def _column(descriptor, batch_cls, array: pa.Array, lengths) -> rr.ComponentColumn:
+    """A component column from a prebuilt arrow array, partitioned into rows of ``lengths`` instances.
+
+    Rerun's archetype ``columns()`` converters cost ~0.1-2 ms per call in Python; building the arrow
+    arrays with numpy and passing them through costs ~20 us (the batch classes accept arrow arrays
+    of their exact type as they are).
+    """
+    return rr.ComponentColumn(descriptor, batch_cls(array), lengths=np.asarray(lengths, dtype=np.int64))
+
+
+_SCALARS = rr.Scalars.descriptor_scalars()
+_STRIPS = rr.LineStrips3D.descriptor_strips()
+_CENTERS = rr.Cylinders3D.descriptor_centers()
+_QUATS = rr.Cylinders3D.descriptor_quaternions()
+_TRANSLATION = rr.Transform3D.descriptor_translation()
+_MAT3 = rr.Transform3D.descriptor_mat3x3()
+
+
+class RerunWriter:
+    """Sends :class:`~services.logger.rows.Columns` batches to one explicit ``RecordingStream``."""
+
+    def __init__(self, rec: rr.RecordingStream, config: Config, root: str, shape: RobotShape | None = None) -> None:
+        self.rec, self.config, self.root = rec, config, root
+        self.shape = shape or RobotShape.from_config(config)
+        self._styled: set[str] = set()
+        self._indexes: dict[bytes, list] = {}
+        self.rows = 0
+        self.calls = 0
+
+    def write_static(self) -> None:
+        for entity, archetype in static_entities(self.config, self.root, self.shape):
+            self.rec.log(entity, archetype, static=True)
+            self._styled.add(entity)
+
+    def write(self, batch: list[Columns]) -> None:
+        self._indexes = {}  # entities of one batch mostly share their ticks: build each index once
+        for c in batch:
+            if len(c) == 0:
+                continue
+            getattr(self, f"_{c.kind}")(c)
+            self.rows += len(c)
+
+    def _index(self, c: Columns) -> list:
+        key = c.ticks.tobytes() + c.times.tobytes()
+        idx = self._indexes.get(key)
+        if idx is None:
+            idx = self._indexes[key] = [rr.TimeColumn("tick", sequence=c.ticks),
+                                        rr.TimeColumn("sim_time", duration=c.times)]
+        return idx
+
+    def _send(self, entity: str, c: Columns, columns) -> None:
+        self.rec.send_columns(entity, indexes=self._index(c), columns=columns)
+        self.calls += 1
+
+    def _path(self, c: Columns) -> str:
+        return f"{self.root}/{c.entity}"
+
+    def _scalars(self, c: Columns) -> None:
+        path = self._path(c)
+        if path not in self._styled:  # services appear at run time: style them on first sight
+            self._styled.add(path)
+            head, _, name = c.entity.partition("/")
+            if head in ("status", "missed"):
+                what = "rate (Hz)" if head == "status" else "missed deadlines"
+                self.rec.log(path, service_style(name, what), static=True)
+        values = c.data["scalars"]
+        if isinstance(values, list):  # rows of different widths
+            flat, lengths = np.concatenate(values), [len(v) for v in values]
+        else:
+            flat, lengths = values, [values.shape[1]] * values.shape[0]
+        self._send(path, c, [_column(_SCALARS, rrc.ScalarBatch, _flat(flat, np.float64, pa.float64()), lengths)])
+
+    def _text(self, c: Columns) -> None:
+        self._send(self._path(c), c, rr.TextLog.columns(text=c.data["text"], level=c.data["level"]))
+
+    def _state(self, c: Columns) -> None:
+        self._send(self._path(c), c, rr.StateChange.columns(state=c.data["state"]))
+
+    def _robot(self, c: Columns) -> None:
+        sh = self.shape
+        g = robot_geometry(c.data["rho"], sh)
+        B, K, P = len(c), sh.K, sh.points
+        base = self._path(c)
+        self._send(f"{base}/backbone", c,
+                   [_column(_STRIPS, rrc.LineStrip3DBatch, _strips(g.backbone.reshape(B * K, P, 3)), [K] * B)])
+        if not c.entity.endswith("/measured"):
+            return
+        D = sh.disks
+        self._send(f"{base}/disks", c, [
+            _column(_CENTERS, rrc.Translation3DBatch, _fixed(g.disk_centers.reshape(-1, 3), rrc.Translation3DBatch),
+                    [K * D] * B),
+            _column(_QUATS, rrc.RotationQuatBatch, _fixed(g.disk_quaternions.reshape(-1, 4), rrc.RotationQuatBatch),
+                    [K * D] * B)])
+        tendons = g.tendon_strips()
+        N = tendons.shape[1]
+        self._send(f"{base}/tendons", c,
+                   [_column(_STRIPS, rrc.LineStrip3DBatch, _strips(tendons.reshape(B * N, D + 1, 3)), [N] * B)])
+        for k in range(K):
+            mats = np.swapaxes(g.tips[:, k, :3, :3], 1, 2)  # Rerun stores 3x3 matrices column-major
+            self._send(f"{base}/tip/{k}", c, [
+                _column(_TRANSLATION, rrc.Translation3DBatch, _fixed(g.tips[:, k, :3, 3], rrc.Translation3DBatch),
+                        [1] * B),
+                _column(_MAT3, rrc.TransformMat3x3Batch, _fixed(mats.reshape(B, 9), rrc.TransformMat3x3Batch),
+                        [1] * B)])
+
+
+# ---------------------------------------------------------------------------------- sinks
+
+def _reachable(url: str, timeout: float = 0.5) -> bool:
+    """Whether something accepts TCP connections at a ``rerun+http://host:port/proxy`` URL."""
+    u = urllib.parse.urlparse(url.replace("rerun+", "", 1).replace("rerun://", "http://", 1))
+    try:
+        with socket.create_connection((u.hostname or "127.0.0.1", u.port or 9876), timeout=timeout):
+            return True
+    except OSError:
+        return False
+
+
+def web_viewer_url(web_port: int, grpc_url: str, host: str = "127.0.0.1") -> str:
+    return f"http://{host}:{web_port}/?url={urllib.parse.quote(grpc_url, safe='')}"
+
+
+def open_recording(args, config: Config, root: str, say=print) -> rr.RecordingStream:
+    """A recording stream with the sinks the flags ask for (see the module docstring)."""
+    rec = rr.RecordingStream(APPLICATION_ID, recording_id=args.recording_id, send_properties=True)
+    sinks = []
+    rrd = args.rrd
+    if rrd is None and not args.serve_web and not args.connect_viewer:
+        rrd = DEFAULT_RRD
+    if rrd:
+        Path(rrd).parent.mkdir(parents=True, exist_ok=True)
+        sinks.append(rr.FileSink(str(rrd)))
+    server = None
+    if args.serve_web:
+        server = rr.GrpcServerSink(bind_ip=args.bind, port=args.grpc_port, server_memory_limit=args.memory_limit)
+        sinks.append(server)
+    if args.connect_viewer:
+        if _reachable(args.connect_viewer):
+            sinks.append(rr.GrpcSink(args.connect_viewer))
+        else:
+            say(f"no viewer at {args.connect_viewer}: not streaming there (start `rerun` first)")
+    if not sinks:  # only --connect-viewer, and nobody there: keep the data in the default file
+        rrd = DEFAULT_RRD
+        Path(rrd).parent.mkdir(parents=True, exist_ok=True)
+        sinks.append(rr.FileSink(rrd))
+    rec.set_sinks(*sinks, default_blueprint=blueprint(config, root))
+    rec.send_recording_name(f"clarkeflow {root}")
+    if server is not None:
+        grpc_url = f"rerun+http://{'127.0.0.1' if args.bind in ('0.0.0.0', '::') else args.bind}:{args.grpc_port}/proxy"
+        rr.serve_web_viewer(web_port=args.web_port, open_browser=False, connect_to=grpc_url)
+        say(f"web viewer: {web_viewer_url(args.web_port, grpc_url)}  (native: rerun --connect {grpc_url})")
+    if rrd:
+        say(f"recording to {rrd}  (view it with: rerun {rrd})")
+    return rec
+
+
+def close_recording(rec: rr.RecordingStream, say=print) -> None:
+    """Flush and close every sink (the file gets its footer); never waits long for a viewer."""
+    try:
+        rec.flush(timeout_sec=2.0)
+    except RuntimeError as e:
+        say(f"flush: {e}")
+    rec.disconnect()
+
+
+# ---------------------------------------------------------------------------------- service loop
+
+class Logger:
+    """The service: subscriptions, decode, buffer, periodic column writes."""
+
+    def __init__(self, node: Node, config: Config, rec: rr.RecordingStream, flush_s: float = FLUSH_S,
+                 robot_every: int = 1) -> None:
+        self.node, self.config, self.rec, self.flush_s = node, config, rec, flush_s
+        self.root = node.keys.robot
+        self.model = LogModel(config, self.root, robot_every=robot_every)
+        self.writer = RerunWriter(rec, config, self.root)
+        self.flushes = 0
+        self.rejected = 0
+        self.unknown = 0
+
+    def subscribe(self) -> None:
+        """Data subscriptions with Zenoh FIFO channels (filled by Zenoh without taking the GIL, drained
+        in batches by the main loop: cheaper than a Python callback per sample, and a busy main loop
+        does not stall Zenoh's receive threads). The latched plan and goals go through the Node's
+        inbox so a late logger still gets them (duplicates are dropped by seq)."""
+        keys, node = self.node.keys, self.node
+        self._subs = [node.session.declare_subscriber(k, zenoh.handlers.FifoChannel(CHANNEL))
+                      for k in (f"{keys.root}/**", keys.status(), keys.errors())]
+        node.subscribe(keys.plan, "plan", depth=INBOX_DEPTH, latched=True)
+        node.subscribe(keys.goal("*"), "goal", depth=INBOX_DEPTH, latched=True)
+
+    def unsubscribe(self) -> None:
+        for sub in self._subs:
+            try:
+                sub.undeclare()
+            except zenoh.ZError:
+                pass
+        self._subs = []
+
+    def poll(self) -> int:
+        """Handle everything the subscriptions hold now; the number of samples handled."""
+        n = 0
+        for sub in self._subs:
+            while (sample := sub.try_recv()) is not None:
+                if sample.kind == zenoh.SampleKind.PUT:
+                    self.handle(str(sample.key_expr), sample.payload.to_bytes())
+                    n += 1
+        for ev in self.node.inbox.drain(0.0):
+            self.handle(ev.key, ev.payload)
+            n += 1
+        return n
+
+    def handle(self, key: str, payload: bytes) -> None:
+        kind, _ = key_kind(key)
+        typ = message_type(kind)
+        if typ is None:
+            self.unknown += 1
+            return
+        m = self.node.decode(Event(0, "data", key, payload), typ)
+        if m is None:
+            self.rejected += 1
+            return
+        try:
+            self.model.add(key, m)
+        except Exception as e:  # no input may crash the logger: report it like a bad message
+            self.rejected += 1
+            self.node.reject(key, f"logger could not record it: {type(e).__name__}: {e}", m.seq)
+            return
+        if kind == "clock":
+            self.node.sim_time = m.t
+            self.node.rate.mark()
+
+    def flush(self, final: bool = False, slow: bool = True) -> None:
+        self.writer.write(self.model.take(final=final, slow=slow))
+        self.flushes += 1
+
+    def _report(self, cpu0: float, wall0: float) -> tuple[float, float]:
+        """CPU (utime + stime of the whole process, s) and wall time since the loop started, on Status."""
+        cpu, wall = time.process_time() - cpu0, time.monotonic() - wall0
+        self.node.detail.update(messages=self.model.count, duplicates=self.model.duplicates,
+                                rejected=self.rejected, rows=self.writer.rows, flushes=self.flushes,
+                                cpu_s=round(cpu, 3), cpu_share=round(cpu / wall, 4) if wall > 0 else 0.0)
+        return cpu, wall
+
+    def run(self) -> None:
+        node = self.node
+        self.writer.write_static()
+        self.subscribe()
+        node.set_state("running")
+        cpu0, wall0 = time.process_time(), time.monotonic()
+        next_flush = wall0 + self.flush_s
+        next_slow = wall0 + SLOW_FLUSH_S
+        next_sink_flush = wall0 + SINK_FLUSH_S
+        while node.running:
+            if not self.poll():
+                node.stop_event.wait(IDLE_S)
+            now = time.monotonic()
+            if now >= next_flush:
+                slow = now >= next_slow
+                self.flush(slow=slow)
+                next_flush = now + self.flush_s
+                if slow:
+                    next_slow = now + SLOW_FLUSH_S
+                self._report(cpu0, wall0)
+            if now >= next_sink_flush:  # the file stays readable if the process is killed
+                try:
+                    self.rec.flush(timeout_sec=0.5)
+                except RuntimeError:
+                    pass
+                next_sink_flush = now + SINK_FLUSH_S
+        self.poll()  # what arrived before the stop
+        self.unsubscribe()
+        self.flush(final=True)
+        cpu, wall = self._report(cpu0, wall0)
+        node.log(f"logged {self.model.count} messages ({self.model.duplicates} duplicates, {self.rejected} rejected) "
+                 f"as {self.writer.rows} rows in {self.flushes} flushes; cpu {cpu:.2f} s over {wall:.1f} s wall "
+                 f"({100 * cpu / max(wall, 1e-9):.1f}% of one core)")
+
+
+def default_recording_id(robot: str) -> str:
+    return os.environ.get("CLARKEFLOW_RUN_ID") or f"{robot}-{time.strftime('%Y%m%dT%H%M%S')}-{os.getpid()}"
+
+
+def main(argv: list[str], prog: str = "clarkeflow logger") -> int:
+    p = service_parser(prog, __doc__.splitlines()[0])
+    g = p.add_argument_group("rerun")
+    g.add_argument("--rrd", metavar="PATH", help=f"save the recording to this .rrd file (default {DEFAULT_RRD} "
+                                                 f"when no other sink is given)")
+    g.add_argument("--serve-web", action="store_true", help="host the web viewer and a gRPC server; prints the URL")
+    g.add_argument("--web-port", type=int, default=9090, help="web viewer HTTP port (default 9090)")
+    g.add_argument("--grpc-port", type=int, default=9876, help="gRPC server port of --serve-web (default 9876)")
+    g.add_argument("--bind", default="127.0.0.1",
+                   help="address the --serve-web gRPC server binds (default 127.0.0.1; the web viewer's HTTP "
+                        "server itself binds every interface)")
+    g.add_argument("--memory-limit", default="1GiB", help="--serve-web server memory limit (oldest data dropped)")
+    g.add_argument("--connect-viewer", metavar="URL", nargs="?", const=DEFAULT_VIEWER_URL,
+                   help=f"stream to a running viewer (default URL {DEFAULT_VIEWER_URL})")
+    g.add_argument("--recording-id", help="Rerun recording id (default $CLARKEFLOW_RUN_ID, else robot + time + pid); "
+                                          "processes with the same id merge into one recording")
+    g.add_argument("--flush-s", type=float, help=f"send buffered columns this often, s (default {FLUSH_S} with a "
+                                                 f"viewer sink, {FLUSH_FILE_S} when only writing a file)")
+    g.add_argument("--robot-every", type=int, default=1, metavar="N",
+                   help="draw the 3D robot on every N-th tick (default 1: every tick; plots keep every tick)")
+    g.add_argument("--strict", action="store_true", help="Rerun strict mode: bad data raises (tests)")
+    args, config, settings = load(p, argv)
+    if args.recording_id is None:
+        args.recording_id = default_recording_id(settings.robot)
+    if args.strict:
+        rr.set_strict_mode(True)
+
+    def say(text: str) -> None:
+        print(f"[logger] {text}", file=sys.stderr, flush=True)
+
+    rec = open_recording(args, config, settings.robot, say)
+    try:
+        with Node("logger", settings) as node:
+            flush_s = args.flush_s or (FLUSH_S if args.serve_web or args.connect_viewer else FLUSH_FILE_S)
+            Logger(node, config, rec, flush_s=flush_s, robot_every=args.robot_every).run()
+    finally:
+        close_recording(rec, say)
+    return 0

@@ -1,0 +1,111 @@
+"""A/B experiments on the chain: run services with a patch applied in their own process.
+
+    python -m services.tools.bench.experiment ab [--segments 4] [--ticks 3000] [--variants base,no-health,...] [--realtime]
+    python -m services.tools.bench.experiment run <clarkeflow arguments>     (what the chain starts)
+
+Developer tool, not part of ``clarkeflow bench``: it measures what a suggested change to code
+owned elsewhere would buy *before* anyone edits that code. A patch is applied at process start
+(``BENCH_PATCHES=a,b`` in the environment, read here and by :mod:`services.tools.bench.sim_probe`); the
+services then run unchanged otherwise. Patches:
+
+- ``no-health``: ``Node(watch_peers=False)``: no :class:`common.runtime.health.PeerHealth` watcher (no
+  subscription to every other node's ``@status``).
+- ``status-1hz``: Status heartbeat at 1 Hz instead of ``common.runtime.node.STATUS_HZ``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import functools
+import json
+import os
+import sys
+import tempfile
+from pathlib import Path
+
+ENV = "BENCH_PATCHES"
+
+
+def _patch_node(**forced) -> None:
+    from common.runtime import node as bus
+    original = bus.Node.__init__
+    if getattr(original, "_bench_forced", None) is not None:
+        forced = {**original._bench_forced, **forced}
+        original = original._bench_original
+
+    @functools.wraps(original)
+    def init(self, *args, **kwargs):
+        kwargs.update(forced)
+        original(self, *args, **kwargs)
+
+    init._bench_forced = forced
+    init._bench_original = original
+    bus.Node.__init__ = init
+
+
+PATCHES = {
+    "no-health": lambda: _patch_node(watch_peers=False),
+    "status-1hz": lambda: _patch_node(status_hz=1.0),
+}
+
+
+def apply_from_env() -> list[str]:
+    names = [p for p in os.environ.get(ENV, "").split(",") if p and p != "base"]
+    for name in names:
+        PATCHES[name]()
+    return names
+
+
+def ab(segments: int, n: int, ticks: int, variants: list[str], out: Path, realtime: bool = False) -> list[dict]:
+    """Run the chain (lockstep, or realtime at the config's 100 Hz) once per variant (``a+b``
+    combines patches); figures per variant."""
+    from services.tools.bench.chain import run_chain
+    from services.tools.bench.system import config_copy, loadavg, summary
+    cfg = config_copy(out, f"ab-{segments}x{n}", robot={"segments": segments, "n": n})
+    rows = []
+    for i, variant in enumerate(variants):
+        patches = ",".join(variant.split("+"))
+        r = run_chain(cfg, out / f"{i}-{variant}", lockstep=not realtime, max_ticks=ticks, run_timeout_s=ticks * 0.3 + 120,
+                      idle_s=2.0, env={ENV: patches}, service_module="services.tools.bench.experiment")
+        skip = r.warmup()
+        row = {"variant": variant, "segments": segments, "n": n, "mode": "realtime" if realtime else "lockstep",
+               "cpu_ms_per_tick": r.cpu_ms_per_tick()["total"],
+               "idle_cpu_percent_total": r.idle_cpu_percent.get("total"), "loadavg": loadavg()}
+        if realtime:
+            lat = summary([x / 1e3 for x in r.tick_latency_us(1)[0]], 3)
+            row.update(missed=r.missed, latency_ms_p50=lat["p50"], latency_ms_p99=lat["p99"], latency_ms_max=lat["max"])
+        else:
+            row.update(ticks_per_s=round(r.ticks_per_s(skip), 1), tick_ms_p50=r.tick_period_ms(skip)["p50"],
+                       tick_ms_p99=r.tick_period_ms(skip)["p99"])
+        rows.append(row)
+        print(json.dumps(rows[-1]), flush=True)
+    return rows
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if argv and argv[0] == "run":
+        apply_from_env()
+        from services import cli
+        return cli.main(argv[1:])
+    p = argparse.ArgumentParser(prog="python -m services.tools.bench.experiment", description=__doc__.splitlines()[0])
+    p.add_argument("command", choices=("ab",))
+    p.add_argument("--segments", type=int, default=4)
+    p.add_argument("--n", type=int, default=5)
+    p.add_argument("--ticks", type=int, default=3000)
+    p.add_argument("--realtime", action="store_true", help="realtime at the config's dt instead of lockstep")
+    p.add_argument("--variants", default="base,no-health,status-1hz,no-health+status-1hz")
+    p.add_argument("--out", help="directory for configs and logs (default: a temp dir)")
+    args = p.parse_args(argv)
+    variants = args.variants.split(",")
+    unknown = {x for v in variants for x in v.split("+")} - set(PATCHES) - {"base"}
+    if unknown:
+        p.error(f"unknown patch(es) {sorted(unknown)}; known: {sorted(PATCHES)}")
+    out = Path(args.out or tempfile.mkdtemp(prefix="bench-ab-"))
+    out.mkdir(parents=True, exist_ok=True)
+    ab(args.segments, args.n, args.ticks, variants, out, realtime=args.realtime)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,104 @@
+"""The real ``clarkeflow sim`` with a latency probe inside its process (benchmarks only).
+
+    python -m services.tools.bench.sim_probe --probe-out FILE -- <clarkeflow sim arguments>
+
+Runs ``services.sim.main`` unchanged except that its ``Sim`` class is a subclass that records,
+with ``time.perf_counter_ns`` in the sim's own loop:
+
+- when each tick is published (just before ``publish_tick`` stamps and puts ``joints/measured``),
+- when each segment's joint command for a tick arrived (the inbox event's ``at``, stamped in the
+  Zenoh callback; falls back to the next time) and when the sim's loop took it into the plant
+  (``take_commands``: Zenoh receive + inbox hand-over + wake-up of the loop included),
+
+and the ``stamp_ns`` of each applied command (the controller's wall clock at publish), which splits
+the latency into sim -> encoder -> controller publish and controller -> sim (one clock: one host);
+and, when the run ends (``--max-ticks``), writes ``FILE`` (JSON): per-tick publish times, per-command
+latencies and the sim's missed-deadline count. It writes ``FILE.started`` when tick 0 goes out.
+The probe costs two ``perf_counter_ns`` calls and a list append per tick and per command.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+import time
+from pathlib import Path
+
+import msgpack
+
+from services import sim as sim_service
+
+
+class ProbedSim(sim_service.Sim):
+    """``services.sim.Sim`` plus timing; behaviour (and every output) unchanged."""
+
+    probe_out: Path | None = None
+
+    def __init__(self, *args, **kwargs) -> None:
+        super().__init__(*args, **kwargs)
+        self.probe_pub_ns: list[int] = []              # index = tick
+        self.probe_pub_wall_ns: list[int] = []         # the same instant on the wall clock
+        self.probe_cmd: list[tuple[int, int, int, int, int]] = []  # (tick, segment, ns taken, ns arrived,
+        #                                                             controller's stamp_ns, wall clock)
+
+    def publish_tick(self) -> None:
+        t = time.perf_counter_ns()
+        if self.tick == len(self.probe_pub_ns):
+            self.probe_pub_ns.append(t)
+            self.probe_pub_wall_ns.append(time.time_ns())
+            if self.tick == 0 and self.probe_out is not None:
+                Path(f"{self.probe_out}.started").write_text(str(time.time_ns()))
+        super().publish_tick()
+
+    def take_commands(self, events: list) -> None:
+        if not events:
+            return super().take_commands(events)
+        now = time.perf_counter_ns()
+        arrived: dict[int | None, int] = {}
+        stamps: dict[int | None, int] = {}
+        for ev in events:
+            at = getattr(ev, "at", 0.0)
+            k = self.node.keys.segment_of(ev.key)
+            arrived[k] = int(at * 1e9) if at else now
+            try:
+                stamps[k] = int(msgpack.unpackb(ev.payload).get("stamp_ns", 0))
+            except Exception:  # noqa: BLE001 - a bad payload is the sim's business, not the probe's
+                stamps[k] = 0
+        before = list(self.plant.command_seq)
+        super().take_commands(events)
+        for k, (b, a) in enumerate(zip(before, self.plant.command_seq)):
+            if a != b and a >= 0:
+                self.probe_cmd.append((a, k, now, arrived.get(k, now), stamps.get(k, 0)))
+
+    def run(self) -> None:
+        super().run()
+        end = time.perf_counter_ns()
+        if self.probe_out is None:
+            return
+        result = {
+            "segments": self.K, "dt": self.dt, "lockstep": self.lockstep, "ticks": self.tick,
+            "missed": self.node.missed, "end_ns": end, "pub_ns": self.probe_pub_ns,
+            "pub_wall_ns": self.probe_pub_wall_ns,
+            "commands": self.probe_cmd,
+        }
+        tmp = Path(f"{self.probe_out}.tmp")
+        tmp.write_text(json.dumps(result))
+        tmp.replace(self.probe_out)
+
+
+def main(argv: list[str]) -> int:
+    if len(argv) < 2 or argv[0] != "--probe-out":
+        print("usage: python -m services.tools.bench.sim_probe --probe-out FILE [--] <sim arguments>", file=sys.stderr)
+        return 2
+    from services.tools.bench.experiment import apply_from_env
+    apply_from_env()  # A/B patches (BENCH_PATCHES), none in clarkeflow bench
+    ProbedSim.probe_out = Path(argv[1])
+    rest = argv[2:]
+    if rest and rest[0] == "--":
+        rest = rest[1:]
+    sim_service.Sim = ProbedSim  # services.sim.main builds its loop through this module name
+    return sim_service.main(rest, prog="clarkeflow sim (probed)")
+
+
+if __name__ == "__main__":
+    sys.exit(main(sys.argv[1:]))

@@ -1,0 +1,328 @@
+"""Process plumbing of the benchmarks: config copies, a real router, service processes, /proc CPU.
+
+Everything runs on loopback with multicast scouting off (``common.runtime.session.zenoh_config``); every
+process started here is stopped (SIGTERM, then SIGKILL after a grace period) when the
+:class:`System` context exits, also on errors.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import platform
+import signal
+import subprocess
+import sys
+import time
+import tomllib
+from pathlib import Path
+from typing import Any, Iterable, Sequence
+
+ROOT = Path(__file__).resolve().parents[3]
+DEMO_CONFIG = ROOT / "deploy" / "demo.toml"
+CLK_TCK = os.sysconf("SC_CLK_TCK")
+STOP_GRACE_S = 8.0
+
+
+# --------------------------------------------------------------------------- statistics
+
+def percentile(values: Sequence[float], q: float) -> float:
+    """The q-th percentile (0..100) with linear interpolation; NaN for no values."""
+    if not values:
+        return float("nan")
+    xs = sorted(values)
+    pos = (len(xs) - 1) * q / 100.0
+    lo = int(pos)
+    hi = min(lo + 1, len(xs) - 1)
+    return xs[lo] + (xs[hi] - xs[lo]) * (pos - lo)
+
+
+def summary(values: Sequence[float], digits: int = 3) -> dict[str, float]:
+    """count, min, p50, p90, p99, max and mean of ``values`` (rounded)."""
+    if not values:
+        return {"count": 0, "min": None, "p50": None, "p90": None, "p99": None, "max": None, "mean": None}
+    return {"count": len(values), "min": round(min(values), digits),
+            "p50": round(percentile(values, 50), digits), "p90": round(percentile(values, 90), digits),
+            "p99": round(percentile(values, 99), digits), "max": round(max(values), digits),
+            "mean": round(sum(values) / len(values), digits)}
+
+
+# --------------------------------------------------------------------------- machine
+
+def loadavg() -> list[float]:
+    try:
+        return [float(x) for x in Path("/proc/loadavg").read_text().split()[:3]]
+    except OSError:
+        return []
+
+
+def machine_info() -> dict[str, Any]:
+    """What the figures were measured on, and how busy the machine was when the run started."""
+    cpu = ""
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                cpu = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    versions = {}
+    for mod in ("numpy", "msgpack", "zenoh"):
+        try:
+            m = __import__(mod)
+            v = getattr(m, "__version__", None) or getattr(m, "version", None)
+            versions[mod] = ".".join(map(str, v)) if isinstance(v, tuple) else str(v)
+        except Exception:  # noqa: BLE001 - a missing optional module just is not reported
+            versions[mod] = None
+    if versions.get("zenoh") in (None, "None"):
+        try:
+            from importlib.metadata import version
+            versions["zenoh"] = version("eclipse-zenoh")
+        except Exception:  # noqa: BLE001
+            pass
+    mem_gib = None
+    try:
+        for line in Path("/proc/meminfo").read_text().splitlines():
+            if line.startswith("MemTotal"):
+                mem_gib = round(int(line.split()[1]) / 2**20, 1)
+    except OSError:
+        pass
+    return {"cpu": cpu, "cores": os.cpu_count(), "memory_gib": mem_gib, "python": platform.python_version(),
+            "platform": platform.platform(), **{f"{k}_version": v for k, v in versions.items()},
+            "loadavg_start": loadavg(), "started": time.strftime("%Y-%m-%dT%H:%M:%S%z")}
+
+
+# --------------------------------------------------------------------------- /proc CPU
+
+def cpu_seconds(pid: int) -> float | None:
+    """User + system CPU time of a process (all its threads) in s, from /proc/<pid>/stat."""
+    try:
+        raw = Path(f"/proc/{pid}/stat").read_text()
+    except OSError:
+        return None
+    fields = raw[raw.rindex(")") + 2:].split()  # after "pid (comm) "; fields[0] is the state
+    return (int(fields[11]) + int(fields[12])) / CLK_TCK  # utime, stime (fields 14, 15 of stat)
+
+
+def thread_cpu_seconds(pid: int) -> dict[str, float]:
+    """CPU time (s) of a process split by thread: ``main`` (the service loop, tid = pid), ``python``
+    (other Python threads: Zenoh callbacks, heartbeat, health checker) and ``zenoh`` (Zenoh's Rust
+    runtime threads rx-*, tx-*, net-*, acc-*, app-*)."""
+    out = {"main": 0.0, "python": 0.0, "zenoh": 0.0}
+    try:
+        tids = os.listdir(f"/proc/{pid}/task")
+    except OSError:
+        return out
+    for tid in tids:
+        try:
+            comm = Path(f"/proc/{pid}/task/{tid}/comm").read_text().strip()
+            raw = Path(f"/proc/{pid}/task/{tid}/stat").read_text()
+        except OSError:
+            continue  # the thread ended
+        fields = raw[raw.rindex(")") + 2:].split()
+        secs = (int(fields[11]) + int(fields[12])) / CLK_TCK
+        group = "main" if tid == str(pid) else ("python" if comm.startswith("python") else "zenoh")
+        out[group] += secs
+    return out
+
+
+class CpuMeter:
+    """CPU percent (of one core) per named process over a window: ``start()``, then ``stop()``."""
+
+    def __init__(self, pids: dict[str, int]) -> None:
+        self.pids = dict(pids)
+        self._t0 = 0.0
+        self._c0: dict[str, float | None] = {}
+        self.wall_s = 0.0
+        self.seconds: dict[str, float] = {}
+        self.thread_seconds: dict[str, dict[str, float]] = {}
+        self._th0: dict[str, dict[str, float]] = {}
+
+    def start(self) -> None:
+        self._c0 = {name: cpu_seconds(pid) for name, pid in self.pids.items()}
+        self._th0 = {name: thread_cpu_seconds(pid) for name, pid in self.pids.items()}
+        self._t0 = time.monotonic()
+
+    def stop(self) -> dict[str, float]:
+        c1 = {name: cpu_seconds(pid) for name, pid in self.pids.items()}
+        th1 = {name: thread_cpu_seconds(pid) for name, pid in self.pids.items()}
+        self.wall_s = max(time.monotonic() - self._t0, 1e-9)
+        self.seconds = {name: c1[name] - self._c0[name] for name in self.pids
+                        if c1.get(name) is not None and self._c0.get(name) is not None}
+        self.thread_seconds = {name: {g: th1[name][g] - self._th0[name][g] for g in th1[name]}
+                               for name in self.pids if name in self.seconds}
+        return self.percent()
+
+    def percent(self) -> dict[str, float]:
+        out = {name: round(100.0 * s / self.wall_s, 1) for name, s in self.seconds.items()}
+        out["total"] = round(sum(100.0 * s / self.wall_s for s in self.seconds.values()), 1)
+        return out
+
+
+# --------------------------------------------------------------------------- configs
+
+def _toml_value(v: Any) -> str:
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, (int, float)):
+        return repr(v)
+    if isinstance(v, str):
+        return json.dumps(v)
+    if isinstance(v, (list, tuple)):
+        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
+    raise TypeError(f"cannot write {type(v).__name__} to TOML")
+
+
+def dump_toml(doc: dict[str, Any]) -> str:
+    """TOML text of a config document (tables of scalars and lists, nested tables as [a.b])."""
+    lines: list[str] = []
+
+    def table(prefix: str, t: dict[str, Any]) -> None:
+        scalars = {k: v for k, v in t.items() if not isinstance(v, dict)}
+        subs = {k: v for k, v in t.items() if isinstance(v, dict)}
+        if prefix and (scalars or not subs):
+            lines.append(f"[{prefix}]")
+        for k, v in scalars.items():
+            lines.append(f"{k} = {_toml_value(v)}")
+        if scalars:
+            lines.append("")
+        for k, v in subs.items():
+            table(f"{prefix}.{k}" if prefix else k, v)
+
+    table("", doc)
+    return "\n".join(lines) + "\n"
+
+
+def config_copy(out_dir: Path, name: str, base: Path = DEMO_CONFIG, **tables: dict[str, Any]) -> Path:
+    """Write a copy of ``base`` with some values replaced, e.g. ``robot={"segments": 8}``."""
+    doc = tomllib.loads(base.read_text())
+    for t, values in tables.items():
+        doc.setdefault(t, {}).update(values)
+    path = out_dir / f"{name}.toml"
+    path.write_text(dump_toml(doc))
+    from common.wire.config import load_config
+    load_config(path)  # validate now: a bad copy fails here, not in 12 child processes
+    return path
+
+
+# --------------------------------------------------------------------------- processes
+
+def free_port() -> int:
+    from services.tools.demo import free_port as _free_port
+    return _free_port()
+
+
+class System:
+    """A router on a free loopback port plus any processes started with :meth:`start`.
+
+    Processes are ``python -m <module> ...`` children with cwd = the checkout root, each with a
+    log file in ``log_dir``; all are stopped when the context exits.
+    """
+
+    def __init__(self, log_dir: Path, config: Path = DEMO_CONFIG, router: bool = True) -> None:
+        self.log_dir = Path(log_dir)
+        self.log_dir.mkdir(parents=True, exist_ok=True)
+        self.config = Path(config)
+        self.endpoint = f"tcp/127.0.0.1:{free_port()}"
+        self.procs: dict[str, subprocess.Popen] = {}
+        self._router = router
+
+    def __enter__(self) -> "System":
+        if self._router:
+            self.start_module("router", "services.cli", "router", "--config", str(self.config),
+                              "--listen", self.endpoint)
+            from services.tools.demo import wait_port
+            if not wait_port(self.endpoint, timeout=30.0):
+                self.stop_all()
+                raise RuntimeError(f"router did not come up on {self.endpoint}: {self.tail('router')}")
+        return self
+
+    def __exit__(self, *exc: Any) -> None:
+        self.stop_all()
+
+    def start_module(self, name: str, module: str, *args: str, env: dict[str, str] | None = None) -> subprocess.Popen:
+        log = open(self.log_dir / f"{name.replace('/', '-')}.log", "w")
+        p = subprocess.Popen([sys.executable, "-m", module, *args], cwd=ROOT, stdin=subprocess.DEVNULL,
+                             stdout=log, stderr=subprocess.STDOUT, env={**os.environ, **(env or {})})
+        log.close()
+        self.procs[name] = p
+        return p
+
+    def start_service(self, service: str, *args: str, segment: int | None = None,
+                      config: Path | None = None, module: str = "services.cli",
+                      env: dict[str, str] | None = None) -> subprocess.Popen:
+        """``clarkeflow <service> --config C --connect <router> [--segment k] args``.
+
+        ``module`` may be a wrapper taking ``run <clarkeflow arguments>`` (services.tools.bench.experiment).
+        """
+        cmd = ([] if module == "services.cli" else ["run"]) + [service, "--config", str(config or self.config),
+                                                              "--connect", self.endpoint]
+        if segment is not None:
+            cmd += ["--segment", str(segment)]
+        name = service if segment is None else f"{service}/{segment}"
+        return self.start_module(name, module, *cmd, *args, env=env)
+
+    def pids(self, exclude: Iterable[str] = ()) -> dict[str, int]:
+        skip = set(exclude)
+        return {name: p.pid for name, p in self.procs.items() if name not in skip}
+
+    def check_running(self) -> None:
+        """Raise if a started process has exited (with the tail of its log)."""
+        for name, p in self.procs.items():
+            if p.poll() is not None:
+                raise RuntimeError(f"{name} exited with {p.returncode}: {self.tail(name)}")
+
+    def tail(self, name: str, chars: int = 1500) -> str:
+        path = self.log_dir / f"{name.replace('/', '-')}.log"
+        try:
+            return path.read_text()[-chars:]
+        except OSError:
+            return "(no log)"
+
+    def wait_alive(self, names: set[str], timeout: float = 60.0) -> None:
+        """Wait until every ``service[/k]`` in ``names`` has its liveliness token up."""
+        import zenoh
+        from common.runtime.node import alive_services
+        from common.runtime.session import zenoh_config
+        from common.wire.config import BusSettings
+        from common.wire.keys import Keys
+        session = zenoh.open(zenoh_config(BusSettings(mode="client", connect=(self.endpoint,))))
+        try:
+            deadline = time.monotonic() + timeout
+            missing = set(names)
+            while time.monotonic() < deadline:
+                self.check_running()
+                missing = set(names) - alive_services(session, Keys("demo"), timeout=0.5)
+                if not missing:
+                    return
+                time.sleep(0.1)
+            raise RuntimeError(f"not alive after {timeout} s: {sorted(missing)}")
+        finally:
+            session.close()
+
+    def stop_all(self) -> dict[str, int | None]:
+        for p in self.procs.values():
+            if p.poll() is None:
+                p.send_signal(signal.SIGTERM)
+        deadline = time.monotonic() + STOP_GRACE_S
+        codes: dict[str, int | None] = {}
+        for name, p in self.procs.items():
+            try:
+                codes[name] = p.wait(max(0.1, deadline - time.monotonic()))
+            except subprocess.TimeoutExpired:
+                p.kill()
+                codes[name] = p.wait()
+        self.procs.clear()
+        return codes
+
+
+def wait_file(path: Path, timeout: float, system: System | None = None, poll: float = 0.02) -> bool:
+    """Wait until ``path`` exists (while every process of ``system`` keeps running)."""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if path.exists():
+            return True
+        if system is not None:
+            system.check_running()
+        time.sleep(poll)
+    return path.exists()

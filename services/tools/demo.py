@@ -1,0 +1,206 @@
+"""``clarkeflow demo``: the paper's four-segment demonstration, end to end, on one machine.
+
+Starts an embedded Zenoh router on a free loopback port, every service of the launch descriptor
+as its own process (supervised and started in order like ``clarkeflow up``), runs ``--moves``
+point-to-point moves to goals sampled with the seed, stops everything, writes
+``DIR/summary.json`` and ``DIR/demo.rrd`` and prints a short summary. Exit status 0 only when
+every check in the summary holds. ``--lockstep`` makes the run deterministic for a seed.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import shutil
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+from common.runtime.node import Node
+from common.wire.config import BusSettings
+from common.wire.config import ConfigError, default_config_path, load_config
+from services.tools.launcher import ProcessSpec, Supervisor, default_launch_path, load_launch
+from services.tools.recorder import Recorder
+from services.tools.summary import summarize
+
+
+def free_port() -> int:
+    """A TCP port on 127.0.0.1 that is free right now."""
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def start_router(config_path: str, endpoint: str, log_file) -> subprocess.Popen:
+    from services.tools.launcher import _die_with_parent
+    return subprocess.Popen([sys.executable, "-m", "services.cli", "router", "--config", config_path,
+                             "--listen", endpoint], stdin=subprocess.DEVNULL, stdout=log_file, stderr=log_file,
+                            preexec_fn=_die_with_parent)
+
+
+def wait_port(endpoint: str, timeout: float = 15.0) -> bool:
+    """Wait until a ``tcp/host:port`` endpoint accepts connections."""
+    host, port = endpoint.split("/", 1)[1].rsplit(":", 1)
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        try:
+            with socket.create_connection((host, int(port)), timeout=0.5):
+                return True
+        except OSError:
+            time.sleep(0.05)
+    return False
+
+
+def progress(rec: Recorder, config, t_start: float) -> str:
+    clock = rec.latest("clock")
+    t = clock.t if clock else 0.0
+    plan = rec.latest("plan")
+    move = f"move {plan.goal_seq}, T = {plan.T:.2f} s" if plan else "waiting for the first plan"
+    errs = []
+    for k in range(config.K):
+        sp, me = rec.latest("setpoint", k), rec.latest("measured", k)
+        if sp and me:
+            errs.append(((sp.rho[0] - me.rho[0]) ** 2 + (sp.rho[1] - me.rho[1]) ** 2) ** 0.5)
+    e = f"|e| max {max(errs) * 1e3:.3f} mm" if errs else ""
+    return f"t = {t:6.2f} s  wall {time.monotonic() - t_start:5.1f} s  {move}  {e}"
+
+
+def run_demo(config_path: str, out: Path, lockstep: bool, seed: int | None, moves: int | None,
+             launch_path: str, rrd: bool = True, timeout_s: float = 600.0, quiet: bool = False) -> dict:
+    """Run the demo; returns the summary (also written to ``out/summary.json``)."""
+    config = load_config(config_path)
+    seed = config.planner.seed if seed is None else seed
+    moves = config.planner.moves if moves is None else moves
+    if moves < 1:
+        raise ConfigError("the demo needs --moves >= 1 (it ends after the last move)")
+    out.mkdir(parents=True, exist_ok=True)
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    log_path = out / "services.log"
+    log_file = open(log_path, "w")
+    specs = []
+    for s in load_launch(launch_path, config.K):
+        if s.host != "local" or (s.service == "logger" and not rrd):
+            continue
+        args = list(s.args)
+        if s.service == "sim" and lockstep:
+            args.append("--lockstep")
+        if s.service == "planner":
+            args += ["--seed", str(seed), "--moves", str(moves)]
+        if s.service == "logger":
+            args += ["--rrd", str(out / "demo.rrd")]
+        specs.append(ProcessSpec(**{**s.__dict__, "args": tuple(args), "connect": (endpoint,)}))
+    t_start = time.monotonic()
+    say = (lambda text: None) if quiet else (lambda text: print(text, file=sys.stderr, flush=True))
+    router = start_router(config_path, endpoint, log_file)
+    sup = Supervisor(specs, config_path, log=lambda text: log_file.write(f"[up] {text}\n"),
+                     stdout=log_file)
+    processes = []
+    try:
+        if not wait_port(endpoint):
+            raise RuntimeError(f"the router did not come up on {endpoint} (see {log_path})")
+        with Recorder(endpoint, config.robot) as rec, \
+                Node("demo", BusSettings(mode="client", connect=(endpoint,), robot=config.robot),
+                     handle_signals=True, watch_peers=False) as node:
+            try:  # the logger first (recording from tick 0), the planner until its first goals are out, the rest
+                started = sup.start_ordered(node)
+            except RuntimeError as e:
+                raise RuntimeError(f"{e} (see {log_path})") from None
+            if not started:
+                raise RuntimeError("interrupted while starting the services")
+            missing = sup.wait_alive(node, timeout=60.0)
+            if missing:
+                raise RuntimeError(f"services not alive after 60 s: {sorted(missing)} (see {log_path})")
+            say(f"[demo] {len(specs)} services up on {endpoint} ({'lockstep' if lockstep else 'realtime'}), "
+                f"{moves} move(s), seed {seed}")
+            node.set_state("running")
+            deadline = time.monotonic() + timeout_s
+            last_line = 0.0
+            live = sys.stderr.isatty()  # one updating line on a terminal, a line every 2 s in a log
+            while node.running:
+                sup.poll()
+                status = rec.latest_status("planner")
+                if status is not None and status.state == "done":
+                    break
+                if time.monotonic() > deadline:
+                    raise RuntimeError(f"demo did not finish within {timeout_s} s (see {log_path})")
+                if not quiet and time.monotonic() - last_line > (0.5 if live else 2.0):
+                    print(("\r" if live else "") + progress(rec, config, t_start), end="" if live else "\n",
+                          file=sys.stderr, flush=True)
+                    last_line = time.monotonic()
+                time.sleep(0.05)
+            if not quiet:
+                print(("\r" if live else "") + progress(rec, config, t_start), file=sys.stderr, flush=True)
+            sim_status = rec.latest_status("sim")
+            sup.stop_all(order=("sim", "planner", "trajectory"))
+            rec.wait_quiet(0.3, timeout=5.0)
+            sim_status = rec.latest_status("sim") or sim_status
+            missed = sim_status.missed if sim_status else 0
+            processes = sup.report()
+            wall = time.monotonic() - t_start
+            summary = summarize(rec, config, mode="lockstep" if lockstep else "realtime", seed=seed,
+                                moves=moves, wall_time_s=wall, processes=processes, missed=missed)
+    finally:
+        sup.stop_all()
+        router.terminate()
+        try:
+            code = router.wait(5.0)
+        except subprocess.TimeoutExpired:
+            router.kill()
+            code = router.wait()
+        log_file.close()
+    summary["processes"].append({"service": "router", "segment": None, "pid": router.pid, "exit": code,
+                                 "restart": 0})
+    summary["checks"]["processes_exited_0"] = all(r["exit"] == 0 for r in summary["processes"])
+    summary["ok"] = all(summary["checks"].values())
+    summary["endpoint"] = endpoint
+    if rrd and (out / "demo.rrd").exists():
+        summary["recording"] = str(out / "demo.rrd")
+    (out / "summary.json").write_text(json.dumps(summary, indent=2))
+    return summary
+
+
+def print_summary(summary: dict, out: Path) -> None:
+    print(f"clarkeflow demo: {'OK' if summary['ok'] else 'FAILED'}  ({summary['mode']}, {summary['segments']} segments "
+          f"x n = {summary['n']}, {summary['moves']} move(s), seed {summary['seed']})")
+    print(f"  sim time {summary['sim_time_s']:.2f} s in {summary['wall_time_s']:.1f} s wall, {summary['ticks']} ticks, "
+          f"{summary['missed_deadlines']} missed deadlines")
+    print(f"  {'seg':>3} {'T [s]':>7} {'max v_d':>9} {'max a_d':>9} {'final |e| [mm]':>15} {'rmse [mm]':>10}")
+    for p in summary["per_segment"]:
+        if p["T"] is None:
+            print(f"  {p['segment']:>3}  no data")
+            continue
+        print(f"  {p['segment']:>3} {p['T']:7.3f} {p['max_joint_vel_desired']:9.5f} {p['max_joint_acc_desired']:9.5f} "
+              f"{p['final_error_clarke'] * 1e3:15.5f} {p['rmse_tracking_clarke'] * 1e3:10.4f}")
+    print(f"  limits v_max = {summary['v_max']} m/s, a_max = {summary['a_max']} m/s^2; "
+          f"max constraint residual {summary['max_constraint_residual']:.2e} m")
+    failed = [k for k, v in summary["checks"].items() if not v]
+    if failed:
+        print(f"  failed checks: {', '.join(failed)}")
+    print(f"  summary: {out / 'summary.json'}")
+    if "recording" in summary:
+        viewer = shutil.which("rerun") or str(Path(sys.executable).with_name("rerun"))
+        print(f"  recording: {summary['recording']}   (view it with: {viewer} {summary['recording']})")
+
+
+def main(argv: list[str], prog: str = "clarkeflow demo") -> int:
+    p = argparse.ArgumentParser(prog=prog, description=__doc__.splitlines()[0])
+    p.add_argument("--config", default=str(default_config_path()), help="system configuration TOML")
+    p.add_argument("--launch", default=str(default_launch_path()), help="launch descriptor")
+    p.add_argument("--lockstep", action="store_true", help="deterministic lockstep run")
+    p.add_argument("--out", default="out", help="output directory (summary.json, demo.rrd, services.log)")
+    p.add_argument("--seed", type=int, help="goal sampler seed (default [planner] seed)")
+    p.add_argument("--moves", type=int, help="point-to-point moves (default [planner] moves = 1)")
+    p.add_argument("--no-rrd", action="store_true", help="do not start the Rerun logger")
+    p.add_argument("--timeout", type=float, default=600.0, help="give up after this many wall seconds")
+    args = p.parse_args(argv)
+    out = Path(args.out)
+    try:
+        summary = run_demo(args.config, out, args.lockstep, args.seed, args.moves, args.launch,
+                           rrd=not args.no_rrd, timeout_s=args.timeout)
+    except (ConfigError, RuntimeError) as e:
+        print(f"{prog}: {e}", file=sys.stderr)
+        return 1
+    print_summary(summary, out)
+    return 0 if summary["ok"] else 1

@@ -1,0 +1,443 @@
+"""``clarkeflow up``: start every service of a launch descriptor as its own OS process, supervised.
+
+Reads the launch descriptor (``deploy/launch.toml``: which services, how many encoders and
+controllers, which endpoints they connect to, restart policy), starts the entries placed on
+``--host`` in stages (:data:`START_STAGES`: the logger first, so its recording starts at tick 0;
+then the planner, until its first goal set is out, so a lockstep run plans its first move at the
+tick the goals name; then the rest), waits until each one's liveliness token is up, restarts
+crashed processes with exponential back-off, and on SIGINT/SIGTERM stops them all (SIGTERM, then
+SIGKILL after a grace period). Children also get SIGTERM from the kernel if the launcher itself
+dies, so no orphans.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import importlib.util
+import os
+import shlex
+import signal
+import subprocess
+import sys
+import threading
+import time
+import tomllib
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import Callable, Sequence
+
+from common.wire import messages as msg
+from common.runtime.node import Node, alive_services
+from common.wire.keys import service_id
+from common.wire.config import ConfigError
+from common.runtime.cli import load, service_parser
+
+SERVICES = ("sim", "encoder", "controller", "trajectory", "planner", "logger")
+PER_SEGMENT = ("encoder", "controller")
+RESTART_POLICIES = ("never", "on-failure", "always")
+STOP_GRACE_S = 5.0
+RESTART_ENV = "CLARKEFLOW_RESTART"
+"""Environment variable every started process gets: its restart count (0 = first start)."""
+MAX_BACKOFF_S = 8.0
+DEFAULTS = {"host": "local", "restart": "on-failure", "max_restarts": 5, "backoff_s": 0.5, "connect": []}
+ENTRY_KEYS = {"name", "segments", "args", "external", *DEFAULTS}
+START_STAGES = ("logger", "planner")
+"""Services started one stage after the other, each waited for (see :class:`StartGates`), before the rest."""
+START_TIMEOUT_S = 30.0
+
+
+def default_launch_path() -> Path:
+    return Path(__file__).resolve().parents[2] / "deploy" / "launch.toml"
+
+
+@dataclass(frozen=True)
+class ProcessSpec:
+    """One OS process to run: ``clarkeflow <service> [--segment k] <args>``."""
+
+    service: str
+    segment: int | None
+    args: tuple[str, ...] = ()
+    connect: tuple[str, ...] = ()
+    host: str = "local"
+    restart: str = "on-failure"
+    max_restarts: int = 5
+    backoff_s: float = 0.5
+
+    @property
+    def name(self) -> str:
+        return service_id(self.service, self.segment)
+
+    @property
+    def alive_name(self) -> str:
+        """Name under ``@alive`` (the external encoder registers as ``external``)."""
+        if self.service == "encoder" and "--external" in self.args:
+            return service_id("external", self.segment)
+        return self.name
+
+    def command(self, config_path: str, robot: str | None) -> list[str]:
+        cmd = [sys.executable, "-m", "services.cli", self.service, "--config", config_path]
+        if self.segment is not None:
+            cmd += ["--segment", str(self.segment)]
+        for endpoint in self.connect:
+            cmd += ["--connect", endpoint]
+        if robot:
+            cmd += ["--robot", robot]
+        return cmd + list(self.args)
+
+
+def parse_launch(raw: dict, K: int, path: str = "<launch>") -> list[ProcessSpec]:
+    """Validate a launch descriptor against a robot of K segments; one spec per process."""
+    unknown = set(raw) - {"defaults", "service"}
+    if unknown:
+        raise ConfigError(f"{path}: unknown table(s) {sorted(unknown)}; known: ['defaults', 'service']")
+    defaults = dict(DEFAULTS)
+    given = raw.get("defaults", {})
+    if not isinstance(given, dict):
+        raise ConfigError(f"{path}: [defaults] must be a table, got {type(given).__name__}")
+    extra = set(given) - set(DEFAULTS)
+    if extra:
+        raise ConfigError(f"{path}: [defaults] unknown key(s) {sorted(extra)}; known: {sorted(DEFAULTS)}")
+    defaults.update(given)
+    specs = []
+    entries = raw.get("service", [])
+    if not isinstance(entries, list) or not all(isinstance(entry, dict) for entry in entries):
+        raise ConfigError(f"{path}: service must be an array of tables ([[service]] entries)")
+    for i, entry in enumerate(entries):
+        where = f"{path}: [[service]] #{i + 1}"
+        extra = set(entry) - ENTRY_KEYS
+        if extra:
+            raise ConfigError(f"{where} unknown key(s) {sorted(extra)}; known: {sorted(ENTRY_KEYS)}")
+        name = entry.get("name")
+        if name not in SERVICES:
+            raise ConfigError(f"{where} name: {name!r} is not one of {list(SERVICES)}")
+        e = {**defaults, **entry}
+        if e["restart"] not in RESTART_POLICIES:
+            raise ConfigError(f"{where} restart: {e['restart']!r} is not one of {list(RESTART_POLICIES)}")
+        if isinstance(e["max_restarts"], bool) or not isinstance(e["max_restarts"], int) or e["max_restarts"] < 0:
+            raise ConfigError(f"{where} max_restarts: expected an int >= 0, got {e['max_restarts']!r}")
+        if isinstance(e["backoff_s"], bool) or not isinstance(e["backoff_s"], (int, float)) \
+                or not 0 <= e["backoff_s"] < float("inf"):
+            raise ConfigError(f"{where} backoff_s: expected a number >= 0, got {e['backoff_s']!r}")
+        if not isinstance(e["host"], str) or not e["host"]:
+            raise ConfigError(f"{where} host: expected a non-empty string, got {e['host']!r}")
+        for key in ("args", "connect"):
+            value = e.get(key, [])
+            if not isinstance(value, list) or not all(isinstance(a, str) for a in value):
+                raise ConfigError(f"{where} {key}: expected a list of strings, got {value!r}")
+        args = list(e.get("args", []))
+        if not isinstance(e.get("external", False), bool):
+            raise ConfigError(f"{where} external: expected true or false, got {e['external']!r}")
+        if e.get("external"):
+            if name != "encoder":
+                raise ConfigError(f"{where} external: only an encoder can be external, not {name}")
+            args.append("--external")
+        segs = e.get("segments", "all" if name in PER_SEGMENT else None)
+        if name in PER_SEGMENT:
+            if segs == "all":
+                segs = list(range(K))
+            if not isinstance(segs, list) or not all(isinstance(k, int) and not isinstance(k, bool)
+                                                     and 0 <= k < K for k in segs):
+                raise ConfigError(f"{where} segments: expected \"all\" or a list of indices in 0..{K - 1}, got {segs!r}")
+        elif segs is not None:
+            raise ConfigError(f"{where} segments: {name} is one process for the whole robot")
+        for k in (segs if segs is not None else [None]):
+            specs.append(ProcessSpec(service=name, segment=k, args=tuple(args), connect=tuple(e["connect"]),
+                                     host=e["host"], restart=e["restart"], max_restarts=e["max_restarts"],
+                                     backoff_s=float(e["backoff_s"])))
+    names = [s.alive_name for s in specs]
+    dup = {n for n in names if names.count(n) > 1}
+    if dup:
+        raise ConfigError(f"{path}: service(s) {sorted(dup)} listed twice")
+    return specs
+
+
+def load_launch(path: str | Path, K: int) -> list[ProcessSpec]:
+    p = Path(path)
+    try:
+        raw = tomllib.loads(p.read_text())
+    except FileNotFoundError:
+        raise ConfigError(f"{p}: no such launch descriptor") from None
+    except tomllib.TOMLDecodeError as e:
+        raise ConfigError(f"{p}: not valid TOML: {e}") from None
+    return parse_launch(raw, K, str(p))
+
+
+def _die_with_parent() -> None:
+    """preexec: SIGTERM this child when the launcher dies (Linux prctl PR_SET_PDEATHSIG)."""
+    try:
+        ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGTERM)
+    except OSError:
+        pass
+
+
+@dataclass
+class Proc:
+    """A supervised process and its history."""
+
+    spec: ProcessSpec
+    popen: subprocess.Popen | None = None
+    restarts: int = 0
+    next_start: float = 0.0
+    exits: list[int] = field(default_factory=list)
+    pids: list[int] = field(default_factory=list)
+    given_up: bool = False
+
+
+def start_stages(procs: Sequence[Proc]) -> list[tuple[str | None, list[Proc]]]:
+    """The start order: one ``(service, procs)`` stage per :data:`START_STAGES` entry present, then
+    ``(None, everything else)``; the descriptor's order is kept within a stage."""
+    stages = [(name, [p for p in procs if p.spec.service == name]) for name in START_STAGES]
+    stages = [(name, group) for name, group in stages if group]
+    rest = [p for p in procs if p.spec.service not in START_STAGES]
+    return stages + ([(None, rest)] if rest else [])
+
+
+class StartGates:
+    """When a start stage is done, seen through the launcher's own Zenoh session.
+
+    ``logger``: every logger's liveliness token is up. ``planner``: the planner's Status says its
+    first goal set is out (``detail.moves_issued >= 1``; the goals are latched, so a service started
+    afterwards cannot miss them). Subscribes at construction: create it before starting the planner.
+    """
+
+    def __init__(self, node: Node) -> None:
+        self.node = node
+        self._goals_out = threading.Event()
+
+        def on_status(sample) -> None:
+            try:
+                status = msg.decode(msg.Status, sample.payload.to_bytes())
+            except msg.MessageError:
+                return
+            if status.detail.get("moves_issued", 0) >= 1:
+                self._goals_out.set()
+
+        self._sub = node.session.declare_subscriber(node.keys.status("planner"), on_status)
+
+    def ready(self, stage: str, procs: Sequence[Proc]) -> bool:
+        if stage == "logger":
+            wanted = {p.spec.alive_name for p in procs}
+            return wanted <= alive_services(self.node.session, self.node.keys, timeout=0.5)
+        if stage == "planner":
+            return self._goals_out.is_set()
+        raise ValueError(f"no start gate for {stage!r}")
+
+    def close(self) -> None:
+        self._sub.undeclare()
+
+    def __enter__(self) -> "StartGates":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
+STAGE_READY = {"logger": "the liveliness token is up", "planner": "the first goal set is out"}
+
+
+class Supervisor:
+    """Starts, watches, restarts and stops a set of service processes."""
+
+    def __init__(self, specs: Sequence[ProcessSpec], config_path: str, robot: str | None = None,
+                 log=None, env: dict[str, str] | None = None, stdout=None) -> None:
+        self.procs = [Proc(s) for s in specs]
+        self.config_path, self.robot = config_path, robot
+        self.log = log or (lambda text: print(f"[up] {text}", file=sys.stderr, flush=True))
+        # tiny matrix products on a few cores: BLAS threads only contend with the other services
+        self.env = {"OPENBLAS_NUM_THREADS": "1", "OMP_NUM_THREADS": "1", **os.environ, **(env or {})}
+        self.stdout = stdout
+        self.stopping = False
+
+    def start(self, proc: Proc) -> None:
+        """Start ``proc``; its environment says how often it was restarted (``CLARKEFLOW_RESTART``)."""
+        cmd = proc.spec.command(self.config_path, self.robot)
+        env = {**self.env, RESTART_ENV: str(proc.restarts)}
+        proc.popen = subprocess.Popen(cmd, env=env, preexec_fn=_die_with_parent, stdin=subprocess.DEVNULL,
+                                      stdout=self.stdout, stderr=self.stdout)
+        proc.pids.append(proc.popen.pid)
+
+    def start_all(self) -> None:
+        """Start every process at once (no order: see :meth:`start_ordered`)."""
+        for proc in self.procs:
+            self.start(proc)
+        self.log(f"started {len(self.procs)} processes: {', '.join(p.spec.name for p in self.procs)}")
+
+    def start_ordered(self, node: Node, timeout: float = START_TIMEOUT_S) -> bool:
+        """Start in :func:`start_stages` order, gated by :class:`StartGates` on ``node``'s session:
+        the loggers (until alive), the planner (until its first goal set is out), then the rest.
+
+        Raises RuntimeError when a stage is not ready within ``timeout`` s (each) or its process
+        exits for good; returns False (the rest not started) when ``node`` is stopped meanwhile.
+        """
+        with StartGates(node) as gates:
+            return self.start_in_stages(gates.ready, timeout, running=lambda: node.running)
+
+    def start_in_stages(self, ready: Callable[[str, list[Proc]], bool], timeout: float = START_TIMEOUT_S,
+                        running: Callable[[], bool] = lambda: True) -> bool:
+        """:meth:`start_ordered` with the gate ``ready(stage, procs)`` given (tests pass their own)."""
+        for stage, procs in start_stages(self.procs):
+            for proc in procs:
+                self.start(proc)
+            if stage is None:
+                break
+            names = ", ".join(p.spec.name for p in procs)
+            self.log(f"started {names}; the next once {STAGE_READY[stage]}")
+            deadline = time.monotonic() + timeout
+            while not ready(stage, procs):
+                self.poll()
+                if not running():
+                    return False
+                dead = [p.spec.name for p in procs if p.given_up]
+                if dead:
+                    raise RuntimeError(f"{', '.join(dead)} exited and is not restarted before "
+                                       f"{STAGE_READY[stage]}: the rest not started")
+                if time.monotonic() > deadline:
+                    raise RuntimeError(f"{names}: not ready after {timeout:g} s (waiting until "
+                                       f"{STAGE_READY[stage]}): the rest not started")
+                time.sleep(0.02)
+        self.log(f"started {len(self.procs)} processes: {', '.join(p.spec.name for p in self.procs)}")
+        return True
+
+    def wait_alive(self, node: Node, timeout: float) -> set[str]:
+        """Wait until every process's liveliness token is up; the names still missing."""
+        wanted = {p.spec.alive_name for p in self.procs}
+        deadline = time.monotonic() + timeout
+        missing = wanted
+        while time.monotonic() < deadline and not self.stopping:
+            missing = wanted - alive_services(node.session, node.keys, timeout=0.5)
+            if not missing:
+                break
+            self.poll()
+            time.sleep(0.05)
+        return missing
+
+    def poll(self) -> list[str]:
+        """Reap exits, schedule and perform restarts; returns event lines."""
+        events = []
+        now = time.monotonic()
+        for proc in self.procs:
+            p = proc.popen
+            if p is not None and p.poll() is not None:
+                code = p.returncode
+                proc.exits.append(code)
+                proc.popen = None
+                if self.stopping:
+                    continue
+                failed = code != 0
+                wants = proc.spec.restart == "always" or (proc.spec.restart == "on-failure" and failed)
+                if wants and proc.restarts < proc.spec.max_restarts:
+                    delay = min(MAX_BACKOFF_S, proc.spec.backoff_s * 2 ** proc.restarts)
+                    proc.next_start = now + delay
+                    events.append(f"{proc.spec.name} (pid {p.pid}) exited with {code}; restart in {delay:.2f} s")
+                else:
+                    proc.given_up = True
+                    events.append(f"{proc.spec.name} (pid {p.pid}) exited with {code}; not restarted")
+            elif p is None and not proc.given_up and not self.stopping and proc.next_start and now >= proc.next_start:
+                proc.restarts += 1
+                proc.next_start = 0.0
+                self.start(proc)
+                events.append(f"restarted {proc.spec.name} (pid {proc.popen.pid}, restart {proc.restarts})")
+        for e in events:
+            self.log(e)
+        return events
+
+    def running(self) -> list[Proc]:
+        return [p for p in self.procs if p.popen is not None]
+
+    def stop_all(self, grace_s: float = STOP_GRACE_S, order: Sequence[str] = ()) -> None:
+        """SIGTERM every process (those named in ``order`` first), SIGKILL what is left after ``grace_s``."""
+        self.stopping = True
+        first = [p for p in self.procs if p.spec.service in order]
+        rest = [p for p in self.procs if p.spec.service not in order]
+        for group in (first, rest):
+            for proc in group:
+                if proc.popen is not None and proc.popen.poll() is None:
+                    proc.popen.send_signal(signal.SIGTERM)
+            if group is first and first:
+                self._wait(first, grace_s)
+        self._wait(self.procs, grace_s)
+        for proc in self.procs:
+            if proc.popen is not None and proc.popen.poll() is None:
+                self.log(f"{proc.spec.name} (pid {proc.popen.pid}) ignored SIGTERM for {grace_s} s: SIGKILL")
+                proc.popen.kill()
+                proc.popen.wait()
+        self.poll()
+
+    def _wait(self, procs: Sequence[Proc], grace_s: float) -> None:
+        deadline = time.monotonic() + grace_s
+        for proc in procs:
+            if proc.popen is not None:
+                try:
+                    proc.popen.wait(max(0.0, deadline - time.monotonic()))
+                except subprocess.TimeoutExpired:
+                    pass
+
+    def report(self) -> list[dict]:
+        """One row per OS process that ran: service, segment, pid, exit code."""
+        rows = []
+        for proc in self.procs:
+            for i, pid in enumerate(proc.pids):
+                code = proc.exits[i] if i < len(proc.exits) else None
+                rows.append({"service": proc.spec.service, "segment": proc.spec.segment, "pid": pid,
+                             "exit": code, "restart": i})
+        return rows
+
+
+def main(argv: list[str], prog: str = "clarkeflow up") -> int:
+    p = service_parser(prog, __doc__.splitlines()[0])
+    p.add_argument("--launch", default=str(default_launch_path()), help="launch descriptor (deploy/launch.toml)")
+    p.add_argument("--host", default="local", help="start the entries placed on this host")
+    p.add_argument("--check", action="store_true", help="validate the config and descriptor, start nothing")
+    p.add_argument("--lockstep", action="store_true", help="start the sim in lockstep mode")
+    p.add_argument("--seed", type=int, help="passed on to the planner (overrides the descriptor's args)")
+    p.add_argument("--moves", type=int, help="passed on to the planner (overrides the descriptor's args)")
+    args, config, settings = load(p, argv)
+    try:
+        specs = [s for s in load_launch(args.launch, config.K) if s.host == args.host]
+    except ConfigError as e:
+        p.exit(2, f"{prog}: {e}\n")
+    connect = tuple(args.connect or ())
+    planner_args = (("--seed", str(args.seed)) if args.seed is not None else ()) + \
+        (("--moves", str(args.moves)) if args.moves is not None else ())
+    specs = [_with(s, connect, args.lockstep, args.mode, planner_args) for s in specs]
+    if args.check:  # one line per process, as a user would type it
+        from services.cli import COMMANDS
+        absent = sorted({s.service for s in specs if importlib.util.find_spec(COMMANDS[s.service][0]) is None})
+        if absent:
+            p.exit(2, f"{prog}: {args.launch}: service(s) {absent} are not installed\n")
+        for s in specs:
+            print(shlex.join(["clarkeflow", *s.command(args.config, args.robot)[3:]]))
+        print(f"{prog}: {args.config} and {args.launch} are valid: {len(specs)} process(es) on host "
+              f"{args.host!r}", file=sys.stderr)
+        return 0
+    sup = Supervisor(specs, args.config, args.robot)
+    failed = False
+    with Node("launcher", settings) as node:
+        try:
+            started = sup.start_ordered(node)
+        except RuntimeError as e:
+            sup.log(str(e))
+            node.set_state("failed")
+            started, failed = False, True
+        if started:
+            missing = sup.wait_alive(node, timeout=30.0)
+            sup.log(f"not alive after 30 s: {sorted(missing)}" if missing else "all services alive")
+            node.set_state("running")
+            while node.running:
+                sup.poll()
+                node.detail["processes"] = [{"name": pr.spec.name, "pid": pr.popen.pid if pr.popen else None,
+                                             "restarts": pr.restarts} for pr in sup.procs]
+                node.stop_event.wait(0.1)
+        sup.log("stopping")
+        sup.stop_all(order=("planner", "trajectory"))
+    bad = [r for r in sup.report() if r["exit"] not in (0, None)]
+    return 1 if bad or failed else 0
+
+
+def _with(spec: ProcessSpec, connect: tuple[str, ...], lockstep: bool, mode: str | None,
+          planner_args: tuple[str, ...] = ()) -> ProcessSpec:
+    """The spec with the launcher's own --connect/--mode/--lockstep (and --seed/--moves) passed on."""
+    args = spec.args + (("--lockstep",) if lockstep and spec.service == "sim" else ())
+    args += planner_args if spec.service == "planner" else ()
+    args += ("--mode", mode) if mode else ()
+    return replace(spec, connect=spec.connect or connect, args=args)

@@ -1,0 +1,160 @@
+"""A passive observer: records every message of a robot, decoded, for the demo's summary and tests.
+
+It opens its own Zenoh session (client of a router), subscribes to ``clarke/<robot>/**`` and the
+``@status``/``@errors`` spaces, and keeps each valid message by kind and segment. Payloads that do
+not decode are kept too (``invalid``): what the services published must always decode.
+"""
+
+from __future__ import annotations
+
+import collections
+import threading
+import time
+from typing import Any
+
+import zenoh
+
+from common.wire import messages as msg
+from common.runtime.session import zenoh_config
+from common.wire.config import BusSettings
+from common.wire.keys import Keys, key_kind, message_type
+
+
+CHANNEL_DEPTH = 1 << 17
+"""Samples a subscription holds before Zenoh's receive thread waits for the drainer."""
+
+
+class Recorder:
+    """Records messages per (kind, segment); a context manager that closes its session.
+
+    A drainer thread takes samples from FIFO channels and only stores the raw payload (Status is
+    decoded at once, for :meth:`latest_status`); everything else is decoded on first access. This
+    keeps the recorder's GIL share small, so a busy lockstep run (about 10^4 messages/s) is
+    recorded without the transport dropping samples on the way to this session.
+    """
+
+    def __init__(self, endpoint: str, robot: str = "demo", mode: str = "client") -> None:
+        self.keys = Keys(robot)
+        self.session = zenoh.open(zenoh_config(BusSettings(mode=mode, connect=(endpoint,), robot=robot)))
+        self._lock = threading.Lock()
+        self._raw: dict[tuple[str, int | None], list[tuple[str, bytes]]] = collections.defaultdict(list)
+        self._decoded: dict[tuple[str, int | None], list[msg.Message]] = collections.defaultdict(list)
+        self._done: dict[tuple[str, int | None], int] = collections.defaultdict(int)
+        self._invalid: list[tuple[str, str]] = []
+        self.count = 0
+        self.last_at = time.monotonic()
+        self.status: dict[tuple[str, int | None], msg.Status] = {}
+        # FIFO channels drained by one thread (as the logger does): Zenoh's receive path only
+        # enqueues, so a busy Python side does not make the transport drop samples.
+        self._subs = [self.session.declare_subscriber(k, zenoh.handlers.FifoChannel(CHANNEL_DEPTH))
+                      for k in (f"{self.keys.root}/**", self.keys.status(), self.keys.errors())]
+        self._stop = threading.Event()
+        self._drainer = threading.Thread(target=self._drain, name="recorder", daemon=True)
+        self._drainer.start()
+
+    def _drain(self) -> None:
+        while not self._stop.is_set():
+            got = 0
+            for sub in self._subs:
+                try:
+                    while (sample := sub.try_recv()) is not None:
+                        self._on_sample(sample)
+                        got += 1
+                except zenoh.ZError:
+                    return  # session closed
+            if not got:
+                self._stop.wait(0.002)
+
+    def _on_sample(self, sample: zenoh.Sample) -> None:
+        if sample.kind != zenoh.SampleKind.PUT:
+            return
+        key = str(sample.key_expr)
+        kind, seg = key_kind(key)
+        if message_type(kind) is None:
+            return
+        payload = sample.payload.to_bytes()
+        status = None
+        if kind == "@status":
+            try:
+                status = msg.decode(msg.Status, payload)
+            except msg.MessageError:
+                pass
+        with self._lock:
+            if status is not None:
+                self.status[(status.service, status.segment)] = status
+            self._raw[(kind, seg)].append((key, payload))
+            self.count += 1
+            self.last_at = time.monotonic()
+
+    def _decode_pending(self, where: tuple[str, int | None]) -> None:
+        """Decode what arrived for ``where`` since the last access (caller holds the lock)."""
+        raw, start = self._raw.get(where, ()), self._done[where]
+        if start == len(raw):
+            return
+        typ = message_type(where[0])
+        out = self._decoded[where]
+        for key, payload in raw[start:]:
+            try:
+                out.append(msg.decode(typ, payload))
+            except msg.MessageError as e:
+                self._invalid.append((key, str(e)))
+        self._done[where] = len(raw)
+
+    def get(self, kind: str, segment: int | None = None) -> list[Any]:
+        """Every valid message recorded on ``kind`` (see :func:`common.wire.keys.key_kind`) of ``segment``."""
+        with self._lock:
+            self._decode_pending((kind, segment))
+            return list(self._decoded.get((kind, segment), []))
+
+    def latest(self, kind: str, segment: int | None = None) -> Any | None:
+        """The newest valid message on ``kind`` of ``segment`` (decodes only what it must), or None."""
+        with self._lock:
+            for key, payload in reversed(self._raw.get((kind, segment), [])):
+                try:
+                    return msg.decode(message_type(kind), payload)
+                except msg.MessageError:
+                    continue
+        return None
+
+    @property
+    def invalid(self) -> list[tuple[str, str]]:
+        """(key, reason) of every recorded payload that does not decode."""
+        with self._lock:
+            for where in list(self._raw):
+                self._decode_pending(where)
+            return list(self._invalid)
+
+    @property
+    def data(self) -> dict[tuple[str, int | None], list[msg.Message]]:
+        """Every valid message, by (kind, segment)."""
+        with self._lock:
+            for where in list(self._raw):
+                self._decode_pending(where)
+            return {k: list(v) for k, v in self._decoded.items()}
+
+    def latest_status(self, service: str, segment: int | None = None) -> msg.Status | None:
+        with self._lock:
+            return self.status.get((service, segment))
+
+    def wait_quiet(self, quiet_s: float = 0.5, timeout: float = 10.0) -> bool:
+        """Wait until no message arrived for ``quiet_s`` (everything in flight is recorded)."""
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            if time.monotonic() - self.last_at >= quiet_s:
+                return True
+            time.sleep(0.05)
+        return False
+
+    def close(self) -> None:
+        if not self.session.is_closed():
+            self._stop.set()
+            self._drainer.join(timeout=2.0)
+            for s in self._subs:
+                s.undeclare()
+            self.session.close()
+
+    def __enter__(self) -> "Recorder":
+        return self
+
+    def __exit__(self, *exc: Any) -> None:
+        self.close()

@@ -1,0 +1,118 @@
+"""Smoke test of ``clarkeflow bench --quick``: the report is produced and has every contract field.
+
+Benchmarks are not timed tests: nothing here looks at how fast anything was, only that each
+figure of the contract (issue 6, README "Benchmarks") is present and of the right kind.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[2]
+
+pytestmark = [pytest.mark.integration, pytest.mark.slow]
+
+MATH_FIELDS = ("sampler_per_s", "sampler_loop_per_s", "rejection_per_s", "rejection_success_rate",
+               "encode_us_batch1", "decode_us_batch1", "controller_us", "plan4_us", "frames_per_s")
+REALTIME_FIELDS = ("rate_hz", "segments", "seconds", "missed", "latency_ms", "latency_over_rtt", "cpu_percent")
+LOCKSTEP_FIELDS = ("segments", "n", "ticks_per_s", "speedup", "limit_ratio")
+MESSAGE_TYPES = ("Tick", "Clarke", "Setpoint", "Joints", "Plan", "Source", "Status", "Error")
+
+
+def number(x) -> bool:
+    return isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x)
+
+
+def percentiles(d, keys=("p50", "p99")) -> list[str]:
+    if not isinstance(d, dict):
+        return [f"not a map: {d!r}"]
+    return [f"{k} = {d.get(k)!r}" for k in keys if not number(d.get(k))]
+
+
+def contract_problems(report: dict) -> list[str]:
+    """Every way ``report`` misses the contract of out/bench.json (empty = well-formed)."""
+    bad: list[str] = []
+    for section in ("machine", "math", "transport", "realtime", "lockstep", "messages"):
+        if section not in report:
+            bad.append(f"missing section {section!r}")
+        elif isinstance(report[section], dict) and "error" in report[section]:
+            bad.append(f"{section} failed: {report[section]['error'][-400:]}")
+    if bad:
+        return bad
+    if not isinstance(report["machine"], dict) or not report["machine"].get("loadavg_start"):
+        bad.append("machine: no loadavg_start")
+    m = report["math"]
+    bad += [f"math.{k} = {m.get(k)!r}" for k in MATH_FIELDS if not number(m.get(k))]
+    enc = m.get("encode_per_s")
+    if not isinstance(enc, dict) or not enc:
+        bad.append(f"math.encode_per_s = {enc!r}")
+    else:
+        for n, by_batch in enc.items():
+            if not n.isdigit() or not isinstance(by_batch, dict) or not by_batch \
+                    or not all(b.isdigit() and number(v) for b, v in by_batch.items()):
+                bad.append(f"math.encode_per_s[{n!r}] = {by_batch!r}")
+    if not 0.0 <= m.get("rejection_success_rate", -1) <= 1.0:
+        bad.append("math.rejection_success_rate not in [0, 1]")
+    t = report["transport"]
+    bad += [f"transport.rtt_router_us.{p}" for p in percentiles(t.get("rtt_router_us"))]
+    bad += [f"transport.rtt_peer_us.{p}" for p in percentiles(t.get("rtt_peer_us"))]
+    rt = report["realtime"]
+    if not isinstance(rt, list) or {r.get("rate_hz") for r in rt} != {100, 500}:
+        bad.append(f"realtime: expected one row at 100 Hz and one at 500 Hz, got {rt!r:.200}")
+    else:
+        for r in rt:
+            where = f"realtime[{r.get('rate_hz')} Hz]"
+            bad += [f"{where}.{k} missing" for k in REALTIME_FIELDS if k not in r]
+            if r.get("segments") != 4:
+                bad.append(f"{where}.segments = {r.get('segments')!r}, expected 4")
+            if not isinstance(r.get("missed"), int) or r["missed"] < 0:
+                bad.append(f"{where}.missed = {r.get('missed')!r}")
+            bad += [f"{where}.latency_ms.{p}" for p in percentiles(r.get("latency_ms"), ("p50", "p99", "max"))]
+            if not number(r.get("latency_over_rtt")):
+                bad.append(f"{where}.latency_over_rtt = {r.get('latency_over_rtt')!r}")
+            cpu = r.get("cpu_percent")
+            if not isinstance(cpu, dict) or not {"sim", "controller/0", "encoder/0", "trajectory"} <= set(cpu) \
+                    or not all(number(v) for v in cpu.values()):
+                bad.append(f"{where}.cpu_percent = {cpu!r:.200}")
+    ls = report["lockstep"]
+    if not isinstance(ls, list) or not ls:
+        bad.append(f"lockstep: expected a non-empty list, got {ls!r:.200}")
+    else:
+        for r in ls:
+            bad += [f"lockstep[{r.get('segments')}x{r.get('n')}].{k} = {r.get(k)!r}" for k in LOCKSTEP_FIELDS
+                    if not number(r.get(k))]
+    msgs = report["messages"]
+    for name in MESSAGE_TYPES:
+        entry = msgs.get(name) if isinstance(msgs, dict) else None
+        if not isinstance(entry, dict):
+            bad.append(f"messages.{name} missing")
+            continue
+        bad += [f"messages.{name}.{k} = {entry.get(k)!r}" for k in ("encode_us", "decode_us", "bytes")
+                if not number(entry.get(k))]
+    return bad
+
+
+def test_contract_problems_sees_a_missing_field():
+    assert contract_problems({}) != []
+    assert "missing section 'lockstep'" in contract_problems({"machine": {}, "math": {}, "transport": {},
+                                                               "realtime": [], "messages": {}})
+
+
+def test_bench_quick_writes_a_well_formed_report(tmp_path: Path):
+    out = tmp_path / "out"
+    proc = subprocess.run([sys.executable, "-m", "services.cli", "bench", "--quick", "--out", str(out)],
+                          cwd=ROOT, capture_output=True, text=True, timeout=900)
+    assert proc.returncode == 0, f"stdout:\n{proc.stdout[-3000:]}\nstderr:\n{proc.stderr[-3000:]}"
+    report = json.loads((out / "bench.json").read_text())
+    assert report["quick"] is True
+    problems = contract_problems(report)
+    assert not problems, "\n".join(problems)
+    png = out / "bench.png"
+    assert png.exists() and png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert "lockstep" in proc.stdout and "targets" in proc.stdout  # the printed table
