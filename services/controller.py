@@ -37,11 +37,11 @@ from __future__ import annotations
 import time
 from dataclasses import dataclass
 
-import msgpack
 import numpy as np
 
 from common.wire import messages as msg
-from common.runtime.node import Node
+from common.runtime.node import IDLE_S, Node
+from common.runtime.scheduling import Scheduling
 from common.clarke import JointLayout
 from common.wire.config import Config
 from common.control import ClarkeController
@@ -204,20 +204,21 @@ one further ahead is forged or from another run, and would otherwise make every 
 
 
 class ControllerService:
-    """The loop: route inbox events to the core, act once per tick, publish."""
+    """The loop: inputs to the core, one command per tick, published joint command first."""
 
     def __init__(self, node: Node, config: Config, k: int) -> None:
         self.node, self.k = node, k
         self.core = ControllerCore(config, k)
         self.setpoint_wait_s = config.controller.setpoint_wait_s
         keys = node.keys
-        self.joints_pub = node.publisher(keys.joints_command(k), msg.Joints)
-        self.command_pub = node.publisher(keys.command(k), msg.Clarke)
-        node.subscribe(keys.clock, "clock", depth=4)
-        node.subscribe(keys.measured(k), "measured", depth=8)
-        node.subscribe(keys.setpoint(k), "setpoint", depth=16)
-        node.subscribe(keys.external_setpoint(k), "external", depth=4)
-        node.subscribe(keys.source(k), "source", depth=4)
+        self.outputs = {"joints/command": node.publisher(keys.joints_command(k), msg.Joints),
+                        "command": node.publisher(keys.command(k), msg.Clarke)}
+        # drained in this order: what a tick needs (source, setpoints, the clock's mode) before the tick
+        node.subscribe(keys.source(k), msg.Source, self.on_source, depth=4)
+        node.subscribe(keys.external_setpoint(k), msg.Setpoint, self.on_external, depth=4)
+        self.setpoints = node.subscribe(keys.setpoint(k), msg.Setpoint, self.on_setpoint, depth=16)
+        self.clock = node.subscribe(keys.clock, msg.Tick, self.on_clock, depth=4)
+        node.subscribe(keys.measured(k), msg.Clarke, self.on_measured, depth=8, trigger=True)
         self.lockstep: bool | None = None  # unknown until the first Tick
         self.clock_seq = -1  # newest tick seen on the clock
         self.pending: msg.Clarke | None = None
@@ -225,46 +226,41 @@ class ControllerService:
         self.last_tick = -1
         self.last_payloads: tuple[bytes, bytes] | None = None
 
-    def handle(self, ev) -> None:
-        node, core = self.node, self.core
-        if ev.tag == "clock":
-            tick = node.decode(ev, msg.Tick)
-            if tick is not None and tick.seq >= self.clock_seq:
-                self.lockstep, self.clock_seq = tick.lockstep, tick.seq
-        elif ev.tag == "measured":
-            m = node.decode(ev, msg.Clarke)
-            if m is None:
-                return
-            if self.clock_seq >= 0 and m.seq > self.clock_seq + CLOCK_LEAD_TICKS:
-                node.reject(ev.key, f"seq: {m.seq} is ahead of the clock (tick {self.clock_seq})", m.seq)
-                return
-            if m.seq == self.last_tick and self.last_payloads:  # the sim re-sent this tick
-                self.joints_pub.put_raw(self.last_payloads[0])
-                self.command_pub.put_raw(self.last_payloads[1])
-            elif m.seq > self.last_tick and (self.pending is None or m.seq >= self.pending.seq):
-                if self.pending is not None and m.seq > self.pending.seq:
-                    node.missed += 1  # a newer tick overtook one we could not serve
-                self.pending, self.pending_since = m, time.monotonic()
-        elif ev.tag == "setpoint":
-            sp = node.decode(ev, msg.Setpoint)
-            if sp is not None:
-                core.add_setpoint(sp)
-        elif ev.tag == "external":
-            sp = node.decode(ev, msg.Setpoint)
-            if sp is not None:
-                core.add_external(sp, time.monotonic())
-        elif ev.tag == "source":
-            src = node.decode(ev, msg.Source)
-            if src is not None and core.set_source(src.source):
-                node.log(f"setpoint source -> {src.source}")
-                node.detail["source"] = src.source
-                node.publish_status()
+    # ---- inputs
+    def on_clock(self, tick: msg.Tick, key: str) -> None:
+        if tick.seq >= self.clock_seq:
+            self.lockstep, self.clock_seq = tick.lockstep, tick.seq
+            self.node.clock_mode(tick.lockstep)
 
+    def on_setpoint(self, sp: msg.Setpoint, key: str) -> None:
+        self.core.add_setpoint(sp)
+
+    def on_external(self, sp: msg.Setpoint, key: str) -> None:
+        self.core.add_external(sp, time.monotonic())
+
+    def on_source(self, src: msg.Source, key: str) -> None:
+        if self.core.set_source(src.source):
+            self.node.log(f"setpoint source -> {src.source}")
+            self.node.detail["source"] = src.source
+            self.node.publish_status()
+
+    def on_measured(self, m: msg.Clarke, key: str) -> None:
+        node = self.node
+        if self.clock_seq >= 0 and m.seq > self.clock_seq + CLOCK_LEAD_TICKS:
+            node.reject(key, f"seq: {m.seq} is ahead of the clock (tick {self.clock_seq})", m.seq)
+            return
+        if m.seq == self.last_tick and self.last_payloads:  # the sim re-sent this tick
+            for pub, payload in zip(self.outputs.values(), self.last_payloads):
+                pub.put_raw(payload)
+        elif m.seq > self.last_tick and (self.pending is None or m.seq >= self.pending.seq):
+            if self.pending is not None and m.seq > self.pending.seq:
+                node.missed += 1  # a newer tick overtook one we could not serve
+            self.pending, self.pending_since = m, time.monotonic()
+
+    # ---- the tick
     def act(self) -> None:
         m = self.pending
-        if m is None:
-            return
-        if self.lockstep is None:
+        if m is None or self.lockstep is None:
             return  # the clock's mode decides whether to wait for the setpoint
         ready = self.core.ready(m.seq)
         waited = time.monotonic() - self.pending_since
@@ -272,11 +268,9 @@ class ControllerService:
             return
         u, q = self.core.command(m.seq, m.t, np.asarray(m.rho), time.monotonic())
         stamp = msg.now_ns()
-        jp = self.joints_pub.put(msg.Joints(seq=m.seq, t=m.t, stamp_ns=stamp, q=tuple(q.tolist())))
-        wire = msg.Clarke(seq=m.seq, t=m.t, stamp_ns=stamp, rho=msg.vec2(u)).to_wire()
-        wire.update(self.core.command_extras())
-        cp = msgpack.packb(wire, use_bin_type=True)
-        self.command_pub.put_raw(cp)
+        joints, command = self.outputs.values()
+        jp = joints.put(msg.Joints(seq=m.seq, t=m.t, stamp_ns=stamp, q=tuple(q.tolist())))
+        cp = command.put(msg.Clarke(seq=m.seq, t=m.t, stamp_ns=stamp, rho=msg.vec2(u)), self.core.command_extras())
         self.last_payloads = (jp, cp)
         self.last_tick = m.seq
         self.pending = None
@@ -287,15 +281,22 @@ class ControllerService:
         self.node.detail.update(self.core.status_detail(time.monotonic()))
 
     def run(self) -> None:
+        """Wake on each measurement; a tick still missing its setpoint (lockstep, or realtime up to
+        ``setpoint_wait_s``) waits on the setpoint input alone, or on the clock before its mode is known."""
         node = self.node
         node.detail.update(self.core.status_detail(time.monotonic()))
+        node.ready()
         node.set_state("running")
         while node.running:
-            timeout = 0.2
-            if self.pending is not None and self.lockstep is False:
-                timeout = max(0.0, self.setpoint_wait_s - (time.monotonic() - self.pending_since))
-            for ev in node.events(timeout=timeout):
-                self.handle(ev)
+            wait_on, timeout = None, IDLE_S
+            if self.pending is not None:
+                if self.lockstep is None:
+                    wait_on = self.clock
+                else:
+                    wait_on = self.setpoints
+                    if not self.lockstep:
+                        timeout = max(0.0, self.setpoint_wait_s - (time.monotonic() - self.pending_since))
+            node.spin(timeout, wait_on=wait_on)
             self.act()
 
 
@@ -303,6 +304,7 @@ def main(argv: list[str], prog: str = "clarkeflow controller") -> int:
     p = service_parser(prog, __doc__.splitlines()[0], segment=True)
     args, config, settings = load(p, argv)
     with Node("controller", settings, segment=args.segment,
-              watch_peers=("sim", f"encoder/{args.segment}", "trajectory", f"external/{args.segment}")) as node:
+              watch_peers=("sim", f"encoder/{args.segment}", "trajectory", f"external/{args.segment}"),
+              scheduling=Scheduling.from_config(config, "chain")) as node:
         ControllerService(node, config, args.segment).run()
     return 0

@@ -3,7 +3,7 @@
 Encodes the robot's measured joints of segment k (``joints/measured``) with the segment's layout
 (M_P, a least-squares projection onto the manifold, so measurement noise is filtered the way the
 paper describes) and publishes ``measured``. A joint vector farther from the manifold than
-``[encoder] residual_tol_m`` is rejected on ``@errors``.
+:data:`RESIDUAL_TOL_M` is rejected on ``@errors``.
 
 With ``--external`` it is the external-input encoder instead (``services.external_encoder``).
 """
@@ -14,7 +14,9 @@ import numpy as np
 
 from common.wire import messages as msg
 from common.runtime.node import Node
+from common.runtime.scheduling import Scheduling
 from common.clarke import JointLayout, residual
+from common.wire.outcome import Outcome
 from common.runtime.cli import load, service_parser
 
 RESIDUAL_TOL_M = 1e-3
@@ -22,46 +24,48 @@ RESIDUAL_TOL_M = 1e-3
 
 
 class MeasuredEncoder:
-    """Pure step: a validated Joints message -> a Clarke message (or a reason to reject)."""
+    """Pure core: a Joints message of the robot's measured joints -> the Clarke message to publish."""
 
     def __init__(self, layout: JointLayout, tol_m: float = RESIDUAL_TOL_M) -> None:
         self.layout = layout
         self.tol_m = tol_m
         self.last_seq = -1
 
-    def step(self, joints: msg.Joints) -> msg.Clarke | str | None:
-        """Clarke message for ``joints``; a str reason if invalid; None for a duplicate."""
+    def step(self, joints: msg.Joints) -> Outcome:
+        """Publish ``measured`` for ``joints``, or reject it (wrong length, off the manifold, older
+        than the last encoded tick)."""
+        out = Outcome()
         if len(joints.q) != self.layout.n:
-            return f"q: expected {self.layout.n} joint values, got {len(joints.q)}"
+            return out.reject(f"q: expected {self.layout.n} joint values, got {len(joints.q)}", joints.seq)
         q = np.asarray(joints.q)
         r = float(residual(q, self.layout))
         if r > self.tol_m:
-            return f"q: off the manifold by {r:.3e} m, tolerance {self.tol_m:.1e} m"
+            return out.reject(f"q: off the manifold by {r:.3e} m, tolerance {self.tol_m:.1e} m", joints.seq)
         if joints.seq < self.last_seq:
-            return f"seq: {joints.seq} is older than the last encoded {self.last_seq}"
+            return out.reject(f"seq: {joints.seq} is older than the last encoded {self.last_seq}", joints.seq)
         self.last_seq = joints.seq
-        return msg.Clarke(seq=joints.seq, t=joints.t, stamp_ns=joints.stamp_ns,
-                          rho=msg.vec2(self.layout.encode(q)))
+        return out.put("measured", msg.Clarke(seq=joints.seq, t=joints.t, stamp_ns=joints.stamp_ns,
+                                              rho=msg.vec2(self.layout.encode(q))))
 
 
 def run(node: Node, layout: JointLayout, k: int) -> None:
+    """Encode every ``joints/measured`` of segment k into ``measured`` (the loop wakes per tick)."""
     keys = node.keys
-    pub = node.publisher(keys.measured(k), msg.Clarke)
-    node.subscribe(keys.joints_measured(k), "joints")
+    outputs = {"measured": node.publisher(keys.measured(k), msg.Clarke)}
     encoder = MeasuredEncoder(layout)
+
+    def on_joints(joints: msg.Joints, key: str) -> None:
+        node.apply(encoder.step(joints), key, outputs)
+        node.sim_time = joints.t
+        node.rate.mark()
+
+    # the clock only for its mode (real-time scheduling in realtime runs); read when a tick wakes the loop
+    node.subscribe(keys.clock, msg.Tick, lambda tick, key: node.clock_mode(tick.lockstep), depth=1)
+    node.subscribe(keys.joints_measured(k), msg.Joints, on_joints, trigger=True)
+    node.ready()
     node.set_state("running")
     while node.running:
-        for ev in node.events(timeout=0.2):
-            joints = node.decode(ev, msg.Joints)
-            if joints is None:
-                continue
-            out = encoder.step(joints)
-            if isinstance(out, str):
-                node.reject(ev.key, out, joints.seq)
-            elif out is not None:
-                pub.put(out)
-                node.sim_time = out.t
-                node.rate.mark()
+        node.spin()
 
 
 def main(argv: list[str], prog: str = "clarkeflow encoder") -> int:
@@ -72,6 +76,7 @@ def main(argv: list[str], prog: str = "clarkeflow encoder") -> int:
     if args.external:
         from services import external_encoder
         return external_encoder.run_from_args(args, config, settings)
-    with Node("encoder", settings, segment=args.segment, watch_peers=("sim", f"controller/{args.segment}")) as node:
+    with Node("encoder", settings, segment=args.segment, watch_peers=("sim", f"controller/{args.segment}"),
+              scheduling=Scheduling.from_config(config, "chain")) as node:
         run(node, config.segments[args.segment].layout(), args.segment)
     return 0

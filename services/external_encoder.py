@@ -39,14 +39,14 @@ Per message (:meth:`ExternalEncoderCore.step`, pure, no Zenoh):
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
 from typing import Any
 
-import msgpack
 import numpy as np
 
 from common.wire import messages as msg
 from common.runtime.node import Node
+from common.runtime.scheduling import Scheduling
+from common.wire.outcome import Outcome
 from common.wire.config import BusSettings
 from common.clarke import JointLayout
 from common.wire.config import Config
@@ -126,16 +126,6 @@ class VelocityEstimator:
 
 # --------------------------------------------------------------------------- the pure core
 
-@dataclass
-class Outcome:
-    """What one input produced: a setpoint (or None), its extra wire fields, errors, a log note."""
-
-    setpoint: msg.Setpoint | None = None
-    extras: dict[str, Any] = field(default_factory=dict)
-    errors: list[str] = field(default_factory=list)
-    note: str = ""
-
-
 def layout_from_config(config: Config) -> JointLayout | None:
     """Robot A's layout from ``[external] psi/d`` (None if psi is empty); raises ValueError."""
     ext = config.external
@@ -208,10 +198,9 @@ class ExternalEncoderCore:
         self.layout_source = "config"
         return self.config_layout
 
-    def _reject(self, out: Outcome, reason: str) -> Outcome:
+    def _reject(self, out: Outcome, seq: int, reason: str) -> Outcome:
         self.rejected += 1
-        out.errors.append(reason)
-        return out
+        return out.reject(reason, seq)
 
     def step(self, joints: msg.Joints, t_clock: float = 0.0, stamp_ns: int = 0) -> Outcome:
         """Encode one decoded ``Joints`` message of robot A.
@@ -235,37 +224,37 @@ class ExternalEncoderCore:
         out = Outcome()
         layout_a = self._layout(joints)
         if isinstance(layout_a, str):
-            return self._reject(out, layout_a)
+            return self._reject(out, joints.seq, layout_a)
         q = np.asarray(joints.q, dtype=float)
         if q.shape != (layout_a.n,):
-            return self._reject(out, f"q: expected {layout_a.n} joint values for the {self.layout_source} "
+            return self._reject(out, joints.seq, f"q: expected {layout_a.n} joint values for the {self.layout_source} "
                                      f"layout, got {q.size}")
         new_stream = False
         if not joints.t > self.last_t:
             if joints.seq < self.last_seq:
                 new_stream = True
             else:
-                return self._reject(out, f"t: {joints.t!r} s (seq {joints.seq}) is not after the previous "
+                return self._reject(out, joints.seq, f"t: {joints.t!r} s (seq {joints.seq}) is not after the previous "
                                          f"input's t = {self.last_t!r} s (seq {self.last_seq})")
         r = float(layout_a.residual(q))
         projected = r > self.tolerance_m
         if projected and not self.off_manifold:
             self.episodes += 1
-            out.errors.append(f"q: off robot A's manifold by {r:.3e} m (tolerance {self.tolerance_m:.1e} m): "
-                              f"projected (least squares); reported once until the input is back on it")
+            out.reject(f"q: off robot A's manifold by {r:.3e} m (tolerance {self.tolerance_m:.1e} m): "
+                       f"projected (least squares); reported once until the input is back on it", joints.seq)
         elif not projected and self.off_manifold:
-            out.note = f"external input back on robot A's manifold (residual {r:.1e} m)"
+            out.note(f"external input back on robot A's manifold (residual {r:.1e} m)")
         self.off_manifold = projected
         scale = self.layout_b.d_ref / layout_a.d_ref
         rho = layout_a.encode(q) * scale
         phi = math.hypot(rho[0], rho[1]) / self.layout_b.d_ref
         if phi > self.phi_max * (1.0 + 1e-9):
-            return self._reject(out, f"q: bending angle phi = {phi:.4f} rad exceeds [external] phi_max = "
+            return self._reject(out, joints.seq, f"q: bending angle phi = {phi:.4f} rad exceeds [external] phi_max = "
                                      f"{self.phi_max:.4f} rad")
         if new_stream:
             self.estimator.reset()
-            out.note = (f"new external stream (seq {joints.seq} after {self.last_seq}, t {joints.t:g} s "
-                        f"after {self.last_t:g} s): velocity history reset")
+            out.note(f"new external stream (seq {joints.seq} after {self.last_seq}, t {joints.t:g} s "
+                     f"after {self.last_t:g} s): velocity history reset")
         rho_dot_in = None
         if joints.q_dot is not None:
             rho_dot_in = layout_a.encode(np.asarray(joints.q_dot, dtype=float)) * scale
@@ -273,11 +262,11 @@ class ExternalEncoderCore:
         self.last_seq, self.last_t = joints.seq, joints.t
         self.out_seq += 1
         self.accepted += 1
-        out.setpoint = msg.Setpoint(seq=self.out_seq, t=float(t_clock), stamp_ns=int(stamp_ns), rho=msg.vec2(rho),
-                                    rho_dot=msg.vec2(v), rho_ddot=msg.vec2(a), source="external")
-        out.extras = {"input_seq": joints.seq, "input_t": joints.t, "input_stamp_ns": joints.stamp_ns,
-                      "projected": projected}
-        return out
+        return out.put("external/setpoint",
+                       msg.Setpoint(seq=self.out_seq, t=float(t_clock), stamp_ns=int(stamp_ns), rho=msg.vec2(rho),
+                                    rho_dot=msg.vec2(v), rho_ddot=msg.vec2(a), source="external"),
+                       {"input_seq": joints.seq, "input_t": joints.t, "input_stamp_ns": joints.stamp_ns,
+                        "projected": projected})
 
     def detail(self) -> dict[str, Any]:
         """Status detail: where robot A's layout comes from, counts, the projection state."""
@@ -287,43 +276,34 @@ class ExternalEncoderCore:
 
 # --------------------------------------------------------------------------- the service
 
-def wire(out: Outcome) -> bytes:
-    """msgpack of the outcome's setpoint with its extra fields."""
-    m = out.setpoint.to_wire()
-    m.update(out.extras)
-    return msgpack.packb(m, use_bin_type=True)
-
-
 def run(node: Node, core: ExternalEncoderCore, k: int) -> None:
-    """The loop: clock ticks set the output time; every external Joints message is one step."""
+    """The loop: clock ticks set the output time; every external Joints message is one step. A
+    backlog (after a stall) is fitted whole, but only its newest setpoint is sent."""
     keys = node.keys
-    pub = node.publisher(keys.external_setpoint(k), msg.Setpoint)
-    node.subscribe(keys.joints_external(k), "joints", depth=64)
-    node.subscribe(keys.clock, "clock", depth=4)
-    t_clock = 0.0
+    outputs = {"external/setpoint": node.publisher(keys.external_setpoint(k), msg.Setpoint)}
+    clock = [0.0]
+    newest: list[Outcome] = []
+
+    def on_tick(tick: msg.Tick, key: str) -> None:
+        clock[0] = node.sim_time = tick.t
+        node.clock_mode(tick.lockstep)
+
+    def on_joints(joints: msg.Joints, key: str) -> None:
+        out = core.step(joints, clock[0], msg.now_ns())
+        node.apply(Outcome(rejects=out.rejects, notes=out.notes), key, outputs)
+        if out.publish:
+            newest[:] = [out]
+            node.rate.mark()
+
+    node.subscribe(keys.clock, msg.Tick, on_tick, depth=1)
+    node.subscribe(keys.joints_external(k), msg.Joints, on_joints, depth=64, trigger=True)
     node.detail.update(core.detail())
+    node.ready()
     node.set_state("running")
     while node.running:
-        newest: Outcome | None = None
-        for ev in node.events(timeout=0.2):
-            if ev.tag == "clock":
-                tick = node.decode(ev, msg.Tick)
-                if tick is not None:
-                    t_clock = node.sim_time = tick.t
-                continue
-            joints = node.decode(ev, msg.Joints)
-            if joints is None:
-                continue
-            out = core.step(joints, t_clock, msg.now_ns())
-            for reason in out.errors:
-                node.reject(ev.key, reason, joints.seq)
-            if out.note:
-                node.log(out.note)
-            if out.setpoint is not None:
-                newest = out
-                node.rate.mark()
-        if newest is not None:  # a backlog (after a stall) is fitted whole, but only its newest sample is sent
-            pub.put_raw(wire(newest))
+        node.spin()
+        if newest:
+            node.apply(Outcome(publish=newest.pop().publish), keys.joints_external(k), outputs)
         node.detail.update(core.detail())
 
 
@@ -339,7 +319,8 @@ def run_from_args(args, config: Config, settings: BusSettings) -> int:
     core = ExternalEncoderCore(config.segments[k].layout(), tolerance_m=ext.tolerance_m, phi_max=ext.phi_max,
                                window_s=ext.velocity_window_s, d_ref=ext.d_ref or None,
                                config_layout=config_layout)
-    with Node("external", settings, segment=k, watch_peers=(f"controller/{k}",)) as node:
+    with Node("external", settings, segment=k, watch_peers=(f"controller/{k}",),
+              scheduling=Scheduling.from_config(config, "chain")) as node:
         where = (f"[external] psi/d (n = {config_layout.n}) unless a message carries its own"
                  if config_layout is not None else "each message's layout")
         node.log(f"encoding external joint streams for segment {k}; robot A's layout: {where}")

@@ -17,11 +17,10 @@ and continues it instead of planning again from its start pose.
 from __future__ import annotations
 
 import numpy as np
-import zenoh
 
 from common.wire import messages as msg
 from common.runtime.node import Node
-from common.wire.keys import ENCODING
+from common.runtime.scheduling import Scheduling
 from common.wire.config import Config
 from common.sampling import sample_clarke
 from common.runtime.cli import load, service_parser
@@ -87,42 +86,39 @@ class PlannerCore:
 
 
 def run(node: Node, config: Config, seed: int, moves: int) -> None:
+    """Issue goal sets one move after the other; wakes on every plan (and every ``IDLE_S``)."""
     keys = node.keys
     core = PlannerCore(config, seed, moves)
     goal_pubs = [node.publisher(keys.goal(k), msg.Clarke, realtime=False, latched=True) for k in range(core.K)]
-    node.subscribe(keys.goal("*"), "goal", depth=4 * core.K, latched=True)
-    node.subscribe(keys.plan, "plan", depth=4, latched=True)
-    node.subscribe(keys.clock, "clock", depth=4)
-    newest_plan: list[bytes] = []
+    plan_latch = node.latch(keys.plan, msg.Plan)  # serves the newest plan, also while the trajectory restarts
+    clock: list[float] = []
 
-    def answer_plan(query: zenoh.Query) -> None:
-        with query:
-            if newest_plan:
-                query.reply(keys.plan, newest_plan[-1], encoding=zenoh.Encoding(ENCODING))
+    def on_goal(g: msg.Clarke, key: str) -> None:
+        why = core.check_goal(keys.segment_of(key), g)
+        if why:
+            node.reject(key, why, g.seq)
+        else:
+            core.saw_goal(g.seq)
 
-    plan_latch = node.session.declare_queryable(keys.plan, answer_plan)
+    def on_plan(p: msg.Plan, key: str) -> None:
+        if core.plan is None or p.seq >= core.plan.seq:
+            core.saw_plan(p)
+            plan_latch.hold(p)
+
+    def on_tick(tick: msg.Tick, key: str) -> None:
+        clock[:] = [tick.t]
+        node.sim_time = tick.t
+
+    node.subscribe(keys.goal("*"), msg.Clarke, on_goal, depth=4 * core.K, latched=True)
+    node.subscribe(keys.plan, msg.Plan, on_plan, depth=4, latched=True, trigger=True)
+    node.subscribe(keys.clock, msg.Tick, on_tick, depth=1)
     node.set_state("catching-up")
     node.wait_latched()
+    node.ready()
     node.set_state("waiting")
-    t = None
     while node.running:
-        for ev in node.events(timeout=0.2):
-            if ev.tag == "goal":
-                g = node.decode(ev, msg.Clarke)
-                why = None if g is None else core.check_goal(keys.segment_of(ev.key), g)
-                if why:
-                    node.reject(ev.key, why, g.seq)
-                elif g is not None:
-                    core.saw_goal(g.seq)
-            elif ev.tag == "plan":
-                p = node.decode(ev, msg.Plan)
-                if p is not None and (core.plan is None or p.seq >= core.plan.seq):
-                    core.saw_plan(p)
-                    newest_plan[:] = [ev.payload]
-            elif ev.tag == "clock":
-                tick = node.decode(ev, msg.Tick)
-                if tick is not None:
-                    t = node.sim_time = tick.t
+        node.spin()
+        t = clock[0] if clock else None
         node.detail["moves_issued"] = core.issued
         move = core.next_move()
         if move is not None:
@@ -135,7 +131,6 @@ def run(node: Node, config: Config, seed: int, moves: int) -> None:
                      f"{t if t is not None else 0.0:.2f} s, to start at t = {start:.2f} s")
         elif core.done(t):
             node.set_state("done")
-    plan_latch.undeclare()
 
 
 def main(argv: list[str], prog: str = "clarkeflow planner") -> int:
@@ -147,6 +142,7 @@ def main(argv: list[str], prog: str = "clarkeflow planner") -> int:
     moves = config.planner.moves if args.moves is None else args.moves
     if moves < 0:
         p.exit(2, f"{prog}: --moves {moves} must be >= 0\n")
-    with Node("planner", settings, watch_peers=("trajectory",)) as node:
+    with Node("planner", settings, watch_peers=("trajectory",),
+              scheduling=Scheduling.from_config(config, "observer")) as node:
         run(node, config, seed, moves)
     return 0

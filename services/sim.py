@@ -9,7 +9,7 @@ Per tick k (sim time t_k = k dt) it publishes ``joints/measured`` for every segm
 
 - realtime: ticks on wall time every dt. A segment whose command for tick k has not arrived by
   the next tick is a missed deadline (counted, reported on Status); the sim holds its last command.
-  A command is on time iff it arrived (``Event.at``) by its tick's deadline, whichever inbox batch
+  A command is on time iff it arrived (``Input.received_at``) by its tick's deadline, whichever batch
   it is drained in; a later one is a miss and is applied, as the newest command, from the next tick on.
 - lockstep (``--lockstep``): waits until every segment's command for tick k has arrived, then steps.
   A tick left unanswered for ``[sim] resend_s`` is published again (same values), so services that
@@ -41,6 +41,7 @@ Faults (README, "Faults and recovery"):
 from __future__ import annotations
 
 import collections
+import math
 import os
 import time
 from dataclasses import dataclass, field
@@ -50,6 +51,7 @@ import numpy as np
 from common.wire import messages as msg
 from common.actuator import PT1, UniformNoise
 from common.runtime.node import Node, alive_services
+from common.runtime.scheduling import Scheduling
 from common.clarke import residual
 from common.wire.config import Config
 from common.runtime.cli import load, service_parser
@@ -64,7 +66,7 @@ RESTART_ENV = "CLARKEFLOW_RESTART"
 
 
 def on_time(arrival: float, deadline: float) -> bool:
-    """Realtime: a command counts for its tick iff it arrived (``Event.at``, s) by the tick's
+    """Realtime: a command counts for its tick iff it arrived (``Input.received_at``, s) by the tick's
     ``deadline`` (same clock); an unknown arrival (0) counts as on time."""
     return not arrival or arrival <= deadline
 
@@ -151,7 +153,7 @@ class Sim:
         keys = node.keys
         self.clock_pub = node.publisher(keys.clock, msg.Tick)
         self.measured_pubs = [node.publisher(keys.joints_measured(k), msg.Joints) for k in range(self.K)]
-        node.subscribe(keys.joints_command("*"), "command", depth=16 * self.K)
+        self.commands = node.subscribe(keys.joints_command("*"), msg.Joints, self.on_command, depth=16 * self.K)
         self.tick = 0
         self.hold_reported = [False] * self.K
         self._outgoing: list[bytes] = []
@@ -166,7 +168,8 @@ class Sim:
         self.layouts = config.layouts()
         self.latencies: collections.deque[float] = collections.deque(maxlen=LATENCY_SAMPLES)
         self._published_at = 0.0
-        self._late: list = []  # realtime: commands that arrived after their tick's deadline
+        self._late: list[tuple[msg.Joints, str, float]] = []  # realtime: arrived after their tick's deadline
+        self.deadline = math.inf  # realtime: perf_counter() by which this tick's commands count
 
     # ---- publishing
     def publish_tick(self) -> None:
@@ -188,40 +191,46 @@ class Sim:
             pub.put_raw(payload)
 
     # ---- commands
-    def take_commands(self, events: list) -> None:
-        for ev in events:
-            k = self.node.keys.segment_of(ev.key)
-            if k is None or not 0 <= k < self.K:
-                self.node.reject(ev.key, f"no segment {k} in this robot (0..{self.K - 1})")
-                continue
-            joints = self.node.decode(ev, msg.Joints)
-            if joints is None:
-                continue
-            if len(joints.q) != self.n[k]:
-                self.node.reject(ev.key, f"q: expected {self.n[k]} joint values, got {len(joints.q)}", joints.seq)
-                continue
-            off = float(residual(joints.q, self.layouts[k]))
-            if off > COMMAND_RESIDUAL_TOL_M:
-                self.node.reject(ev.key, f"q: off the manifold by {off:.3e} m, tolerance "
-                                         f"{COMMAND_RESIDUAL_TOL_M:.1e} m", joints.seq)
-                continue
-            if joints.seq > self.tick:
-                self.node.reject(ev.key, f"seq: command for future tick {joints.seq} (now {self.tick})", joints.seq)
-                continue
-            if joints.seq <= self.plant.command_seq[k]:
-                self.stale_ignored += 1
-                continue  # duplicate or stale: never applied twice or out of order
-            gap = joints.seq - self.plant.command_seq[k]
-            if gap >= self.resume_after_ticks and self.plant.command_seq[k] >= 0:  # resume after a hold
-                self.limiters[k].start()
-                self.resumes += 1
-            self.plant.command(k, np.asarray(joints.q), joints.seq)
-            if joints.seq == self.tick and ev.at and self.commands_complete():
-                self.latencies.append(ev.at - self._published_at)  # joints/measured out -> all commands in
-            if self.hold_reported[k]:
-                self.node.log(f"segment {k}: commands resumed at tick {joints.seq} (rate-limited)")
-                self.hold_reported[k] = False
-                self._publish_holding()
+    def on_command(self, joints: msg.Joints, key: str) -> None:
+        """A joint command: taken now if it arrived by this tick's deadline, else from the next tick on."""
+        at = self.commands.received_at
+        if on_time(at, self.deadline):
+            self.take_command(joints, key, at)
+        else:
+            self._late.append((joints, key, at))
+
+    def take_command(self, joints: msg.Joints, key: str, at: float) -> None:
+        """Validate a joint command and make it the newest command of its segment."""
+        node = self.node
+        k = node.keys.segment_of(key)
+        if k is None or not 0 <= k < self.K:
+            node.reject(key, f"no segment {k} in this robot (0..{self.K - 1})", joints.seq)
+            return
+        if len(joints.q) != self.n[k]:
+            node.reject(key, f"q: expected {self.n[k]} joint values, got {len(joints.q)}", joints.seq)
+            return
+        off = float(residual(joints.q, self.layouts[k]))
+        if off > COMMAND_RESIDUAL_TOL_M:
+            node.reject(key, f"q: off the manifold by {off:.3e} m, tolerance {COMMAND_RESIDUAL_TOL_M:.1e} m",
+                        joints.seq)
+            return
+        if joints.seq > self.tick:
+            node.reject(key, f"seq: command for future tick {joints.seq} (now {self.tick})", joints.seq)
+            return
+        if joints.seq <= self.plant.command_seq[k]:
+            self.stale_ignored += 1
+            return  # duplicate or stale: never applied twice or out of order
+        gap = joints.seq - self.plant.command_seq[k]
+        if gap >= self.resume_after_ticks and self.plant.command_seq[k] >= 0:  # resume after a hold
+            self.limiters[k].start()
+            self.resumes += 1
+        self.plant.command(k, np.asarray(joints.q), joints.seq)
+        if joints.seq == self.tick and at and self.commands_complete():
+            self.latencies.append(at - self._published_at)  # joints/measured out -> all commands in
+        if self.hold_reported[k]:
+            node.log(f"segment {k}: commands resumed at tick {joints.seq} (rate-limited)")
+            self.hold_reported[k] = False
+            self._publish_holding()
 
     def commands_complete(self) -> bool:
         return all(s == self.tick for s in self.plant.command_seq)
@@ -285,7 +294,7 @@ class Sim:
         self.publish_tick()
         sent = since = time.monotonic()
         while self.node.running and not self.done():
-            self.take_commands(self.node.events(timeout=self.config.sim.resend_s / 5))
+            self.node.spin(self.config.sim.resend_s / 5)
             if self.commands_complete():
                 if self.node.detail.get("waiting_for"):
                     self.node.log(f"tick {self.tick}: every command in, stepping again")
@@ -313,7 +322,7 @@ class Sim:
         self.publish_tick()
         sent = time.monotonic()
         while self.node.running:
-            self.take_commands(self.node.events(timeout=self.config.sim.resend_s / 5))
+            self.node.spin(self.config.sim.resend_s / 5)
             if self.commands_complete():
                 return True
             if time.monotonic() - sent > self.config.sim.resend_s:
@@ -321,33 +330,33 @@ class Sim:
                 sent = time.monotonic()
         return False
 
-    def take_on_time(self, events: list, deadline: float) -> None:
-        """Take the commands that arrived by ``deadline``; keep later ones for the next tick."""
-        taken = []
-        for ev in events:
-            (taken if on_time(ev.at, deadline) else self._late).append(ev)
-        self.take_commands(taken)
-
     def run_realtime(self) -> None:
         """Tick on wall time, starting once the whole chain has answered tick 0.
 
-        Deadlines are on ``time.perf_counter()``, the clock of ``Event.at``."""
+        Deadlines are on ``time.perf_counter()``, the clock of ``Input.received_at``. Once every
+        command of the tick is in, the loop sleeps until the deadline (no further wake-up)."""
         if not self.handshake():
             return
+        node = self.node
         start = time.perf_counter()
-        while self.node.running and not self.done():
-            deadline = start + (self.tick + 1) * self.dt
+        while node.running and not self.done():
+            self.deadline = start + (self.tick + 1) * self.dt
             late, self._late = self._late, []
-            self.take_commands(late)  # arrived after the previous deadline: newest for this tick
-            while self.node.running:
-                remaining = deadline - time.perf_counter()
+            for joints, key, at in late:  # arrived after the previous deadline: newest for this tick
+                self.take_command(joints, key, at)
+            while node.running:
+                remaining = self.deadline - time.perf_counter()
                 if remaining <= 0:
                     break
-                self.take_on_time(self.node.events(timeout=remaining), deadline)
-            self.take_on_time(self.node.events(timeout=0.0), deadline)  # queued while the loop was busy
+                if self.commands_complete():
+                    time.sleep(remaining)
+                    break
+                node.spin(remaining)
+            node.poll()  # queued while the loop was busy
             self.account_misses()
             self.step()
             self.publish_tick()
+        self.deadline = math.inf
 
     def account_misses(self) -> None:
         """At the deadline of tick k: segments without a command for k hold their last command."""
@@ -376,6 +385,8 @@ class Sim:
             return
         if not self.wait_for_controllers():
             return
+        self.node.clock_mode(self.lockstep)
+        self.node.ready()
         self.node.set_state("running")
         (self.run_lockstep if self.lockstep else self.run_realtime)()
         self.update_detail()
@@ -390,7 +401,8 @@ def main(argv: list[str], prog: str = "clarkeflow sim") -> int:
     p.add_argument("--max-ticks", type=int, default=0, help="stop ticking after this many ticks and keep reporting Status "
                         "until stopped (0 = tick until stopped)")
     args, config, settings = load(p, argv)
-    with Node("sim", settings, watch_peers=("controller/*", "encoder/*")) as node:
+    with Node("sim", settings, watch_peers=("controller/*", "encoder/*"),
+              scheduling=Scheduling.from_config(config, "chain")) as node:
         node.detail["mode"] = "lockstep" if args.lockstep else "realtime"
         Sim(node, config, args.lockstep, args.max_ticks).run()
         while node.running and args.max_ticks:

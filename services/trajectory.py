@@ -3,7 +3,9 @@
 Collects one goal per segment (``seg/<k>/goal``, a set shares its ``seq``), plans from the
 current setpoints with ``common.trajectory.plan`` (mode ``[trajectory] mode``: the paper's
 manifold limits by default) synchronised to the longest duration, publishes the ``plan``
-(latched: late joiners get it) and, on every clock tick, one ``setpoint`` per segment.
+(latched: late joiners get it) and, on every clock tick k, one ``setpoint`` per segment for tick
+k + 1: one tick ahead, so the controllers never wait for it (the path planner -> trajectory ->
+controller is off the chain's critical path sim -> encoder -> controller -> sim).
 
 Moves are rest-to-rest: a goal set is planned from where the setpoints are at the first tick
 at or after its goals' ``t`` (the start time the planner asks for) at which the current move has
@@ -20,6 +22,7 @@ import numpy as np
 
 from common.wire import messages as msg
 from common.runtime.node import Node
+from common.runtime.scheduling import Scheduling
 from common.wire.config import Config
 from common.trajectory import PointToPoint, plan, segment_durations
 from common.runtime.cli import load, service_parser
@@ -127,63 +130,74 @@ class TrajectoryCore:
 
 
 def run(node: Node, config: Config) -> None:
+    """Plans from the goals and, when tick k arrives, publishes the setpoints of tick k + 1 (and of
+    tick k itself for the first tick it sees): a controller finds its setpoint already there."""
     keys = node.keys
     core = TrajectoryCore(config)
     plan_pub = node.publisher(keys.plan, msg.Plan, realtime=False, latched=True)
     setpoint_pubs = [node.publisher(keys.setpoint(k), msg.Setpoint) for k in range(core.K)]
-    node.subscribe(keys.plan, "plan", depth=4, latched=True)
-    node.subscribe(keys.goal("*"), "goal", depth=4 * core.K, latched=True)
-    node.subscribe(keys.clock, "clock", depth=8)
+    sent: dict[int, list[bytes]] = {}  # tick -> setpoint payloads published for it (the newest two)
+
+    def publish_setpoints(seq: int, t: float) -> None:
+        new_plan = core.maybe_plan(t)
+        if new_plan is not None:
+            plan_pub.put(new_plan)
+            node.log(f"plan {new_plan.seq}: goal set {new_plan.goal_seq}, T = {new_plan.T:.3f} s "
+                     f"from t = {new_plan.t0:.2f} s")
+        stamp = msg.now_ns()
+        sent[seq] = [pub.put(msg.Setpoint(seq=seq, t=t, stamp_ns=stamp, rho=msg.vec2(pos), rho_dot=msg.vec2(vel),
+                                          rho_ddot=msg.vec2(acc)))
+                     for pub, (pos, vel, acc) in zip(setpoint_pubs, core.setpoints_at(t))]
+        for old in [s for s in sent if s < seq - 1]:
+            del sent[old]
+
+    def on_plan(p: msg.Plan, key: str) -> None:
+        if core.adopt(p):
+            plan_pub.put(p)  # keep serving it to late joiners
+            node.log(f"continuing plan {p.seq} (goal set {p.goal_seq}, ends at t = {p.t_end:.2f} s)")
+
+    def on_goal(g: msg.Clarke, key: str) -> None:
+        k = keys.segment_of(key)
+        why = core.add_goal(-1 if k is None else k, g)
+        if why:
+            node.reject(key, why, g.seq)
+
+    def on_tick(tick: msg.Tick, key: str) -> None:
+        newest = max(sent, default=-1)
+        if tick.seq < newest - 1:
+            return  # older than what we serve
+        if tick.seq + 1 <= newest:  # the sim re-sent the tick: the same setpoints again
+            for seq in (tick.seq, tick.seq + 1):
+                for pub, payload in zip(setpoint_pubs, sent.get(seq, ())):
+                    pub.put_raw(payload)
+            return
+        if tick.seq not in sent:  # the first tick seen (start, restart, or after a gap)
+            publish_setpoints(tick.seq, tick.t)
+        publish_setpoints(tick.seq + 1, (tick.seq + 1) * tick.dt)  # k dt, as the sim computes t
+        node.sim_time = tick.t
+        node.rate.mark()
+        node.clock_mode(tick.lockstep)
+        node.detail["plan"] = core.plan_seq
+
+    # Drained in this order: plans first (a restart adopts the latched plan before serving a tick), then
+    # goals, then ticks. At start-up the clock runs while the latched fetch is still out, so one batch
+    # may hold early ticks together with the fetched goals: a goal set named for tick 0 must still start
+    # at tick 0, or a lockstep run would depend on that race.
+    node.subscribe(keys.plan, msg.Plan, on_plan, depth=4, latched=True)
+    node.subscribe(keys.goal("*"), msg.Clarke, on_goal, depth=4 * core.K, latched=True)
+    node.subscribe(keys.clock, msg.Tick, on_tick, depth=8, trigger=True)
     node.set_state("catching-up")
     node.wait_latched()
+    node.ready()
     node.set_state("running")
-    last_tick = -1
-    cached: list[bytes] = []
     while node.running:
-        # Within a batch: plans first (a restart adopts the latched plan before serving a tick), then
-        # goals, then ticks. At start-up the clock runs while the latched fetch is still out, so the
-        # first batch holds early ticks ahead of the fetched goals: a goal set named for tick 0 must
-        # still start at tick 0, or a lockstep run would depend on that race.
-        for ev in sorted(node.events(timeout=0.2), key=lambda e: (e.tag == "clock", e.tag != "plan")):
-            if ev.tag == "plan":
-                p = node.decode(ev, msg.Plan)
-                if p is not None and core.adopt(p):
-                    plan_pub.put_raw(ev.payload)  # keep serving it to late joiners
-                    node.log(f"continuing plan {p.seq} (goal set {p.goal_seq}, ends at t = {p.t_end:.2f} s)")
-            elif ev.tag == "goal":
-                g = node.decode(ev, msg.Clarke)
-                if g is not None:
-                    k = keys.segment_of(ev.key)
-                    why = core.add_goal(-1 if k is None else k, g)
-                    if why:
-                        node.reject(ev.key, why, g.seq)
-            elif ev.tag == "clock":
-                tick = node.decode(ev, msg.Tick)
-                if tick is None or tick.seq < last_tick:
-                    continue
-                if tick.seq == last_tick:  # the sim re-sent the tick: same setpoints again
-                    for pub, payload in zip(setpoint_pubs, cached):
-                        pub.put_raw(payload)
-                    continue
-                new_plan = core.maybe_plan(tick.t)
-                if new_plan is not None:
-                    plan_pub.put(new_plan)
-                    node.log(f"plan {new_plan.seq}: goal set {new_plan.goal_seq}, T = {new_plan.T:.3f} s "
-                             f"from t = {new_plan.t0:.2f} s")
-                stamp = msg.now_ns()
-                cached = []
-                for pub, (pos, vel, acc) in zip(setpoint_pubs, core.setpoints_at(tick.t)):
-                    cached.append(pub.put(msg.Setpoint(seq=tick.seq, t=tick.t, stamp_ns=stamp, rho=msg.vec2(pos),
-                                                       rho_dot=msg.vec2(vel), rho_ddot=msg.vec2(acc))))
-                last_tick = tick.seq
-                node.sim_time = tick.t
-                node.rate.mark()
-        node.detail["plan"] = core.plan_seq
+        node.spin()
 
 
 def main(argv: list[str], prog: str = "clarkeflow trajectory") -> int:
     p = service_parser(prog, __doc__.splitlines()[0])
     args, config, settings = load(p, argv)
-    with Node("trajectory", settings, watch_peers=("sim", "planner", "controller/*")) as node:
+    with Node("trajectory", settings, watch_peers=("sim", "planner", "controller/*"),
+              scheduling=Scheduling.from_config(config, "chain")) as node:
         run(node, config)
     return 0

@@ -12,7 +12,29 @@ from hypothesis import strategies as st
 from common.wire import messages as msg
 from common.clarke import JointLayout
 from common.wire.config import load_config
-from services.external_encoder import ExternalEncoderCore, VelocityEstimator, layout_from_config, wire
+from services.external_encoder import ExternalEncoderCore, VelocityEstimator, layout_from_config
+
+def setpoint_of(out):
+    """The setpoint an Outcome publishes on ``external/setpoint`` (None if it publishes none)."""
+    return next((m for name, m, _ in out.publish if name == "external/setpoint"), None)
+
+
+def extras_of(out):
+    return next((extra for name, _, extra in out.publish if name == "external/setpoint"), None)
+
+
+def errors_of(out):
+    return [reason for reason, _ in out.rejects]
+
+
+def note_of(out):
+    return " ".join(out.notes)
+
+
+def wire(out):
+    """The payload the service publishes for ``out`` (the setpoint with its extra fields)."""
+    return msg.encode(setpoint_of(out), extras_of(out))
+
 
 CONFIG = load_config(Path(__file__).resolve().parents[1] / "deploy" / "external.toml")
 LAYOUT_B = CONFIG.segments[0].layout()  # robot B: n = 5, d = 10 mm
@@ -54,18 +76,18 @@ def test_bending_angle_and_plane_are_preserved_between_any_designs(layout_a, lay
     c = ExternalEncoderCore(layout_b, tolerance_m=1e-4, phi_max=2.1, window_s=0.05)
     q = q_of(layout_a, phi, theta)
     out = c.step(joints(0, 0.0, q, {"psi": tuple(layout_a.psi), "d": tuple(layout_a.d)}))
-    assert not out.errors, out.errors
-    phi_b, theta_b = phi_theta(out.setpoint.rho, layout_b.d_ref)
+    assert not errors_of(out), errors_of(out)
+    phi_b, theta_b = phi_theta(setpoint_of(out).rho, layout_b.d_ref)
     assert phi_b == pytest.approx(phi, abs=1e-12)
     if phi > 1e-6:
         assert math.remainder(theta_b - theta, 2 * math.pi) == pytest.approx(0.0, abs=1e-9)
     # decoding for robot B lands on B's manifold (the controller's commands will too)
-    assert float(layout_b.residual(layout_b.decode(out.setpoint.rho))) <= 1e-15
+    assert float(layout_b.residual(layout_b.decode(setpoint_of(out).rho))) <= 1e-15
 
 
 def test_d_ref_of_the_external_layout_cancels():
     q = q_of(LAYOUT_A, 0.4, 0.7)
-    rhos = [core(d_ref=d_ref).step(joints(0, 0.0, q)).setpoint.rho for d_ref in (None, 0.001, 0.05)]
+    rhos = [setpoint_of(core(d_ref=d_ref).step(joints(0, 0.0, q))).rho for d_ref in (None, 0.001, 0.05)]
     np.testing.assert_allclose(rhos[1], rhos[0], atol=1e-15)
     np.testing.assert_allclose(rhos[2], rhos[0], atol=1e-15)
 
@@ -76,9 +98,9 @@ def test_layout_from_the_message_wins_over_the_configured_one():
     other = JointLayout.symmetric(4, 0.012)
     c = core(config_layout=config_layout)
     out = c.step(joints(0, 0.0, q_of(other, 0.5, 1.0), {"psi": tuple(other.psi), "d": tuple(other.d)}))
-    assert c.layout_source == "message" and phi_theta(out.setpoint.rho, 0.01)[0] == pytest.approx(0.5)
+    assert c.layout_source == "message" and phi_theta(setpoint_of(out).rho, 0.01)[0] == pytest.approx(0.5)
     out = c.step(joints(1, 0.01, q_of(LAYOUT_A, 0.3, 1.0), layout=None))
-    assert c.layout_source == "config" and phi_theta(out.setpoint.rho, 0.01)[0] == pytest.approx(0.3)
+    assert c.layout_source == "config" and phi_theta(setpoint_of(out).rho, 0.01)[0] == pytest.approx(0.3)
     assert c.detail()["layout"] == "config"
 
 
@@ -92,9 +114,9 @@ def test_layout_from_the_message_wins_over_the_configured_one():
 def test_invalid_inputs_are_rejected_with_a_reason_and_the_core_keeps_working(message, config_layout, needle):
     c = core(config_layout=config_layout)
     out = c.step(message)
-    assert out.setpoint is None and len(out.errors) == 1 and needle in out.errors[0], out.errors
+    assert setpoint_of(out) is None and len(errors_of(out)) == 1 and needle in errors_of(out)[0], errors_of(out)
     out = c.step(joints(5, 1.0, q_of(LAYOUT_A, 0.2, 0.1)))
-    assert out.setpoint is not None and not out.errors
+    assert setpoint_of(out) is not None and not errors_of(out)
     assert c.detail()["rejected"] == 1 and c.detail()["accepted"] == 1
 
 
@@ -121,10 +143,10 @@ def test_off_manifold_input_is_projected_and_reported_once_per_episode():
     for block in ("on", "off", "off", "off", "on", "on", "off", "off"):
         out = c.step(joints(seq, seq * 0.01, q_on if block == "on" else q_off))
         seq += 1
-        errors += out.errors
-        notes += [out.note] if out.note else []
-        np.testing.assert_allclose(out.setpoint.rho, LAYOUT_A.encode(q_on) * (0.01 / 0.008), atol=1e-15)
-        assert out.extras["projected"] == (block == "off")
+        errors += errors_of(out)
+        notes += [note_of(out)] if note_of(out) else []
+        np.testing.assert_allclose(setpoint_of(out).rho, LAYOUT_A.encode(q_on) * (0.01 / 0.008), atol=1e-15)
+        assert extras_of(out)["projected"] == (block == "off")
     assert len(errors) == 2 and all("off robot A's manifold by 8.660e-04 m" in e for e in errors), errors
     assert len(notes) == 1 and "back on robot A's manifold" in notes[0]
     assert c.detail()["off_manifold_episodes"] == 2 and c.detail()["projecting"]
@@ -133,17 +155,17 @@ def test_off_manifold_input_is_projected_and_reported_once_per_episode():
 def test_small_residuals_below_the_tolerance_are_accepted_silently():
     c = core()
     out = c.step(joints(0, 0.0, q_of(LAYOUT_A, 0.3, 1.0) + 5e-5))  # residual 8.7e-5 m < 1e-4 m
-    assert not out.errors and not out.extras["projected"]
+    assert not errors_of(out) and not extras_of(out)["projected"]
 
 
 def test_sender_time_must_increase_and_a_restarted_sender_starts_a_new_stream():
     c = core()
     q = q_of(LAYOUT_A, 0.3, 1.0)
-    assert c.step(joints(10, 5.0, q)).setpoint is not None
+    assert setpoint_of(c.step(joints(10, 5.0, q))) is not None
     out = c.step(joints(11, 5.0, q))  # same t, newer seq: out of order / duplicate
-    assert out.setpoint is None and "is not after the previous input's t = 5.0" in out.errors[0]
+    assert setpoint_of(out) is None and "is not after the previous input's t = 5.0" in errors_of(out)[0]
     out = c.step(joints(0, 0.0, q))  # seq and t both restart: a new stream
-    assert out.setpoint is not None and not out.errors and "new external stream" in out.note
+    assert setpoint_of(out) is not None and not errors_of(out) and "new external stream" in note_of(out)
     assert len(c.estimator.t) == 1
 
 
@@ -152,12 +174,12 @@ def test_output_stamps_and_trace_fields():
     q = q_of(LAYOUT_A, 0.3, 1.0)
     m = msg.Joints(seq=7, t=123.4, stamp_ns=42, q=tuple(q), layout=WIRE_A)
     out = c.step(m, t_clock=2.5, stamp_ns=99)
-    sp = out.setpoint
+    sp = setpoint_of(out)
     assert (sp.seq, sp.t, sp.stamp_ns, sp.source) == (1, 2.5, 99, "external")
-    assert out.extras == {"input_seq": 7, "input_t": 123.4, "input_stamp_ns": 42, "projected": False}
+    assert extras_of(out) == {"input_seq": 7, "input_t": 123.4, "input_stamp_ns": 42, "projected": False}
     raw = msgpack.unpackb(wire(out))
     assert raw["input_seq"] == 7 and msg.decode(msg.Setpoint, wire(out)) == sp
-    assert c.step(joints(8, 123.5, q)).setpoint.seq == 2
+    assert setpoint_of(c.step(joints(8, 123.5, q))).seq == 2
 
 
 def test_velocity_and_acceleration_of_a_polynomial_stream_are_exact():
@@ -169,12 +191,12 @@ def test_velocity_and_acceleration_of_a_polynomial_stream_are_exact():
         rho_b = p0 + v0 * ti + 0.5 * a0 * ti * ti
         out = c.step(joints(i, float(ti), LAYOUT_A.decode(rho_b * 0.008 / 0.01)))
         if i >= 2:
-            np.testing.assert_allclose(out.setpoint.rho_dot, v0 + a0 * ti, atol=1e-12)
-            np.testing.assert_allclose(out.setpoint.rho_ddot, a0, atol=1e-9)
+            np.testing.assert_allclose(setpoint_of(out).rho_dot, v0 + a0 * ti, atol=1e-12)
+            np.testing.assert_allclose(setpoint_of(out).rho_ddot, a0, atol=1e-9)
         elif i == 1:  # two samples: the secant
-            np.testing.assert_allclose(out.setpoint.rho_dot, v0 + a0 * (t[0] + t[1]) / 2, atol=1e-12)
+            np.testing.assert_allclose(setpoint_of(out).rho_dot, v0 + a0 * (t[0] + t[1]) / 2, atol=1e-12)
         else:
-            assert out.setpoint.rho_dot == (0.0, 0.0)
+            assert setpoint_of(out).rho_dot == (0.0, 0.0)
 
 
 def test_velocity_of_the_inject_circle_is_accurate_at_100_hz():
@@ -187,7 +209,7 @@ def test_velocity_of_the_inject_circle_is_accurate_at_100_hz():
         out = c.step(joints(i, t, q_of(LAYOUT_A, r, w * t)))
         if i > 10:
             v_true = 0.01 * r * w * np.array([-math.sin(w * t), math.cos(w * t)])
-            worst = max(worst, float(np.hypot(*(np.asarray(out.setpoint.rho_dot) - v_true))))
+            worst = max(worst, float(np.hypot(*(np.asarray(setpoint_of(out).rho_dot) - v_true))))
     assert worst < 1e-6  # of 3.9e-3 m/s
 
 
@@ -197,8 +219,8 @@ def test_sender_q_dot_is_used_as_the_velocity():
         t = i * 0.01
         q, q_dot = q_of(LAYOUT_A, 0.4, 1.0), LAYOUT_A.decode([1e-3 + 2e-3 * t, -5e-4])
         out = c.step(joints(i, t, q, q_dot=q_dot))
-        np.testing.assert_allclose(out.setpoint.rho_dot, [(1e-3 + 2e-3 * t) * 1.25, -5e-4 * 1.25], atol=1e-15)
-    np.testing.assert_allclose(out.setpoint.rho_ddot, [2e-3 * 1.25, 0.0], atol=1e-9)
+        np.testing.assert_allclose(setpoint_of(out).rho_dot, [(1e-3 + 2e-3 * t) * 1.25, -5e-4 * 1.25], atol=1e-15)
+    np.testing.assert_allclose(setpoint_of(out).rho_ddot, [2e-3 * 1.25, 0.0], atol=1e-9)
 
 
 def test_the_velocity_window_drops_old_samples():

@@ -54,9 +54,10 @@ def test_its_messages_decode_with_the_contract_schemas_and_drive_the_encoder():
     assert msg.decode(msg.Source, inject.source_message("external")).source == "external"
     robot_b = JointLayout.symmetric(5, 0.01)
     out = ExternalEncoderCore(robot_b, tolerance_m=1e-4, phi_max=2.0, window_s=0.05).step(j)
-    assert not out.errors
-    assert math.hypot(*out.setpoint.rho) / 0.01 == pytest.approx(0.5, abs=1e-12)
-    assert math.atan2(out.setpoint.rho[1], out.setpoint.rho[0]) == pytest.approx(1.2, abs=1e-12)
+    assert not out.rejects
+    ((_, sp, _),) = out.publish
+    assert math.hypot(*sp.rho) / 0.01 == pytest.approx(0.5, abs=1e-12)
+    assert math.atan2(sp.rho[1], sp.rho[0]) == pytest.approx(1.2, abs=1e-12)
 
 
 def readme_snippet() -> str:

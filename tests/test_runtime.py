@@ -1,4 +1,4 @@
-"""Tests for the wire keys and the runtime without a Zenoh session: contract keys, key kinds, the Inbox, Zenoh config."""
+"""Tests for the wire keys and the runtime without a Zenoh session: contract keys, key kinds, Zenoh config."""
 
 import argparse
 import json
@@ -8,7 +8,6 @@ import pytest
 
 from common.wire import messages as msg
 from common.runtime.cli import add_bus_arguments, bus_settings_from_args
-from common.runtime.node import Inbox
 from common.runtime.session import zenoh_config
 from common.wire.config import BusSettings, DEFAULT_ENDPOINT
 from common.wire.keys import Keys, key_kind, message_type, service_id
@@ -89,85 +88,6 @@ def test_segment_of_and_service_id():
 
 
 # ---------------------------------------------------------------- inbox
-
-def test_inbox_keeps_arrival_order_across_inputs():
-    box = Inbox()
-    box.add_input("a")
-    box.add_input("b")
-    for i in range(6):
-        box.put("a" if i % 2 else "b", f"key/{i}", bytes([i]))
-    events = box.drain(0)
-    assert [e.payload for e in events] == [bytes([i]) for i in range(6)]
-    assert [e.tag for e in events] == ["b", "a"] * 3
-    assert [e.order for e in events] == sorted(e.order for e in events)
-    assert box.drain(0) == []
-
-
-def test_inbox_bounds_each_input_and_counts_drops():
-    box = Inbox()
-    box.add_input("flood", depth=4)
-    box.add_input("quiet", depth=4)
-    box.put("quiet", "q", b"q0")
-    for i in range(10):
-        box.put("flood", "f", bytes([i]))
-    assert box.dropped == 6
-    events = box.drain(0)
-    assert [e.payload for e in events] == [b"q0"] + [bytes([i]) for i in range(6, 10)], \
-        "the oldest flood events are dropped; the other input keeps its event"
-
-
-def test_inbox_add_input_is_idempotent():
-    box = Inbox()
-    box.add_input("a", depth=2)
-    box.put("a", "k", b"1")
-    box.add_input("a", depth=8)  # does not reset the queue
-    assert [e.payload for e in box.drain(0)] == [b"1"]
-
-
-def test_inbox_drain_waits_for_the_first_event_and_wakes():
-    box = Inbox()
-    box.add_input("a")
-    timer = threading.Timer(0.05, lambda: box.put("a", "k", b"x"))
-    timer.start()
-    try:
-        events = box.drain(5.0)
-    finally:
-        timer.cancel()
-    assert [e.payload for e in events] == [b"x"]
-    waker = threading.Timer(0.05, box.wake)
-    waker.start()
-    assert box.drain(5.0) == []  # woken without events (shutdown path)
-    assert box.drain(0.0) == []
-
-
-def test_inbox_event_records_arrival_time():
-    box = Inbox()
-    box.add_input("a")
-    box.put("a", "k", b"x")
-    (e,) = box.drain(0)
-    assert e.at > 0
-
-
-def test_inbox_concurrent_producers_lose_nothing_below_depth():
-    box = Inbox()
-    for t in range(4):
-        box.add_input(f"t{t}", depth=1000)
-
-    def produce(t):
-        for i in range(250):
-            box.put(f"t{t}", "k", i.to_bytes(2, "big"))
-
-    threads = [threading.Thread(target=produce, args=(t,)) for t in range(4)]
-    for th in threads:
-        th.start()
-    for th in threads:
-        th.join()
-    events = box.drain(0)
-    assert len(events) == 1000 and box.dropped == 0
-    for t in range(4):
-        mine = [int.from_bytes(e.payload, "big") for e in events if e.tag == f"t{t}"]
-        assert mine == list(range(250)), "per-input order is kept"
-
 
 # ---------------------------------------------------------------- zenoh config
 

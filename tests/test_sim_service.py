@@ -4,6 +4,8 @@ The sim's intake is driven through a stand-in for ``common.runtime.node.Node`` t
 rejections, so no Zenoh session is needed.
 """
 
+import collections
+import math
 import time
 from pathlib import Path
 
@@ -12,7 +14,6 @@ import pytest
 
 from common.wire import messages as msg
 from common.actuator import PT1
-from common.runtime.node import Event
 from common.wire.keys import Keys
 from common.clarke import JointLayout, residual
 from common.wire.config import load_config, parse_config
@@ -102,17 +103,22 @@ class FakeNode:
         return Pub()
 
     def subscribe(self, *a, **kw):
+        class Inp:
+            received_at = 0.0
+        return Inp()
+
+    def spin(self, timeout=None, wait_on=None):
+        return 0
+
+    def poll(self):
+        return 0
+
+    def ready(self):
         pass
 
     def reject(self, key, reason, input_seq=-1):
         self.rejected.append((key, reason))
 
-    def decode(self, ev, msg_type):
-        try:
-            return msg.decode(msg_type, ev.payload)
-        except msg.MessageError as e:
-            self.reject(ev.key, str(e))
-            return None
 
     def log(self, text):
         pass
@@ -121,9 +127,28 @@ class FakeNode:
         pass
 
 
+Event = collections.namedtuple("Event", "order tag key payload at")
+"""A command as it reaches the sim's input: key, raw payload, arrival time (perf_counter, s)."""
+
+
 def command_event(k, seq, q, order=0, at=1.0):
     payload = q if isinstance(q, bytes) else msg.encode(msg.Joints(seq=seq, t=seq * 0.01, q=tuple(q)))
     return Event(order, "command", Keys("demo").joints_command(k), payload, at)
+
+
+def take_commands(sim, events, deadline=math.inf):
+    """What the sim's input does with arriving commands: decode (invalid ones rejected) and hand
+    each, with its arrival time, to ``Sim.on_command`` against ``deadline``."""
+    sim.deadline = deadline
+    for ev in events:
+        try:
+            joints = msg.decode(msg.Joints, ev.payload)
+        except msg.MessageError as e:
+            sim.node.reject(ev.key, str(e))
+            continue
+        sim.commands.received_at = ev.at
+        sim.on_command(joints, ev.key)
+    sim.deadline = math.inf
 
 
 @pytest.fixture
@@ -147,7 +172,7 @@ def test_publish_tick_publishes_measured_joints_then_the_clock(sim):
 def test_a_complete_tick_of_valid_commands_steps(sim):
     sim.publish_tick()
     q = LAYOUT.decode([1e-3, -2e-3])
-    sim.take_commands([command_event(k, 0, q, order=k) for k in range(4)])
+    take_commands(sim, [command_event(k, 0, q, order=k) for k in range(4)])
     assert sim.commands_complete() and sim.node.rejected == []
     sim.step()
     assert sim.tick == 1
@@ -162,12 +187,12 @@ def test_a_complete_tick_of_valid_commands_steps(sim):
     (lambda: command_event(0, 0, [1e-3, 1e-3, 1e-3, 1e-3, 1e-3]), "off the manifold"),
     (lambda: command_event(0, 5, LAYOUT.decode([1e-3, 0.0])), "future tick 5"),
     (lambda: Event(0, "command", "clarke/demo/seg/9/joints/command",
-                   msg.encode(msg.Joints(seq=0, t=0.0, q=(0.0,) * 5))), "no segment 9"),
+                   msg.encode(msg.Joints(seq=0, t=0.0, q=(0.0,) * 5)), 1.0), "no segment 9"),
 ])
 def test_bad_commands_are_rejected_and_not_applied(sim, make, expected):
     sim.publish_tick()
     before = [c.copy() for c in sim.plant.commands]
-    sim.take_commands([make()])
+    take_commands(sim, [make()])
     assert len(sim.node.rejected) == 1 and expected in sim.node.rejected[0][1], sim.node.rejected
     for b, c in zip(before, sim.plant.commands):
         np.testing.assert_array_equal(b, c)
@@ -183,10 +208,10 @@ def msgpack_with(**fields):
 def test_duplicate_and_stale_commands_are_ignored_silently(sim):
     sim.publish_tick()
     q1, q2 = LAYOUT.decode([1e-3, 0.0]), LAYOUT.decode([2e-3, 0.0])
-    sim.take_commands([command_event(k, 0, q1) for k in range(4)])
+    take_commands(sim, [command_event(k, 0, q1) for k in range(4)])
     sim.step()
     sim.publish_tick()
-    sim.take_commands([command_event(0, 1, q2), command_event(0, 0, q1), command_event(0, 1, q1)])
+    take_commands(sim, [command_event(0, 1, q2), command_event(0, 0, q1), command_event(0, 1, q1)])
     np.testing.assert_array_equal(sim.plant.commands[0], q2)
     assert sim.node.rejected == []
 
@@ -195,7 +220,7 @@ def test_lockstep_latency_is_recorded_per_complete_tick(sim):
     sim.publish_tick()
     q = LAYOUT.decode([1e-3, 0.0])
     t0 = sim._published_at
-    sim.take_commands([command_event(k, 0, q, at=t0 + 0.001 * (k + 1)) for k in range(4)])
+    take_commands(sim, [command_event(k, 0, q, at=t0 + 0.001 * (k + 1)) for k in range(4)])
     assert list(sim.latencies) == [pytest.approx(0.004)]
     sim.latency_detail()
     assert sim.node.detail["latency_ms"]["p50"] == pytest.approx(4.0) and sim.node.detail["latency_ms"]["n"] == 1
@@ -205,7 +230,7 @@ def test_realtime_deadline_misses_are_counted_per_segment():
     s = Sim(FakeNode(), CONFIG, lockstep=False)
     s.publish_tick()
     q = LAYOUT.decode([1e-3, 0.0])
-    s.take_commands([command_event(k, 0, q) for k in (0, 1, 2)])
+    take_commands(s, [command_event(k, 0, q) for k in (0, 1, 2)])
     s.account_misses()
     assert s.node.missed == 1
     s.step()
@@ -226,17 +251,18 @@ def test_realtime_a_late_command_in_an_on_time_batch_is_a_miss_applied_next_tick
     held = s.plant.commands[3].copy()
     q = LAYOUT.decode([1e-3, 0.0])
     deadline = 10.0
-    s.take_on_time([command_event(k, 0, q, at=deadline - 1e-3) for k in range(3)]
-                   + [command_event(3, 0, q, at=deadline + 1e-4)], deadline)  # one batch
+    take_commands(s, [command_event(k, 0, q, at=deadline - 1e-3) for k in range(3)]
+                  + [command_event(3, 0, q, at=deadline + 1e-4)], deadline)  # one batch
     s.account_misses()
     assert s.node.missed == 1 and s.plant.command_seq == [0, 0, 0, -1]
     s.step()
     np.testing.assert_array_equal(s.plant.applied[3], held)  # tick 0 applied the held command
     # tick 1: the late command is the newest one for segment 3, which still misses tick 1
     late, s._late = s._late, []
-    s.take_commands(late)
+    for joints_, key, at in late:
+        s.take_command(joints_, key, at)
     deadline += s.dt
-    s.take_on_time([command_event(k, 1, q, at=deadline - 1e-3) for k in range(3)], deadline)
+    take_commands(s, [command_event(k, 1, q, at=deadline - 1e-3) for k in range(3)], deadline)
     s.account_misses()
     assert s.node.missed == 2 and s.plant.command_seq == [1, 1, 1, 0]
     s.step()
@@ -245,22 +271,26 @@ def test_realtime_a_late_command_in_an_on_time_batch_is_a_miss_applied_next_tick
 
 
 def test_run_realtime_counts_late_arrivals_as_missed():
-    """The real loop (wall time, 3 ticks of 10 ms) with a scripted inbox: on tick 1 segment 3's
+    """The real loop (wall time, 3 ticks of 10 ms) with a scripted input: on tick 1 segment 3's
     command is in the batch but stamped after the deadline."""
     node = FakeNode()
     s = Sim(node, CONFIG, lockstep=False, max_ticks=3)
     q = LAYOUT.decode([1e-3, 0.0])
     served, applied_seq = set(), []
 
-    def events(timeout=0.1):
+    def spin(timeout=0.1, wait_on=None):
         if s.tick in served:
             time.sleep(timeout or 0.0)
-            return []
+            return 0
         served.add(s.tick)
         now = time.perf_counter()
-        return [command_event(k, s.tick, q, order=k, at=now + (1.0 if (s.tick, k) == (1, 3) else 0.0))
-                for k in range(4)]
-    node.events = events
+        deadline = s.deadline
+        take_commands(s, [command_event(k, s.tick, q, order=k, at=now + (1.0 if (s.tick, k) == (1, 3) else 0.0))
+                          for k in range(4)], deadline)
+        s.deadline = deadline
+        return 4
+    node.spin = spin
+    node.poll = lambda: spin(0.0)  # what arrived while the loop was late is taken at once
     step = s.step
     s.step = lambda: (step(), applied_seq.append(s.plant.command_seq[3]))
     s.run_realtime()
@@ -276,9 +306,19 @@ def joints(seq, q):
     return msg.Joints(seq=seq, t=seq * 0.01, stamp_ns=123, q=tuple(float(x) for x in q))
 
 
+def encoded(out):
+    """The ``measured`` message an encoder Outcome publishes, or its one reject reason (a str)."""
+    if out.rejects:
+        assert not out.publish and len(out.rejects) == 1
+        return out.rejects[0][0]
+    ((name, m, extra),) = out.publish
+    assert name == "measured" and extra is None
+    return m
+
+
 def test_encoder_encodes_and_keeps_the_header():
     enc = MeasuredEncoder(LAYOUT)
-    out = enc.step(joints(3, LAYOUT.decode([1e-3, -2e-3])))
+    out = encoded(enc.step(joints(3, LAYOUT.decode([1e-3, -2e-3]))))
     assert isinstance(out, msg.Clarke)
     assert (out.seq, out.t, out.stamp_ns) == (3, 0.03, 123)
     np.testing.assert_allclose(out.rho, [1e-3, -2e-3], atol=1e-18)
@@ -291,7 +331,7 @@ def test_encoder_projects_measurement_noise():
     errs = []
     for seq in range(500):
         q = LAYOUT.decode(rho) + rng.uniform(-1e-4, 1e-4, 5)
-        errs.append(np.asarray(enc.step(joints(seq, q)).rho) - rho)
+        errs.append(np.asarray(encoded(enc.step(joints(seq, q))).rho) - rho)
     errs = np.array(errs)
     # per Clarke coordinate: amplitude * sqrt(2/(3n)) (UniformNoise docstring)
     assert errs.std(axis=0) == pytest.approx([1e-4 * np.sqrt(2 / 15)] * 2, rel=0.1)
@@ -303,7 +343,7 @@ def test_encoder_projects_measurement_noise():
 ])
 def test_encoder_rejects_wrong_length_and_off_manifold(q, expected):
     enc = MeasuredEncoder(LAYOUT)
-    out = enc.step(joints(1, q))
+    out = encoded(enc.step(joints(1, q)))
     assert isinstance(out, str) and expected in out
 
 
@@ -311,20 +351,20 @@ def test_encoder_tolerates_noise_but_not_ten_times_more():
     enc = MeasuredEncoder(LAYOUT)
     noisy = np.array([1e-4, -1e-4, 1e-4, -1e-4, 1e-4])  # worst-case Table I noise
     assert float(residual(noisy, LAYOUT)) < RESIDUAL_TOL_M
-    assert isinstance(enc.step(joints(1, noisy)), msg.Clarke)
-    assert isinstance(enc.step(joints(2, 20 * noisy)), str)
+    assert isinstance(encoded(enc.step(joints(1, noisy))), msg.Clarke)
+    assert isinstance(encoded(enc.step(joints(2, 20 * noisy))), str)
 
 
 def test_encoder_rejects_older_seq_but_reencodes_a_resent_tick():
     enc = MeasuredEncoder(LAYOUT)
     q = LAYOUT.decode([1e-3, 0.0])
-    assert isinstance(enc.step(joints(5, q)), msg.Clarke)
-    assert isinstance(enc.step(joints(5, q)), msg.Clarke), "a lockstep re-send is encoded again"
-    assert "older" in enc.step(joints(4, q))
+    assert isinstance(encoded(enc.step(joints(5, q))), msg.Clarke)
+    assert isinstance(encoded(enc.step(joints(5, q))), msg.Clarke), "a lockstep re-send is encoded again"
+    assert "older" in encoded(enc.step(joints(4, q)))
 
 
 def test_encoder_with_an_arbitrary_layout():
     layout = JointLayout([0.1, 1.9, 3.0, 4.4], [0.010, 0.012, 0.009, 0.011])
     enc = MeasuredEncoder(layout)
-    out = enc.step(joints(0, layout.decode([2e-3, 3e-3])))
+    out = encoded(enc.step(joints(0, layout.decode([2e-3, 3e-3]))))
     np.testing.assert_allclose(out.rho, [2e-3, 3e-3], atol=1e-17)

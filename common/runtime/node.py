@@ -1,100 +1,58 @@
-"""The service runtime: one Zenoh session per service, its liveliness, Status, Errors and inbox.
+"""The service runtime: one Zenoh session per service, its inputs, liveliness, Status and Errors.
 
 A service is a :class:`Node`: one Zenoh session, a liveliness token on ``@alive``, a Status
-heartbeat on ``@status``, Error reports on ``@errors``, and an :class:`Inbox` that collects raw
-samples from every subscription for the service's single-threaded main loop. Zenoh callbacks only
-append to the inbox (bounded per input, oldest dropped and counted), so a flood on one key can
-neither block Zenoh's threads nor grow memory without bound. ``Node`` is a context manager; its
-session is always closed, also on SIGINT/SIGTERM (zenoh-python hangs at exit otherwise).
+heartbeat on ``@status``, Error reports on ``@errors``, and typed inputs
+(:class:`~common.runtime.inputs.Input`: a key, a message type, a handler) that the service's single
+main loop drains with :meth:`Node.spin`. Samples wait in Zenoh's ring channels until then: no
+Python callback runs per sample, a flood on one key neither blocks Zenoh's threads nor grows
+memory (the oldest samples are dropped), and the loop wakes only for its *trigger* input.
+``Node`` is a context manager; its session is always closed, also on SIGINT/SIGTERM
+(zenoh-python hangs at exit otherwise).
+
+Before the session opens, the node applies the process's scheduling
+(:mod:`common.runtime.scheduling`): the control chain real-time where the OS permits, observers
+at a lower priority; Zenoh's threads inherit it. After start-up (:meth:`Node.ready`) the garbage
+collector's start-up objects are frozen so that a collection never walks them mid-tick.
 """
 
 from __future__ import annotations
 
 import collections
-import itertools
+import gc
 import signal
 import sys
 import threading
 import time
-from dataclasses import dataclass
 from typing import Any, Callable, Sequence
 
 import msgpack
 import zenoh
 
 from common.runtime.health import HealthEvent, PeerHealth
-from common.runtime.publisher import Publisher
+from common.runtime.inputs import Handler, Input, new_token
+from common.runtime.publisher import Latch, Publisher
+from common.runtime.scheduling import Scheduling, apply_scheduling
 from common.runtime.session import zenoh_config
 from common.wire import messages as msg
 from common.wire.config import BusSettings
 from common.wire.keys import Keys, service_id
+from common.wire.outcome import Outcome
 
 STATUS_HZ = 10.0
 ERRORS_PER_S = 20.0
-INBOX_DEPTH = 64
+INPUT_DEPTH = 64
+"""Samples an input holds by default before the oldest is dropped."""
+IDLE_S = 0.2
+"""How long :meth:`Node.spin` waits for its trigger by default, s."""
 LATCH_QUERY_TIMEOUT_S = 2.0
 STOPPED_GRACE_S = 0.05
 """Pause between the final Status and the token's removal, so watchers see a clean stop, s."""
 LATCH_RETRY_S = 0.3
 """A latched query without replies is asked once more after this, s (late route discovery)."""
+GC_THRESHOLDS = (20_000, 50, 100)
+"""Generation thresholds after :meth:`Node.ready` (Python's default 700 collects gen 0 every few
+ticks; the loop allocates few cycles, so rarer collections of a frozen heap cost less)."""
 
-
-@dataclass(frozen=True, slots=True)
-class Event:
-    """One received sample: the subscription ``tag``, its key, raw payload and arrival order.
-
-    ``at`` is the arrival time (``time.perf_counter()``, s), for latency figures.
-    """
-
-    order: int
-    tag: str
-    key: str
-    payload: bytes
-    at: float = 0.0
-
-
-class Inbox:
-    """Bounded, per-input queues filled by Zenoh callbacks, drained by the main loop.
-
-    Each tag keeps at most ``depth`` events (oldest dropped first, counted in ``dropped``).
-    """
-
-    def __init__(self) -> None:
-        self._cv = threading.Condition()
-        self._queues: dict[str, collections.deque[Event]] = {}
-        self._order = itertools.count()
-        self.dropped = 0
-
-    def add_input(self, tag: str, depth: int = INBOX_DEPTH) -> None:
-        with self._cv:
-            self._queues.setdefault(tag, collections.deque(maxlen=depth))
-
-    def put(self, tag: str, key: str, payload: bytes) -> None:
-        with self._cv:
-            q = self._queues[tag]
-            if len(q) == q.maxlen:
-                self.dropped += 1
-            q.append(Event(next(self._order), tag, key, payload, time.perf_counter()))
-            self._cv.notify()
-
-    def wake(self) -> None:
-        """Wake a waiting :meth:`drain` (e.g. on shutdown)."""
-        with self._cv:
-            self._cv.notify_all()
-
-    def drain(self, timeout: float | None) -> list[Event]:
-        """Every queued event in arrival order; waits up to ``timeout`` s for the first one."""
-        with self._cv:
-            if not any(self._queues.values()):
-                self._cv.wait(timeout)
-            events = [e for q in self._queues.values() for e in q]
-            for q in self._queues.values():
-                q.clear()
-        events.sort(key=lambda e: e.order)
-        return events
-
-
-# --------------------------------------------------------------------------- node
 
 class RateMeter:
     """Loop rate over a sliding window of wall time (Hz)."""
@@ -129,16 +87,19 @@ class Node:
         patterns such as ``"controller/*"``; services pass the peers they depend on), ``True`` for
         every service, ``False`` for none. Dead and frozen peers appear in this node's Status
         ``detail["peers"]`` (published at once on every change).
+    scheduling : the process's CPU scheduling (``Scheduling.from_config(config, "chain")`` for the
+        control chain, ``"observer"`` for observers; None leaves the process as it is). An observer's
+        is applied before the session opens; a real-time one once :meth:`clock_mode` says realtime.
+        The outcome is in Status ``detail["scheduling"]``.
     """
 
     def __init__(self, service: str, settings: BusSettings, segment: int | None = None,
                  status_hz: float = STATUS_HZ, handle_signals: bool = True,
-                 watch_peers: bool | Sequence[str] = True) -> None:
+                 watch_peers: bool | Sequence[str] = True, scheduling: Scheduling | None = None) -> None:
         self.service = service
         self.segment = segment
         self.name = service_id(service, segment)
         self.keys = Keys(settings.robot)
-        self.inbox = Inbox()
         self.stop_event = threading.Event()
         self.rate = RateMeter()
         self.sim_time = 0.0
@@ -152,19 +113,29 @@ class Node:
         self._error_budget_at = time.monotonic()
         self.errors_suppressed = 0
         self._lock = threading.Lock()
-        self._subs: list[Any] = []
+        self._inputs: list[Input] = []
+        self._trigger: Input | None = None
+        self._blocked: Input | None = None    # the input whose recv() the loop is in
+        self._wake_at: float | None = None    # monotonic deadline of the current wait
+        self._waker = threading.Condition()
+        self._token = new_token()
         self._pubs: list[Publisher] = []
+        self._latches: list[Latch] = []
         self._threads: list[threading.Thread] = []
         self._fetches: list[threading.Event] = []
         if handle_signals and threading.current_thread() is threading.main_thread():
             for sig in (signal.SIGINT, signal.SIGTERM):
                 signal.signal(sig, self._on_signal)
+        self._scheduling = scheduling
+        self._mode_known = False
+        if scheduling is not None and not scheduling.realtime_only:
+            self._apply(scheduling)
         self.session = zenoh.open(zenoh_config(settings))
         self._status_pub = Publisher(self, self.keys.status(service, segment), msg.Status,
                                      realtime=False, latched=False)
         self._error_pub = Publisher(self, self.keys.errors(service, segment), msg.Error,
                                     realtime=False, latched=False)
-        self._token = self.session.liveliness().declare_token(self.keys.alive(service, segment))
+        self._alive = self.session.liveliness().declare_token(self.keys.alive(service, segment))
         self._heartbeat_period = 1.0 / status_hz
         self.rejected = 0
         self._status_now = threading.Event()
@@ -186,9 +157,39 @@ class Node:
         self.stop()
 
     def stop(self) -> None:
+        """Ask the loop to end (also from a signal handler): :attr:`running` turns False, a blocked
+        :meth:`spin` returns at once."""
         self.stop_event.set()
         self._status_now.set()
-        self.inbox.wake()
+        blocked = self._blocked
+        if blocked is not None:
+            blocked.wake()
+        with self._waker:
+            self._waker.notify()
+
+    def _apply(self, scheduling: Scheduling) -> None:
+        outcome = apply_scheduling(scheduling)
+        self.detail["scheduling"] = outcome.summary
+        if outcome.warning:
+            self.log(outcome.warning)
+
+    def clock_mode(self, lockstep: bool) -> None:
+        """The clock's mode is known (the sim's ``--lockstep``, or a Tick's ``lockstep``): in
+        realtime, apply the real-time scheduling asked for at construction (once; see
+        :mod:`common.runtime.scheduling`); in lockstep keep the default one."""
+        if self._mode_known:
+            return
+        self._mode_known = True
+        if not lockstep and self._scheduling is not None and self._scheduling.realtime_only:
+            self._apply(self._scheduling)
+
+    def ready(self) -> None:
+        """Start-up is over: freeze what start-up allocated out of the garbage collector's reach
+        (imports, config, session objects) and collect more rarely, so no collection walks them
+        mid-tick. Services call it once, right before their loop."""
+        gc.collect()
+        gc.freeze()
+        gc.set_threshold(*GC_THRESHOLDS)
 
     @property
     def running(self) -> bool:
@@ -208,7 +209,11 @@ class Node:
                 self._state = "stopped"
             self.publish_status()
             time.sleep(STOPPED_GRACE_S)  # let the final "stopped" Status overtake the token's DELETE
-            self._token.undeclare()
+            self._alive.undeclare()
+            for inp in self._inputs:
+                inp.undeclare()
+            for latch in self._latches:
+                latch.undeclare()
             for p in self._pubs + [self._status_pub, self._error_pub]:
                 p.undeclare()
         except zenoh.ZError:
@@ -244,8 +249,6 @@ class Node:
         with self._lock:
             self._status_seq += 1
             detail = dict(self.detail)
-            if self.inbox.dropped:
-                detail["inbox_dropped"] = self.inbox.dropped
             if self.errors_suppressed:
                 detail["errors_suppressed"] = self.errors_suppressed
             if self.rejected:
@@ -265,13 +268,28 @@ class Node:
             silent = f" (silent for {event.silent_s:.3f} s)" if event.kind == "frozen" else ""
             self.log(f"peer {event.peer} {event.kind}{silent}")
         self._status_now.set()  # the heartbeat thread publishes it: no Zenoh put from a Zenoh callback
+        with self._waker:
+            self._waker.notify()
 
     def _heartbeat(self) -> None:
+        """Status every heartbeat period (and at once when asked); also the waker of :meth:`spin`:
+        at the deadline of a wait it wakes the blocked input."""
         next_at = time.monotonic() + self._heartbeat_period
         while self.running:
-            self._status_now.wait(max(0.0, next_at - time.monotonic()))
+            with self._waker:
+                now = time.monotonic()
+                until = next_at if self._wake_at is None else min(next_at, self._wake_at)
+                if until > now and not self._status_now.is_set():
+                    self._waker.wait(until - now)
+                wake_at, blocked = self._wake_at, self._blocked
+                if wake_at is not None and time.monotonic() >= wake_at:
+                    self._wake_at = None
+                    if blocked is not None:
+                        blocked.wake()
             if not self.running:
                 break
+            if time.monotonic() < next_at and not self._status_now.is_set():
+                continue
             if self._status_now.is_set():
                 self._status_now.clear()
                 if self.health is not None:
@@ -308,26 +326,76 @@ class Node:
         self._pubs.append(pub)
         return pub
 
-    def subscribe(self, key: str, tag: str, *, depth: int = INBOX_DEPTH, latched: bool = False) -> None:
-        """Route samples of ``key`` (may be a wildcard) into the inbox under ``tag``.
+    def latch(self, key: str, msg_type: type[msg.Message]) -> Latch:
+        """Serve late joiners' queries on ``key`` with a message held by :meth:`Latch.hold`
+        (without publishing it: e.g. the planner keeps the newest plan available)."""
+        latch = Latch(self.session, key, msg_type)
+        self._latches.append(latch)
+        return latch
 
-        With ``latched``, also ask the latched publishers for their last message, so a late
-        joiner catches up (replies and live samples may overlap: dedupe by ``seq``).
+    def subscribe(self, key: str, msg_type: type[msg.T], handler: Handler, *, depth: int = INPUT_DEPTH,
+                  latched: bool = False, trigger: bool = False) -> Input:
+        """Hand every valid ``msg_type`` message on ``key`` (may be a wildcard) to ``handler(message, key)``.
+
+        Invalid payloads are rejected on ``@errors``. Inputs are drained in the order they were
+        subscribed (a service subscribes what must be known first, first). ``trigger`` makes this
+        input the one :meth:`spin` waits on (the first one subscribed if none is marked). With
+        ``latched``, the latched publishers of ``key`` are also asked for their last message, so a
+        late joiner catches up (replies and live samples may overlap: dedupe by ``seq``).
         """
-        self.inbox.add_input(tag, depth)
-        inbox = self.inbox
-
-        def on_sample(sample: zenoh.Sample) -> None:
-            if sample.kind == zenoh.SampleKind.PUT:
-                inbox.put(tag, str(sample.key_expr), sample.payload.to_bytes())
-
-        self._subs.append(self.session.declare_subscriber(key, on_sample))
+        inp = Input(self.session, key, msg_type, handler, self.reject_payload, depth, self._token)
+        self._inputs.append(inp)
+        if trigger or self._trigger is None:
+            self._trigger = inp
         if latched:
             done = threading.Event()
             self._fetches.append(done)
-            self._start_thread(lambda: self._fetch_latched(key, tag, done), f"fetch:{tag}")
+            self._start_thread(lambda: self._fetch_latched(inp, done), f"fetch:{key}")
+        return inp
 
-    def _fetch_latched(self, key: str, tag: str, done: threading.Event) -> None:
+    def apply(self, outcome: Outcome, key: str, outputs: dict[str, Publisher]) -> None:
+        """Carry out a core's :class:`~common.wire.outcome.Outcome` for an input on ``key``: publish
+        on ``outputs[name]``, report the rejects on ``@errors``, log the notes."""
+        for name, message, extra in outcome.publish:
+            outputs[name].put(message, extra)
+        for reason, seq in outcome.rejects:
+            self.reject(key, reason, seq)
+        for text in outcome.notes:
+            self.log(text)
+
+    def reject_payload(self, key: str, reason: str, payload: bytes) -> None:
+        """Report a payload that is no valid message (its ``seq`` if one can be read) on ``@errors``."""
+        self.reject(key, reason, _peek_seq(payload))
+
+    def spin(self, timeout: float | None = IDLE_S, wait_on: Input | None = None) -> int:
+        """Handle what every input holds; if nothing, wait up to ``timeout`` s for the trigger (or
+        for ``wait_on``) and handle what arrived. Returns the number of valid messages handled.
+
+        ``timeout=0`` only polls; None waits until a message or :meth:`stop`. A wait may end early
+        (a stale wake): callers loop on their own clock.
+        """
+        n = self.poll()
+        target = wait_on or self._trigger
+        if n or timeout == 0 or target is None or not self.running:
+            return n
+        with self._waker:
+            self._blocked = target
+            self._wake_at = None if timeout is None else time.monotonic() + timeout
+            self._waker.notify()
+        try:
+            if self.running:
+                n = target.wait()
+        except zenoh.ZError:
+            return 0  # the session is closing
+        finally:
+            self._blocked = None
+        return n + self.poll()
+
+    def poll(self) -> int:
+        """Handle everything the inputs hold now, input by input in subscription order."""
+        return sum(inp.poll() for inp in self._inputs)
+
+    def _fetch_latched(self, inp: Input, done: threading.Event) -> None:
         """Query the latched publishers of ``key``. A query sent before this fresh session has
         learnt the remote queryables gets no reply (a restarted service then found no Plan), so
         wait until the session is linked, and ask again once if nobody answered."""
@@ -336,10 +404,10 @@ class Node:
                      LATCH_QUERY_TIMEOUT_S)
             for attempt in range(2):
                 got = 0
-                for reply in self.session.get(key, timeout=LATCH_QUERY_TIMEOUT_S):
+                for reply in self.session.get(inp.key, timeout=LATCH_QUERY_TIMEOUT_S):
                     if reply.ok is not None:
                         got += 1
-                        self.inbox.put(tag, str(reply.ok.key_expr), reply.ok.payload.to_bytes())
+                        inp.inject(str(reply.ok.key_expr), reply.ok.payload.to_bytes())
                 if got or self.stop_event.wait(LATCH_RETRY_S):
                     break
         except zenoh.ZError:
@@ -354,20 +422,6 @@ class Node:
         before its fetch ended would act without the state it is meant to catch up on."""
         deadline = time.monotonic() + timeout
         return all(e.wait(max(0.0, deadline - time.monotonic())) for e in self._fetches)
-
-    def events(self, timeout: float | None = 0.1) -> list[Event]:
-        """Drain the inbox (waits up to ``timeout`` s for the first event)."""
-        if not self.running:
-            return []
-        return self.inbox.drain(timeout)
-
-    def decode(self, event: Event, msg_type: type[msg.T]) -> msg.T | None:
-        """Decode an event, or report it on ``@errors`` and return None."""
-        try:
-            return msg.decode(msg_type, event.payload)
-        except msg.MessageError as e:
-            self.reject(event.key, str(e), _peek_seq(event.payload))
-            return None
 
 
 def _peek_seq(payload: bytes) -> int:

@@ -84,6 +84,15 @@ SCHEMA: dict[str, dict[str, tuple[type, Any, Check, str]]] = {
         "resume_after_s": (float, 0.05, _positive,
                            "realtime: a hold at least this long ends with a rate-limited resume, s"),
     },
+    "realtime": {
+        "policy": (str, "fifo", lambda m: m in ("fifo", "rr", "other"),
+                   "CPU scheduling of the control chain: fifo, rr (real-time, needs root/CAP_SYS_NICE) or other"),
+        "priority": (int, 50, lambda p: 1 <= p <= 99, "real-time priority of the control chain (fifo/rr), 1-99"),
+        "cpus": (list, [], lambda xs: all(isinstance(x, int) and not isinstance(x, bool) and x >= 0 for x in xs),
+                 "CPUs the control chain is pinned to ([] = any)"),
+        "mlockall": (bool, False, None, "lock the control chain's memory (no page faults mid-tick)"),
+        "observer_nice": (int, 10, lambda n: 0 <= n <= 19, "nice value of observers (logger, recorder, planner), 0-19"),
+    },
     "limits": {
         "v_max": (float, 0.01, _positive, "joint velocity limit, m/s"),
         "a_max": (float, 0.01, _positive, "joint acceleration limit, m/s^2"),

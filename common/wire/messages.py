@@ -391,9 +391,13 @@ def vec2(rho: Any) -> tuple[float, float]:
     return (float(re), float(im))
 
 
-def encode(msg: Message) -> bytes:
-    """msgpack bytes of ``msg`` (a plain map with the schema version ``v``)."""
-    return msgpack.packb(msg.to_wire(), use_bin_type=True)
+def encode(msg: Message, extra: dict[str, Any] | None = None) -> bytes:
+    """msgpack bytes of ``msg`` (a plain map with the schema version ``v``), plus ``extra`` fields
+    (plain values; the contract's fields win over an extra of the same name)."""
+    wire = msg.to_wire()
+    if extra:
+        wire.update((name, value) for name, value in extra.items() if name not in wire)
+    return msgpack.packb(wire, use_bin_type=True)
 
 
 def decode(cls: type[T], payload: bytes | bytearray | memoryview) -> T:

@@ -36,7 +36,9 @@ import rerun as rr
 import rerun.components as rrc
 import zenoh
 
-from common.runtime.node import Event, INBOX_DEPTH, Node
+from common.runtime.node import Node
+from common.runtime.scheduling import Scheduling
+from common.wire import messages as msg
 from common.wire.keys import key_kind, message_type
 from common.wire.config import Config
 from common.runtime.cli import load, service_parser
@@ -265,13 +267,13 @@ class Logger:
     def subscribe(self) -> None:
         """Data subscriptions with Zenoh FIFO channels (filled by Zenoh without taking the GIL, drained
         in batches by the main loop: cheaper than a Python callback per sample, and a busy main loop
-        does not stall Zenoh's receive threads). The latched plan and goals go through the Node's
-        inbox so a late logger still gets them (duplicates are dropped by seq)."""
+        does not stall Zenoh's receive threads). The latched plan and goals are also fetched as the
+        Node's inputs, so a late logger still gets them (duplicates are dropped by seq)."""
         keys, node = self.node.keys, self.node
         self._subs = [node.session.declare_subscriber(k, zenoh.handlers.FifoChannel(CHANNEL))
                       for k in (f"{keys.root}/**", keys.status(), keys.errors())]
-        node.subscribe(keys.plan, "plan", depth=INBOX_DEPTH, latched=True)
-        node.subscribe(keys.goal("*"), "goal", depth=INBOX_DEPTH, latched=True)
+        node.subscribe(keys.plan, msg.Plan, self.record, latched=True)
+        node.subscribe(keys.goal("*"), msg.Clarke, self.record, latched=True)
 
     def unsubscribe(self) -> None:
         for sub in self._subs:
@@ -289,10 +291,7 @@ class Logger:
                 if sample.kind == zenoh.SampleKind.PUT:
                     self.handle(str(sample.key_expr), sample.payload.to_bytes())
                     n += 1
-        for ev in self.node.inbox.drain(0.0):
-            self.handle(ev.key, ev.payload)
-            n += 1
-        return n
+        return n + self.node.poll()
 
     def handle(self, key: str, payload: bytes) -> None:
         kind, _ = key_kind(key)
@@ -300,17 +299,23 @@ class Logger:
         if typ is None:
             self.unknown += 1
             return
-        m = self.node.decode(Event(0, "data", key, payload), typ)
-        if m is None:
+        try:
+            m = msg.decode(typ, payload)
+        except msg.MessageError as e:
             self.rejected += 1
+            self.node.reject_payload(key, str(e), payload)
             return
+        self.record(m, key)
+
+    def record(self, m, key: str) -> None:
+        """Add one valid message to the log model."""
         try:
             self.model.add(key, m)
         except Exception as e:  # no input may crash the logger: report it like a bad message
             self.rejected += 1
             self.node.reject(key, f"logger could not record it: {type(e).__name__}: {e}", m.seq)
             return
-        if kind == "clock":
+        if isinstance(m, msg.Tick):
             self.node.sim_time = m.t
             self.node.rate.mark()
 
@@ -397,7 +402,7 @@ def main(argv: list[str], prog: str = "clarkeflow logger") -> int:
 
     rec = open_recording(args, config, settings.robot, say)
     try:
-        with Node("logger", settings) as node:
+        with Node("logger", settings, scheduling=Scheduling.from_config(config, "observer")) as node:
             flush_s = args.flush_s or (FLUSH_S if args.serve_web or args.connect_viewer else FLUSH_FILE_S)
             Logger(node, config, rec, flush_s=flush_s, robot_every=args.robot_every).run()
     finally:

@@ -8,6 +8,7 @@ not decode are kept too (``invalid``): what the services published must always d
 from __future__ import annotations
 
 import collections
+import os
 import threading
 import time
 from typing import Any
@@ -22,21 +23,27 @@ from common.wire.keys import Keys, key_kind, message_type
 
 CHANNEL_DEPTH = 1 << 17
 """Samples a subscription holds before Zenoh's receive thread waits for the drainer."""
+DRAIN_S = 0.02
+"""The drainer takes what arrived every this often, s (in batches: one wake-up per batch)."""
+DRAINER_NICE = 10
+"""The drainer thread's nice value: the recorder watches the chain, it must not compete with it."""
 
 
 class Recorder:
     """Records messages per (kind, segment); a context manager that closes its session.
 
-    A drainer thread takes samples from FIFO channels and only stores the raw payload (Status is
-    decoded at once, for :meth:`latest_status`); everything else is decoded on first access. This
-    keeps the recorder's GIL share small, so a busy lockstep run (about 10^4 messages/s) is
-    recorded without the transport dropping samples on the way to this session.
+    A drainer thread (at nice :data:`DRAINER_NICE`) takes samples from FIFO channels every
+    :data:`DRAIN_S` and only stores the raw payload (Status is decoded at once, for
+    :meth:`latest_status`); everything else is classified and decoded on first access. This keeps
+    the recorder's share of the CPU small, and the FIFO channels hold every sample meanwhile, so a
+    busy lockstep run (about 10^4 messages/s) is recorded whole.
     """
 
     def __init__(self, endpoint: str, robot: str = "demo", mode: str = "client") -> None:
         self.keys = Keys(robot)
         self.session = zenoh.open(zenoh_config(BusSettings(mode=mode, connect=(endpoint,), robot=robot)))
         self._lock = threading.Lock()
+        self._arrived: list[tuple[str, bytes]] = []  # not yet sorted by (kind, segment)
         self._raw: dict[tuple[str, int | None], list[tuple[str, bytes]]] = collections.defaultdict(list)
         self._decoded: dict[tuple[str, int | None], list[msg.Message]] = collections.defaultdict(list)
         self._done: dict[tuple[str, int | None], int] = collections.defaultdict(int)
@@ -53,6 +60,10 @@ class Recorder:
         self._drainer.start()
 
     def _drain(self) -> None:
+        try:
+            os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), DRAINER_NICE)
+        except (AttributeError, OSError):
+            pass  # not Linux: the thread keeps the process's priority
         while not self._stop.is_set():
             got = 0
             for sub in self._subs:
@@ -62,19 +73,15 @@ class Recorder:
                         got += 1
                 except zenoh.ZError:
                     return  # session closed
-            if not got:
-                self._stop.wait(0.002)
+            self._stop.wait(DRAIN_S)
 
     def _on_sample(self, sample: zenoh.Sample) -> None:
         if sample.kind != zenoh.SampleKind.PUT:
             return
         key = str(sample.key_expr)
-        kind, seg = key_kind(key)
-        if message_type(kind) is None:
-            return
         payload = sample.payload.to_bytes()
         status = None
-        if kind == "@status":
+        if "/@status/" in key:
             try:
                 status = msg.decode(msg.Status, payload)
             except msg.MessageError:
@@ -82,12 +89,21 @@ class Recorder:
         with self._lock:
             if status is not None:
                 self.status[(status.service, status.segment)] = status
-            self._raw[(kind, seg)].append((key, payload))
+            self._arrived.append((key, payload))
             self.count += 1
             self.last_at = time.monotonic()
 
+    def _sort_arrived(self) -> None:
+        """File what arrived under its (kind, segment) (caller holds the lock)."""
+        for key, payload in self._arrived:
+            kind, seg = key_kind(key)
+            if message_type(kind) is not None:
+                self._raw[(kind, seg)].append((key, payload))
+        self._arrived.clear()
+
     def _decode_pending(self, where: tuple[str, int | None]) -> None:
         """Decode what arrived for ``where`` since the last access (caller holds the lock)."""
+        self._sort_arrived()
         raw, start = self._raw.get(where, ()), self._done[where]
         if start == len(raw):
             return
@@ -109,6 +125,7 @@ class Recorder:
     def latest(self, kind: str, segment: int | None = None) -> Any | None:
         """The newest valid message on ``kind`` of ``segment`` (decodes only what it must), or None."""
         with self._lock:
+            self._sort_arrived()
             for key, payload in reversed(self._raw.get((kind, segment), [])):
                 try:
                     return msg.decode(message_type(kind), payload)
@@ -120,6 +137,7 @@ class Recorder:
     def invalid(self) -> list[tuple[str, str]]:
         """(key, reason) of every recorded payload that does not decode."""
         with self._lock:
+            self._sort_arrived()
             for where in list(self._raw):
                 self._decode_pending(where)
             return list(self._invalid)
@@ -128,6 +146,7 @@ class Recorder:
     def data(self) -> dict[tuple[str, int | None], list[msg.Message]]:
         """Every valid message, by (kind, segment)."""
         with self._lock:
+            self._sort_arrived()
             for where in list(self._raw):
                 self._decode_pending(where)
             return {k: list(v) for k, v in self._decoded.items()}

@@ -19,7 +19,10 @@ config copy (``[robot] segments``/``n``) run with ``sim --lockstep --max-ticks N
   ``cpu_bound_ticks_per_s`` = 1000 C / cpu_ms_per_tick whatever the latency;
 - ``idle_cpu_percent_total``: CPU of all services before the first tick (heartbeats, health
   watching: the framework's background cost, which grows with the number of processes);
-- ``bytes_per_tick`` / ``messages_per_tick`` on the bus (:func:`services.tools.bench.messages.tick_traffic`).
+- ``bytes_per_tick`` / ``messages_per_tick`` on the bus (:func:`services.tools.bench.messages.tick_traffic`);
+- for 4 x 5 (the demo's robot), the baseline measured in the same run: ``minimal_chain`` (ticks/s
+  and CPU ms per tick of :mod:`services.tools.bench.minimal_chain`, the same 3 hops with nothing
+  but msgpack and Zenoh) and ``vs_minimal`` = its ticks/s / the chain's (the issue's target: <= 1.5).
 """
 
 from __future__ import annotations
@@ -28,6 +31,7 @@ import os
 import tempfile
 from pathlib import Path
 
+from services.tools.bench import minimal_chain
 from services.tools.bench.chain import run_chain
 from services.tools.bench.messages import tick_traffic
 from services.tools.bench.realtime import _split
@@ -65,6 +69,7 @@ def run(quick: bool = False, rtt_us: dict | None = None, log_dir: Path | None = 
     with tempfile.TemporaryDirectory(prefix="bench-lockstep-") as tmp:
         base = Path(log_dir) if log_dir else Path(tmp)
         base.mkdir(parents=True, exist_ok=True)
+        minimal = minimal_chain.run(4, ticks_for(4, quick), base / "minimal-4")
         for segments, n in robots(quick):
             name = f"lockstep-{segments}x{n}"
             cfg = config_copy(base, name, robot={"segments": segments, "n": n})
@@ -93,4 +98,6 @@ def run(quick: bool = False, rtt_us: dict | None = None, log_dir: Path | None = 
                 "missed": r.missed,
                 "nonzero_exits": {k: v for k, v in r.exit_codes.items() if v not in (0, None)},
             })
+            if (segments, n) == (4, 5):
+                rows[-1].update(minimal_chain=minimal, vs_minimal=round(minimal["ticks_per_s"] / tps, 2) if tps else None)
     return rows

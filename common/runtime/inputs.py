@@ -1,0 +1,120 @@
+"""A service's inputs: subscriptions whose samples wait in Zenoh until the service's loop takes them.
+
+Every subscription of a :class:`~common.runtime.node.Node` is an :class:`Input`: a Zenoh
+``RingChannel`` of raw samples (filled by Zenoh's own threads without taking the GIL or waking a
+Python thread; full, it drops the oldest sample, so a flood on one key neither blocks Zenoh nor
+grows memory), decoded as one message type and handed to one handler by the service's single
+main loop (:meth:`Node.spin <common.runtime.node.Node.spin>`).
+
+The loop blocks in ``recv()`` of one input at a time, its *trigger* (for the controller: the measured
+Clarke coordinates; for the sim: the joint commands). The other inputs are read whenever the loop
+wakes. A blocked ``recv()`` cannot time out, so a wait with a deadline, a stop and a latched fetch
+wake it with a **session-local** sample on the input's own key (``allowed_destination =
+SESSION_LOCAL``: it never leaves the process) whose payload is a random per-process token, so
+nothing from the network can pass for it. Measured costs: README, "Benchmarks".
+"""
+
+from __future__ import annotations
+
+import collections
+import os
+import time
+from typing import Any, Callable, Generic
+
+import zenoh
+
+from common.wire import messages as msg
+
+Handler = Callable[[Any, str], None]
+"""``handler(message, key)``: called by the loop for every valid message of an input."""
+
+
+def concrete_key(key_expr: str) -> str:
+    """A key that ``key_expr`` matches (each ``*`` or ``**`` chunk becomes ``_``), for wake samples."""
+    return "/".join("_" if chunk in ("*", "**") else chunk for chunk in key_expr.split("/"))
+
+
+class Input(Generic[msg.T]):
+    """One subscription: samples of ``key`` decoded as ``msg_type``, each passed to ``handler``.
+
+    ``received`` counts the valid messages handed over, ``rejected`` the invalid ones (reported by
+    the node on ``@errors``). ``injected`` holds payloads that reached the input another way (the
+    replies of a latched fetch); they are taken before the channel's samples.
+    """
+
+    def __init__(self, session: zenoh.Session, key: str, msg_type: type[msg.T], handler: Handler,
+                 on_invalid: Callable[[str, str, bytes], None], depth: int, token: bytes) -> None:
+        self.key, self.msg_type, self.handler = key, msg_type, handler
+        self._on_invalid = on_invalid
+        self._token = token
+        self._sub = session.declare_subscriber(key, zenoh.handlers.RingChannel(depth))
+        self._wake = session.declare_publisher(concrete_key(key),
+                                               allowed_destination=zenoh.Locality.SESSION_LOCAL)
+        self.injected: collections.deque[tuple[str, bytes]] = collections.deque(maxlen=depth)
+        self.received = 0
+        self.rejected = 0
+        self.received_at = 0.0
+        """``time.perf_counter()`` (s) when the message being handled was taken from Zenoh."""
+
+    def wake(self) -> None:
+        """Make a blocked :meth:`wait` return (from any thread or a signal handler)."""
+        try:
+            self._wake.put(self._token)
+        except zenoh.ZError:
+            pass  # closing
+
+    def inject(self, key: str, payload: bytes) -> None:
+        """Queue a payload that did not come through the subscription (a latched reply) and wake."""
+        self.injected.append((key, payload))
+        self.wake()
+
+    def _take(self, sample: zenoh.Sample) -> int:
+        if sample.kind != zenoh.SampleKind.PUT:
+            return 0
+        payload = sample.payload.to_bytes()
+        if payload == self._token:
+            return 0
+        return self._handle(str(sample.key_expr), payload)
+
+    def _handle(self, key: str, payload: bytes) -> int:
+        try:
+            m = msg.decode(self.msg_type, payload)
+        except msg.MessageError as e:
+            self.rejected += 1
+            self._on_invalid(key, str(e), payload)
+            return 0
+        self.received += 1
+        self.handler(m, key)
+        return 1
+
+    def poll(self) -> int:
+        """Handle everything queued now (without blocking); the number of valid messages."""
+        n = 0
+        while self.injected:
+            self.received_at = time.perf_counter()
+            n += self._handle(*self.injected.popleft())
+        while (sample := self._sub.try_recv()) is not None:
+            self.received_at = time.perf_counter()
+            n += self._take(sample)
+        return n
+
+    def wait(self) -> int:
+        """Block until a sample or a wake arrives, handle it; the number of valid messages (0 or 1).
+
+        Raises ``zenoh.ZError`` when the session closes.
+        """
+        sample = self._sub.recv()
+        self.received_at = time.perf_counter()
+        return self._take(sample)
+
+    def undeclare(self) -> None:
+        for entity in (self._sub, self._wake):
+            try:
+                entity.undeclare()
+            except zenoh.ZError:
+                pass
+
+
+def new_token() -> bytes:
+    """The random payload that marks this process's wake samples."""
+    return b"\xc1wake" + os.urandom(8)  # 0xc1 is never the first byte of valid msgpack

@@ -1,0 +1,131 @@
+"""The baseline of the ``lockstep`` section: a minimal chain with the same hops as clarkeflow's.
+
+    python -m services.tools.bench.minimal_chain sim --connect EP --segments K --ticks N --out FILE
+    python -m services.tools.bench.minimal_chain encoder|controller --connect EP --segment k
+
+One sim, K encoders and K controllers as separate processes, peers linked directly after the
+router's gossip, declared express publishers, blocking ``recv()`` on Zenoh FIFO channels, and
+msgpack maps of the same size as the real messages: sim -> ``joints/measured`` -> encoder ->
+``measured`` -> controller -> ``joints/command`` -> sim, in lockstep (the sim publishes tick k+1
+when every command of tick k is in). Nothing is validated, planned, controlled or logged: what it
+costs is the floor of the transport and of Python's hand-offs for the chain's 3 hops per tick
+(``shared/reference/realtime_floor.md`` measured such a chain at about 1000 ticks/s here). The sim
+writes its tick rate to ``--out``; :func:`run` starts everything and returns the figures.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import signal
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import msgpack
+import zenoh
+
+from services.tools.bench.system import CpuMeter, System, wait_file
+
+ROOT_KEY = "bench/minimal"
+N_JOINTS = 5
+WARMUP_TICKS = 50
+
+
+def _session(connect: str) -> zenoh.Session:
+    from common.runtime.session import zenoh_config
+    from common.wire.config import BusSettings
+    return zenoh.open(zenoh_config(BusSettings(mode="peer", connect=(connect,))))
+
+
+def _publisher(session: zenoh.Session, key: str) -> zenoh.Publisher:
+    return session.declare_publisher(key, priority=zenoh.Priority.REAL_TIME, express=True)
+
+
+def _forward(session: zenoh.Session, k: int, inp: str, out: str, n: int) -> None:
+    """Receive a message on ``inp``, publish one of ``n`` values with its seq on ``out``; forever."""
+    sub = session.declare_subscriber(f"{ROOT_KEY}/{k}/{inp}", zenoh.handlers.FifoChannel(64))
+    pub = _publisher(session, f"{ROOT_KEY}/{k}/{out}")
+    token = session.liveliness().declare_token(f"{ROOT_KEY}/@alive/{inp}-{out}/{k}")  # noqa: F841 (kept alive)
+    while True:
+        m = msgpack.unpackb(sub.recv().payload.to_bytes())
+        pub.put(msgpack.packb({"v": 1, "seq": m["seq"], "t": m["t"], "stamp_ns": time.time_ns(),
+                               "q" if n > 2 else "rho": [0.001 * i for i in range(n)]}))
+
+
+def _sim(session: zenoh.Session, segments: int, ticks: int, out: Path) -> None:
+    pubs = [_publisher(session, f"{ROOT_KEY}/{k}/joints") for k in range(segments)]
+    sub = session.declare_subscriber(f"{ROOT_KEY}/*/command", zenoh.handlers.FifoChannel(256))
+    alive = f"{ROOT_KEY}/@alive/**"
+    while len([r for r in session.liveliness().get(alive, timeout=0.5) if r.ok]) < 2 * segments:
+        time.sleep(0.1)
+    time.sleep(0.5)
+    stamps = []
+    for tick in range(ticks):
+        stamps.append(time.perf_counter())
+        payload = msgpack.packb({"v": 1, "seq": tick, "t": tick * 0.01, "stamp_ns": time.time_ns(),
+                                 "q": [0.0] * N_JOINTS})
+        for pub in pubs:
+            pub.put(payload)
+        got = 0
+        while got < segments:
+            if msgpack.unpackb(sub.recv().payload.to_bytes())["seq"] == tick:
+                got += 1
+    stamps.append(time.perf_counter())
+    steady = stamps[WARMUP_TICKS:] if len(stamps) > 2 * WARMUP_TICKS else stamps
+    out.write_text(json.dumps({"ticks": ticks, "ticks_per_s": (len(steady) - 1) / (steady[-1] - steady[0])}))
+
+
+def run(segments: int = 4, ticks: int = 3000, log_dir: Path | None = None) -> dict:
+    """Start the minimal chain (own router), run ``ticks`` lockstep ticks; ticks/s and CPU ms per tick."""
+    with tempfile.TemporaryDirectory(prefix="bench-minimal-") as tmp:
+        base = Path(log_dir) if log_dir else Path(tmp)
+        out = base / "minimal.json"
+        out.unlink(missing_ok=True)
+        with System(base) as system:
+            me = "services.tools.bench.minimal_chain"
+            for k in range(segments):
+                system.start_module(f"encoder/{k}", me, "encoder", "--connect", system.endpoint, "--segment", str(k))
+                system.start_module(f"controller/{k}", me, "controller", "--connect", system.endpoint,
+                                    "--segment", str(k))
+            system.start_module("sim", me, "sim", "--connect", system.endpoint, "--segments", str(segments),
+                                "--ticks", str(ticks), "--out", str(out))
+            cpu = CpuMeter(system.pids())
+            cpu.start()
+            if not wait_file(out, 60 + ticks * 0.02, system, poll=0.05):
+                raise RuntimeError(f"the minimal chain did not finish: {system.tail('sim')}")
+            cpu.stop()
+            data = json.loads(out.read_text())
+        total_cpu = sum(v for name, v in cpu.seconds.items() if name != "router")
+        return {"segments": segments, "ticks": ticks, "ticks_per_s": round(data["ticks_per_s"], 1),
+                "cpu_ms_per_tick": round(1e3 * total_cpu / ticks, 3)}
+
+
+def main(argv: list[str]) -> int:
+    p = argparse.ArgumentParser(prog="python -m services.tools.bench.minimal_chain")
+    p.add_argument("role", choices=("sim", "encoder", "controller"))
+    p.add_argument("--connect", required=True)
+    p.add_argument("--segment", type=int, default=0)
+    p.add_argument("--segments", type=int, default=4)
+    p.add_argument("--ticks", type=int, default=3000)
+    p.add_argument("--out", type=Path)
+    args = p.parse_args(argv)
+    signal.signal(signal.SIGTERM, lambda *_: sys.exit(0))
+    session = _session(args.connect)
+    try:
+        if args.role == "sim":
+            _sim(session, args.segments, args.ticks, args.out)
+        elif args.role == "encoder":
+            _forward(session, args.segment, "joints", "measured", 2)
+        else:
+            _forward(session, args.segment, "measured", "command", N_JOINTS)
+    except (KeyboardInterrupt, SystemExit, zenoh.ZError):
+        pass
+    finally:
+        session.close()
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main(sys.argv[1:]))

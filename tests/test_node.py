@@ -1,0 +1,92 @@
+"""The runtime's inputs and loop (common.runtime.node, common.runtime.inputs) on one real Zenoh
+session (peer, no router, nothing leaves the process): typed handlers, subscription order, bounded
+ring channels, waits that end at their deadline or on stop, rejects of invalid payloads."""
+
+from __future__ import annotations
+
+import threading
+import time
+
+import pytest
+
+from common.runtime.inputs import concrete_key
+from common.runtime.node import Node
+from common.wire import messages as msg
+from common.wire.config import BusSettings
+
+
+@pytest.fixture
+def node():
+    with Node("test", BusSettings(mode="peer", connect=(), robot="unit"), handle_signals=False,
+              watch_peers=False) as n:
+        yield n
+
+
+def put(node: Node, key: str, payload: bytes) -> None:
+    node.session.put(key, payload)
+
+
+def settle(node: Node, until, timeout: float = 5.0) -> None:
+    """Spin until ``until()`` holds (local delivery is immediate, but bounded anyway)."""
+    deadline = time.monotonic() + timeout
+    while not until() and time.monotonic() < deadline:
+        node.spin(0.05)
+    assert until()
+
+
+def test_handler_gets_decoded_messages_and_invalid_payloads_are_rejected(node):
+    got = []
+    node.subscribe("unit/a", msg.Clarke, lambda m, key: got.append((key, m)))
+    put(node, "unit/a", msg.encode(msg.Clarke(seq=3, t=0.03, rho=(0.001, -0.002))))
+    put(node, "unit/a", b"\x93\x01\x02")  # msgpack, but not a map
+    settle(node, lambda: got and node.rejected == 1)
+    assert got == [("unit/a", msg.Clarke(seq=3, t=0.03, rho=(0.001, -0.002)))]
+    assert "expected a msgpack map" in node.detail.get("last_error", "") or node.rejected == 1
+
+
+def test_inputs_are_drained_in_subscription_order(node):
+    order = []
+    node.subscribe("unit/first", msg.Tick, lambda m, key: order.append("first"))
+    node.subscribe("unit/second", msg.Tick, lambda m, key: order.append("second"))
+    put(node, "unit/second", msg.encode(msg.Tick(seq=1, t=0.0, dt=0.01)))
+    put(node, "unit/first", msg.encode(msg.Tick(seq=1, t=0.0, dt=0.01)))
+    settle(node, lambda: len(order) == 2)
+    assert order == ["first", "second"]
+
+
+def test_an_input_keeps_only_the_newest_depth_samples(node):
+    seqs = []
+    node.subscribe("unit/flood", msg.Tick, lambda m, key: seqs.append(m.seq), depth=4)
+    for s in range(10):
+        put(node, "unit/flood", msg.encode(msg.Tick(seq=s, t=0.0, dt=0.01)))
+    node.poll()
+    assert seqs == [6, 7, 8, 9]
+
+
+def test_spin_waits_for_its_deadline_and_stop_ends_a_wait(node):
+    node.subscribe("unit/quiet", msg.Tick, lambda m, key: None)
+    t0 = time.monotonic()
+    assert node.spin(0.05) == 0
+    assert time.monotonic() - t0 >= 0.045  # it waited (the wake came at the deadline)
+    threading.Timer(0.05, node.stop).start()
+    assert node.spin(None) == 0  # no deadline: only stop() ends it
+    assert not node.running
+
+
+def test_wake_samples_never_reach_a_handler_and_keys_match(node):
+    got = []
+    inp = node.subscribe("unit/seg/*/cmd", msg.Tick, lambda m, key: got.append(key))
+    assert concrete_key("unit/seg/*/cmd") == "unit/seg/_/cmd"
+    inp.wake()
+    put(node, "unit/seg/2/cmd", msg.encode(msg.Tick(seq=0, t=0.0, dt=0.01)))
+    settle(node, lambda: got)
+    assert got == ["unit/seg/2/cmd"] and node.rejected == 0
+
+
+def test_injected_payloads_come_first(node):
+    got = []
+    inp = node.subscribe("unit/latched", msg.Tick, lambda m, key: got.append(m.seq))
+    put(node, "unit/latched", msg.encode(msg.Tick(seq=2, t=0.0, dt=0.01)))
+    inp.inject("unit/latched", msg.encode(msg.Tick(seq=1, t=0.0, dt=0.01)))
+    settle(node, lambda: len(got) == 2)
+    assert got == [1, 2]
