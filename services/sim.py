@@ -61,6 +61,9 @@ COMMAND_RESIDUAL_TOL_M = 1e-9
 LATENCY_SAMPLES = 100_000
 """Loop latencies kept for Status ``detail["latency_ms"]`` (1000 s at 100 Hz)."""
 
+MISSED_AT_KEPT = 20
+"""Status ``detail["missed_at"]`` lists the [tick, segment] of the first this many missed deadlines."""
+
 RESTART_ENV = "CLARKEFLOW_RESTART"
 """Set by the launcher to the restart count of the process it starts (0 or unset: first start)."""
 
@@ -168,8 +171,11 @@ class Sim:
         self.layouts = config.layouts()
         self.latencies: collections.deque[float] = collections.deque(maxlen=LATENCY_SAMPLES)
         self._published_at = 0.0
+        self.missed_at: list[list[int]] = []  # [tick, segment] of the first missed deadlines
         self._late: list[tuple[msg.Joints, str, float]] = []  # realtime: arrived after their tick's deadline
         self.deadline = math.inf  # realtime: perf_counter() by which this tick's commands count
+        self._detail_due = self._latency_due = False
+        np.percentile(np.zeros(2), [50, 99])  # numpy imports percentile's code lazily: not mid-run
 
     # ---- publishing
     def publish_tick(self) -> None:
@@ -254,8 +260,20 @@ class Sim:
         self.tick += 1
         self.node.rate.mark()
         if self.tick % 10 == 0:
-            self.update_detail()
+            self._detail_due = True
         if self.tick % 100 == 0:
+            self._latency_due = True
+        if self.lockstep:
+            self.housekeeping()
+
+    def housekeeping(self) -> None:
+        """Refresh the Status figures when due (every 10 ticks, latency every 100): in realtime in
+        the slack of a tick whose commands are all in, so it never delays a deadline."""
+        if self._detail_due:
+            self._detail_due = False
+            self.update_detail()
+        if self._latency_due:
+            self._latency_due = False
             self.latency_detail()
 
     def latency_detail(self) -> None:
@@ -274,6 +292,8 @@ class Sim:
         d["resumes"] = self.resumes
         d["stale_ignored"] = self.stale_ignored
         d["resuming"] = [k for k, lim in enumerate(self.limiters) if lim.active]
+        if self.missed_at:
+            d["missed_at"] = self.missed_at
 
     def _publish_holding(self) -> None:
         self.node.detail["holding"] = [k for k in range(self.K) if self.hold_reported[k]]
@@ -349,7 +369,8 @@ class Sim:
                 if remaining <= 0:
                     break
                 if self.commands_complete():
-                    time.sleep(remaining)
+                    self.housekeeping()
+                    time.sleep(max(0.0, self.deadline - time.perf_counter()))
                     break
                 node.spin(remaining)
             node.poll()  # queued while the loop was busy
@@ -363,6 +384,8 @@ class Sim:
         for k, seq in enumerate(self.plant.command_seq):
             if seq != self.tick:
                 self.node.missed += 1
+                if len(self.missed_at) < MISSED_AT_KEPT:
+                    self.missed_at.append([self.tick, k])
                 stale_s = (self.tick - seq) * self.dt
                 if stale_s >= self.config.sim.command_timeout_s and not self.hold_reported[k]:
                     self.hold_reported[k] = True

@@ -141,6 +141,7 @@ def run_demo(config_path: str, out: Path, lockstep: bool, seed: int | None, move
             wall = time.monotonic() - t_start
             summary = summarize(rec, config, mode="lockstep" if lockstep else "realtime", seed=seed,
                                 moves=moves, wall_time_s=wall, processes=processes, missed=missed)
+            summary["missed_at"] = (sim_status.detail or {}).get("missed_at", []) if sim_status else []
     finally:
         sup.stop_all()
         router.terminate()

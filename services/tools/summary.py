@@ -28,7 +28,6 @@ from common.wire.config import Config
 
 FINAL_WINDOW = 10
 CONSTRAINT_TOL_M = 1e-9
-MISSED_FRACTION_REALTIME = 0.01
 
 
 def _by_seq(messages) -> dict[int, object]:
@@ -121,7 +120,7 @@ def summarize(rec, config: Config, *, mode: str, seed: int, moves: int, wall_tim
                                        p["final_error_clarke"] < max(noise, 1e-6) for p in per),
         "commands_on_manifold": all(p["max_constraint_residual"] is not None and
                                     p["max_constraint_residual"] <= CONSTRAINT_TOL_M for p in per),
-        "deadlines": missed == 0 if mode == "lockstep" else missed <= MISSED_FRACTION_REALTIME * max(ticks, 1) * config.K,
+        "deadlines": missed == 0,
         "processes_exited_0": all(r["exit"] == 0 for r in processes),
         "published_messages_valid": not rec.invalid,
     }

@@ -2,7 +2,7 @@
 
     python -m services.tools.bench.pingpong pong --connect EP --mode peer|client
     python -m services.tools.bench.pingpong ping --connect EP --mode peer|client --count N --out FILE
-    python -m services.tools.bench.pingpong sink --connect EP [--inbox]      (counts what arrives)
+    python -m services.tools.bench.pingpong sink --connect EP [--channel]    (counts what arrives)
     python -m services.tools.bench.pingpong source --connect EP --count N --rate HZ --out FILE
 
 ``pong`` echoes every payload of ``bench/ping`` on ``bench/pong`` from its subscriber callback.
@@ -15,8 +15,8 @@ Writes RTTs in µs as JSON to ``--out``.
 
 ``source``/``sink`` measure CPU per message instead of latency: the source publishes ``--count``
 64-byte payloads at ``--rate`` Hz (the bench reads both processes' CPU from /proc); the sink's
-callback only counts, or with ``--inbox`` hands every sample to a main loop through
-``common.runtime.node.Inbox`` exactly as a service's ``Node`` does (callback -> inbox -> wake -> drain).
+callback only counts, or with ``--channel`` the main thread takes every sample from a Zenoh ring
+channel with a blocking ``recv()``, exactly as a service's inputs do (common.runtime.inputs).
 """
 
 from __future__ import annotations
@@ -119,16 +119,18 @@ def ping(session: zenoh.Session, count: int, warmup: int, paced: int, period: fl
             "lost": lost, "peers": peers, "routers": routers}
 
 
-def sink(session: zenoh.Session, stop: threading.Event, inbox: bool) -> None:
-    """Count samples of ``bench/ping``; with ``inbox``, through a Node-style inbox and main loop."""
+def sink(session: zenoh.Session, stop: threading.Event, channel: bool) -> None:
+    """Count samples of ``bench/ping``: in a callback, or (``channel``) as a service's loop takes
+    them: a Zenoh ring channel read by a blocking ``recv()`` in the main thread (common.runtime.inputs)."""
     count = [0]
-    if inbox:
-        from common.runtime.node import Inbox
-        box = Inbox()
-        box.add_input("in")
-        sub = session.declare_subscriber(PING_KEY, lambda s: box.put("in", str(s.key_expr), s.payload.to_bytes()))
-        while not stop.is_set():
-            count[0] += len(box.drain(0.2))
+    if channel:
+        sub = session.declare_subscriber(PING_KEY, zenoh.handlers.RingChannel(64))
+        try:
+            while not stop.is_set():
+                sub.recv().payload.to_bytes()
+                count[0] += 1
+        except (KeyboardInterrupt, zenoh.ZError):
+            pass
     else:
         def on(sample: zenoh.Sample) -> None:
             sample.payload.to_bytes()
@@ -178,18 +180,23 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--period", type=float, default=0.01)
     p.add_argument("--direct", action="store_true", help="run callbacks on Zenoh's thread (indirect=False)")
     p.add_argument("--rate", type=float, default=2000.0, help="source: messages per second")
-    p.add_argument("--inbox", action="store_true", help="sink: hand samples to a main loop via common.runtime.node.Inbox")
+    p.add_argument("--channel", action="store_true", help="sink: a ring channel read by recv() in the main loop, "
+                                                           "as every service receives")
     p.add_argument("--out")
     args = p.parse_args(argv)
     stop = threading.Event()
+    def on_signal(*_: object) -> None:
+        stop.set()
+        if args.role == "sink" and args.channel:
+            raise KeyboardInterrupt  # ends the blocking recv() (signals are checked every 100 ms)
     for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, lambda *_: stop.set())
+        signal.signal(sig, on_signal)
     with zenoh.open(zenoh_config(BusSettings(mode=args.mode, connect=(args.connect,)))) as session:
         if args.role == "pong":
             pong(session, stop, args.direct)
             return 0
         if args.role == "sink":
-            sink(session, stop, args.inbox)
+            sink(session, stop, args.channel)
             return 0
         if args.role == "source":
             result = source(session, args.count, args.rate, f"{args.out}.started" if args.out else None)

@@ -1,4 +1,5 @@
-"""Section ``realtime``: the control loop on wall time, 4 segments at 100 Hz and at 500 Hz.
+"""Section ``realtime``: the control loop on wall time: 4 segments at 100 Hz (60 s), 250 Hz and 500 Hz
+(30 s each), and 1 segment at 1 kHz (30 s).
 
 The whole chain runs as real processes (:mod:`services.tools.bench.chain`); the sim is the real one with
 a probe in its own process (:mod:`services.tools.bench.sim_probe`). Figures per rate:
@@ -6,7 +7,7 @@ a probe in its own process (:mod:`services.tools.bench.sim_probe`). Figures per 
 - ``latency_ms``: per tick (from tick 1; tick 0 is the start handshake), measured joints published (just before the sim stamps and puts
   ``joints/measured``) -> the last of the K joint commands of that tick taken in by the sim's
   loop. ``command_latency_ms`` gives the same per command, ``arrival_latency_ms`` per command up
-  to the sim's Zenoh callback (before the inbox hand-over); ``latency_split_ms`` splits that per
+  to the moment the sim's loop took it from Zenoh (before decoding); ``latency_split_ms`` splits that per
   command at the controller's publish (its ``stamp_ns``): sim -> encoder -> controller publish
   (two hops and two services' work) and controller -> sim (one hop);
 - ``missed``: the sim's own missed-deadline count (segment-ticks whose command had not arrived by
@@ -15,8 +16,8 @@ a probe in its own process (:mod:`services.tools.bench.sim_probe`). Figures per 
 - ``latency_over_rtt``: p50 tick latency over the raw peer-to-peer p50 round trip of the same run
   (``transport``), ``latency_over_rtt_p99`` the same for p99.
 
-The 500 Hz run uses a config copy with ``[sim] dt = 0.002`` and ``[controller] setpoint_wait_s``
-scaled with dt (0.4 dt instead of 4 ms, which would exceed the 2 ms deadline by itself).
+Every run uses a config copy with ``[sim] dt`` = 1 / rate and ``[controller] setpoint_wait_s``
+scaled with dt (0.4 dt up to 4 ms: at 500 Hz 4 ms would exceed the 2 ms deadline by itself).
 """
 
 from __future__ import annotations
@@ -27,9 +28,8 @@ from pathlib import Path
 from services.tools.bench.chain import run_chain
 from services.tools.bench.system import config_copy, summary
 
-RATES_HZ = (100, 500)
-SEGMENTS = 4
-FULL_S = 30.0
+RUNS = ((100, 4, 60.0), (250, 4, 30.0), (500, 4, 30.0), (1000, 1, 30.0))
+"""(rate in Hz, segments, seconds of a full run) of every realtime run."""
 QUICK_S = 1.5
 
 
@@ -44,24 +44,24 @@ def _split(run_, skip: int) -> dict:
 
 def run(quick: bool = False, rtt_us: dict | None = None, log_dir: Path | None = None) -> list[dict]:
     """The ``realtime`` section; ``rtt_us`` = the transport section's ``rtt_peer_us``."""
-    seconds = QUICK_S if quick else FULL_S
     rows = []
     with tempfile.TemporaryDirectory(prefix="bench-realtime-") as tmp:
         base = Path(log_dir) if log_dir else Path(tmp)
         base.mkdir(parents=True, exist_ok=True)
-        for rate in RATES_HZ:
+        for rate, segments, full_s in RUNS:
+            seconds = QUICK_S if quick else full_s
             dt = 1.0 / rate
-            cfg = config_copy(base, f"realtime-{rate}hz", robot={"segments": SEGMENTS},
+            cfg = config_copy(base, f"realtime-{rate}hz-{segments}", robot={"segments": segments},
                               sim={"dt": dt}, controller={"setpoint_wait_s": min(0.004, 0.4 * dt)})
             ticks = int(round(seconds * rate))
-            run_ = run_chain(cfg, base / f"rt{rate}", lockstep=False, max_ticks=ticks,
+            run_ = run_chain(cfg, base / f"rt{rate}-{segments}", lockstep=False, max_ticks=ticks,
                              run_timeout_s=seconds * 3 + 60)
             # tick 0 is the sim's start handshake (re-published until every segment answered it)
             tick_lat, incomplete = run_.tick_latency_us(1)
             late = sum(1 for lat in tick_lat if lat > dt * 1e6)
             lat = _ms(summary(tick_lat, 1))
             row = {
-                "rate_hz": rate, "segments": SEGMENTS, "n": run_.n, "seconds": round(len(run_.pub_ns) * dt, 3),
+                "rate_hz": rate, "segments": segments, "n": run_.n, "seconds": round(len(run_.pub_ns) * dt, 3),
                 "ticks": len(run_.pub_ns), "missed": run_.missed, "missed_ticks": incomplete + late,
                 "latency_ms": lat,
                 "command_latency_ms": _ms(summary(run_.command_latency_us(1), 1)),

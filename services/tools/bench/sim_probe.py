@@ -6,9 +6,9 @@ Runs ``services.sim.main`` unchanged except that its ``Sim`` class is a subclass
 with ``time.perf_counter_ns`` in the sim's own loop:
 
 - when each tick is published (just before ``publish_tick`` stamps and puts ``joints/measured``),
-- when each segment's joint command for a tick arrived (the inbox event's ``at``, stamped in the
-  Zenoh callback; falls back to the next time) and when the sim's loop took it into the plant
-  (``take_commands``: Zenoh receive + inbox hand-over + wake-up of the loop included),
+- when each segment's joint command for a tick arrived (``Input.received_at``: when the sim's loop
+  took it from Zenoh) and when the loop took it into the plant (``take_command``, after decoding
+  and validation),
 
 and the ``stamp_ns`` of each applied command (the controller's wall clock at publish), which splits
 the latency into sim -> encoder -> controller publish and controller -> sim (one clock: one host);
@@ -23,8 +23,6 @@ import json
 import sys
 import time
 from pathlib import Path
-
-import msgpack
 
 from services import sim as sim_service
 
@@ -50,25 +48,13 @@ class ProbedSim(sim_service.Sim):
                 Path(f"{self.probe_out}.started").write_text(str(time.time_ns()))
         super().publish_tick()
 
-    def take_commands(self, events: list) -> None:
-        if not events:
-            return super().take_commands(events)
+    def take_command(self, joints, key: str, at: float) -> None:
         now = time.perf_counter_ns()
-        arrived: dict[int | None, int] = {}
-        stamps: dict[int | None, int] = {}
-        for ev in events:
-            at = getattr(ev, "at", 0.0)
-            k = self.node.keys.segment_of(ev.key)
-            arrived[k] = int(at * 1e9) if at else now
-            try:
-                stamps[k] = int(msgpack.unpackb(ev.payload).get("stamp_ns", 0))
-            except Exception:  # noqa: BLE001 - a bad payload is the sim's business, not the probe's
-                stamps[k] = 0
-        before = list(self.plant.command_seq)
-        super().take_commands(events)
-        for k, (b, a) in enumerate(zip(before, self.plant.command_seq)):
-            if a != b and a >= 0:
-                self.probe_cmd.append((a, k, now, arrived.get(k, now), stamps.get(k, 0)))
+        k = self.node.keys.segment_of(key)
+        before = self.plant.command_seq[k] if k is not None and 0 <= k < self.K else None
+        super().take_command(joints, key, at)
+        if before is not None and self.plant.command_seq[k] != before:
+            self.probe_cmd.append((joints.seq, k, now, int(at * 1e9) if at else now, joints.stamp_ns))
 
     def run(self) -> None:
         super().run()

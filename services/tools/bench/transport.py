@@ -43,13 +43,13 @@ def measure(mode: str, log_dir: Path, count: int, warmup: int, paced: int, direc
     return json.loads(out.read_text())
 
 
-def cpu_per_message(log_dir: Path, count: int, rate: float, inbox: bool) -> dict:
+def cpu_per_message(log_dir: Path, count: int, rate: float, channel: bool) -> dict:
     """CPU µs per 64-byte message for the sender and the receiver (peer mode, /proc CPU)."""
-    tag = f"stream{'-inbox' if inbox else ''}"
+    tag = f"stream{'-channel' if channel else ''}"
     out = log_dir / f"{tag}.json"
     with System(log_dir / tag) as system:
         sink = system.start_module("sink", "services.tools.bench.pingpong", "sink", "--connect", system.endpoint,
-                                   *(["--inbox"] if inbox else []))
+                                   *(["--channel"] if channel else []))
         src = system.start_module("source", "services.tools.bench.pingpong", "source", "--connect", system.endpoint,
                                   "--count", str(count), "--rate", str(rate), "--out", str(out))
         if not wait_file(Path(f"{out}.started"), 60.0, system):
@@ -88,12 +88,12 @@ def run(quick: bool = False, log_dir: Path | None = None) -> dict:
         one_way = section["rtt_peer_us"]["p50"] / 2 if section["rtt_peer_us"]["p50"] is not None else None
         section["one_way_peer_us"] = one_way
         count, rate = STREAM["quick" if quick else "full"]
-        plain = cpu_per_message(base, count, rate, inbox=False)
-        via_inbox = cpu_per_message(base, count, rate, inbox=True)
+        plain = cpu_per_message(base, count, rate, channel=False)
+        via_channel = cpu_per_message(base, count, rate, channel=True)
         section["cpu_per_message_us"] = {
             "send": plain["send_cpu_us"], "recv_callback": plain["recv_cpu_us"],
-            "recv_inbox": via_inbox["recv_cpu_us"], "rate_hz": rate, "count": count,
+            "recv_channel": via_channel["recv_cpu_us"], "rate_hz": rate, "count": count,
             "method": "a source publishes 64-byte payloads at rate_hz to a sink (peer mode); CPU of both from "
-                      "/proc over the stream / messages. recv_callback: the callback only counts; recv_inbox: "
-                      "callback -> common.runtime.node.Inbox -> main-loop drain, as every service receives"}
+                      "/proc over the stream / messages. recv_callback: a Python callback only counts; "
+                      "recv_channel: a ring channel read by recv() in the main thread, as every service receives"}
     return section
