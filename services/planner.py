@@ -24,7 +24,7 @@ from common.runtime.scheduling import Scheduling
 from common.wire.config import Config
 from common.sampling import sample_clarke
 from common.runtime.cli import load, service_parser
-from services.trajectory import goal_error
+from services.trajectory import MAX_GOAL_SETS_AHEAD, goal_error
 
 
 class PlannerCore:
@@ -49,6 +49,9 @@ class PlannerCore:
         """Why a goal seen on ``seg/<k>/goal`` is invalid (then it does not count as issued), or None."""
         if k is None or not 0 <= k < self.K:
             return f"no segment {k} in this robot (0..{self.K - 1})"
+        if goal.seq > self.issued + MAX_GOAL_SETS_AHEAD:
+            return (f"seq: goal set {goal.seq} is more than {MAX_GOAL_SETS_AHEAD} ahead of the newest issued "
+                    f"{self.issued}: implausible, ignored")
         return goal_error(goal.rho, float(self.d_ref[k]), self.phi_max, self.theta_max)
 
     def saw_goal(self, seq: int) -> None:

@@ -29,6 +29,9 @@ from common.runtime.cli import load, service_parser
 
 GOAL_TOL = 1e-9
 """Relative slack when checking a goal against phi_max and theta_max."""
+MAX_GOAL_SETS_AHEAD = 1000
+"""A goal set this far ahead of the last planned one is implausible (a planner counts up by one):
+rejected, so one absurd seq cannot make every real goal set after it look stale."""
 MAX_PENDING_GOAL_SETS = 64
 """Incomplete or future goal sets kept at most (a flood of stray seqs cannot grow memory)."""
 START_TOL_S = 1e-9
@@ -71,6 +74,9 @@ class TrajectoryCore:
             return why  # also for an old seq: a bad goal is always reported
         if goal.seq <= self.goal_seq:
             return None  # already planned (a latched replay or a duplicate)
+        if goal.seq > self.goal_seq + MAX_GOAL_SETS_AHEAD:
+            return (f"seq: goal set {goal.seq} is more than {MAX_GOAL_SETS_AHEAD} ahead of the last planned "
+                    f"{self.goal_seq}: implausible, ignored")
         if goal.seq not in self.goals and len(self.goals) >= MAX_PENDING_GOAL_SETS:
             if goal.seq > max(self.goals):
                 return f"seq: {MAX_PENDING_GOAL_SETS} goal sets are pending already; {goal.seq} dropped"

@@ -5,6 +5,7 @@ and the bad-input list (not msgpack, wrong version, missing field, wrong length,
 """
 
 import math
+import warnings
 
 import msgpack
 import numpy as np
@@ -100,7 +101,7 @@ def test_numpy_values_encode_as_plain_floats():
 
 
 @PROPERTY
-@given(seq=st.integers(0, 2**63 - 1), t=st.floats(-1e9, 1e9), stamp=st.integers(0, 2**63 - 1),
+@given(seq=st.integers(0, msg.MAX_SEQ), t=st.floats(-1e9, 1e9), stamp=st.integers(0, 2**63 - 1),
        rho=st.tuples(st.floats(-1, 1), st.floats(-1, 1)),
        q=st.lists(st.floats(-1, 1), min_size=3, max_size=64))
 def test_round_trip_property(seq, t, stamp, rho, q):
@@ -243,6 +244,23 @@ def test_wrong_field_values_are_rejected(name, field, value):
     with pytest.raises(MessageError) as e:
         decode(msg.MESSAGE_TYPES[name], pack({**wire(name), field: value}))
     assert str(e.value), "the reason must not be empty"
+
+
+@pytest.mark.parametrize("name", ["Clarke", "Joints", "Setpoint", "Tick", "Plan"])
+def test_seq_beyond_2_53_is_rejected_with_the_bound(name):
+    with pytest.raises(MessageError, match=f"seq: {2**64 - 1} exceeds the bound {msg.MAX_SEQ}"):
+        decode(msg.MESSAGE_TYPES[name], pack({**wire(name), "seq": 2**64 - 1}))
+
+
+@pytest.mark.parametrize("value", [1e300, -1e300, 1e7])
+def test_huge_values_are_rejected_before_any_arithmetic(value):
+    """One Error each, and no RuntimeWarning: the bound is compared, never squared."""
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        with pytest.raises(MessageError, match=r"rho\[1\]: .* exceeds the bound 1e\+06"):
+            decode(msg.Clarke, pack({**wire("Clarke"), "rho": [0.0, value]}))
+        with pytest.raises(MessageError, match="exceeds the bound"):
+            decode(msg.Joints, pack({**wire("Joints"), "q": [value] * 5}))
 
 
 def test_reason_names_field_index_value_and_bound():

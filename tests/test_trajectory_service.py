@@ -252,8 +252,20 @@ def test_pending_goal_sets_are_bounded():
     core = TrajectoryCore(CONFIG)
     for seq in range(100, 100 + MAX_PENDING_GOAL_SETS):
         assert core.add_goal(0, goal(seq, GOALS[0])) is None
-    assert "pending already" in core.add_goal(0, goal(10_000, GOALS[0]))
+    assert "pending already" in core.add_goal(0, goal(900, GOALS[0]))
     assert core.add_goal(0, goal(1, GOALS[0])) is None, "a set that comes next is kept, the farthest dropped"
     assert len(core.goals) == MAX_PENDING_GOAL_SETS and 1 in core.goals
     goal_set(core, 1, GOALS)
     assert core.maybe_plan(0.0).goal_seq == 1
+
+
+def test_an_absurd_goal_seq_is_rejected_and_real_goal_sets_still_plan():
+    """Issue 15's scenario: one well-formed goal per segment with an absurd (but < 2^53) seq."""
+    core = TrajectoryCore(CONFIG)
+    forged = 2**52
+    for k in range(core.K):
+        why = core.add_goal(k, msg.Clarke(seq=forged, t=0.0, rho=(0.0, 0.0)))
+        assert why is not None and f"goal set {forged} is more than" in why
+    for k in range(core.K):
+        assert core.add_goal(k, msg.Clarke(seq=1, t=0.0, rho=(0.001, 0.0))) is None
+    assert core.maybe_plan(0.0) is not None and core.goal_seq == 1

@@ -22,6 +22,15 @@ import msgpack
 SCHEMA_VERSION = 1
 MAX_PAYLOAD_BYTES = 1 << 20
 MAX_JOINTS = 1024
+MAX_SEQ = 2**53 - 1
+"""Largest ``seq`` (every seq is exact as a float and far beyond any run: 2^53 ticks at 1 kHz are
+285,000 years); a larger one is rejected, so no absurd seq can make the real ones look stale."""
+MAX_MAGNITUDE = 1e6
+"""Largest magnitude of any float field but times (SI units: no joint value, Clarke coordinate,
+rate or duration of a continuum robot comes near it); checked before any arithmetic, so 1e300
+inputs are one Error each and never an overflow."""
+MAX_TIME_S = 1e10
+"""Largest sim time ``t`` (s), about 300 years."""
 SOURCES = ("trajectory", "external")
 PLAN_MODES = ("paper", "exact")
 
@@ -37,13 +46,14 @@ def now_ns() -> int:
     return time.time_ns()
 
 
-def _finite(name: str, value: Any) -> float:
+def _finite(name: str, value: Any, bound: float = MAX_MAGNITUDE) -> float:
     if isinstance(value, bool) or not isinstance(value, (int, float)):
         raise MessageError(f"{name}: expected a number, got {type(value).__name__} {value!r:.40}")
-    value = float(value)
-    if not math.isfinite(value):
+    if isinstance(value, float) and not math.isfinite(value):
         raise MessageError(f"{name}: must be finite, got {value}")
-    return value
+    if not -bound <= value <= bound:  # compared, not computed with: a 1e300 cannot overflow here
+        raise MessageError(f"{name}: {value!r:.40} exceeds the bound {bound:g} in magnitude")
+    return float(value)
 
 
 _FLOAT_ONLY = frozenset((float,))
@@ -56,19 +66,23 @@ def _vector(name: str, value: Any, length: int | None = None) -> tuple[float, ..
         raise MessageError(f"{name}: expected {length} values, got {len(value)}")
     if len(value) > MAX_JOINTS:
         raise MessageError(f"{name}: {len(value)} values exceed the bound {MAX_JOINTS}")
-    # Fast path (what every well-formed message takes): only plain floats and a finite sum, so no
-    # NaN/inf. Anything else (ints, bools, strings, a NaN, a sum that overflows) goes through the
-    # element-wise check, which names the first bad index; the result is the same either way.
-    if _FLOAT_ONLY.issuperset(map(type, value)) and math.isfinite(sum(value)):
+    # Fast path (what every well-formed message takes): only plain floats, a finite sum (no NaN/inf;
+    # a Python float sum of at most MAX_JOINTS values below 1e308 cannot overflow into a warning)
+    # and all within +-MAX_MAGNITUDE. Anything else goes through the element-wise check, which
+    # names the first bad index; the result is the same either way.
+    if _FLOAT_ONLY.issuperset(map(type, value)) and math.isfinite(sum(value)) \
+            and (not value or -MAX_MAGNITUDE <= min(value) and max(value) <= MAX_MAGNITUDE):
         return tuple(value)
     return tuple(_finite(f"{name}[{i}]", x) for i, x in enumerate(value))
 
 
-def _int(name: str, value: Any, minimum: int | None = None) -> int:
+def _int(name: str, value: Any, minimum: int | None = None, maximum: int | None = None) -> int:
     if isinstance(value, bool) or not isinstance(value, int):
         raise MessageError(f"{name}: expected an int, got {type(value).__name__} {value!r:.40}")
     if minimum is not None and value < minimum:
         raise MessageError(f"{name}: {value} is below the bound {minimum}")
+    if maximum is not None and value > maximum:
+        raise MessageError(f"{name}: {value} exceeds the bound {maximum}")
     return value
 
 
@@ -115,8 +129,8 @@ class Message:
             if name not in m:
                 raise MessageError(f"{cls.TYPE}: missing field {name!r}")
         header = dict(
-            seq=_int("seq", m["seq"], 0),
-            t=_finite("t", m["t"]),
+            seq=_int("seq", m["seq"], 0, MAX_SEQ),
+            t=_finite("t", m["t"], MAX_TIME_S),
             stamp_ns=_int("stamp_ns", m.get("stamp_ns", 0)),
         )
         return cls(**header, **cls._body(m))

@@ -61,6 +61,7 @@ def _sim(session: zenoh.Session, segments: int, ticks: int, out: Path) -> None:
     while len([r for r in session.liveliness().get(alive, timeout=0.5) if r.ok]) < 2 * segments:
         time.sleep(0.1)
     time.sleep(0.5)
+    Path(f"{out}.started").write_text(str(time.time_ns()))
     stamps = []
     for tick in range(ticks):
         stamps.append(time.perf_counter())
@@ -82,7 +83,8 @@ def run(segments: int = 4, ticks: int = 3000, log_dir: Path | None = None) -> di
     with tempfile.TemporaryDirectory(prefix="bench-minimal-") as tmp:
         base = Path(log_dir) if log_dir else Path(tmp)
         out = base / "minimal.json"
-        out.unlink(missing_ok=True)
+        for stale in (out, Path(f"{out}.started")):
+            stale.unlink(missing_ok=True)
         with System(base) as system:
             me = "services.tools.bench.minimal_chain"
             for k in range(segments):
@@ -91,9 +93,11 @@ def run(segments: int = 4, ticks: int = 3000, log_dir: Path | None = None) -> di
                                     "--segment", str(k))
             system.start_module("sim", me, "sim", "--connect", system.endpoint, "--segments", str(segments),
                                 "--ticks", str(ticks), "--out", str(out))
-            cpu = CpuMeter(system.pids())
+            if not wait_file(Path(f"{out}.started"), 120.0, system):
+                raise RuntimeError(f"the minimal chain did not start: {system.tail('sim')}")
+            cpu = CpuMeter(system.pids())  # over the ticks only (start-up, imports excluded)
             cpu.start()
-            if not wait_file(out, 60 + ticks * 0.02, system, poll=0.05):
+            if not wait_file(out, 30 + ticks * 0.05, system, poll=0.05):
                 raise RuntimeError(f"the minimal chain did not finish: {system.tail('sim')}")
             cpu.stop()
             data = json.loads(out.read_text())
