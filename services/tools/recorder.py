@@ -56,6 +56,7 @@ class Recorder:
         self._subs = [self.session.declare_subscriber(k, zenoh.handlers.FifoChannel(CHANNEL_DEPTH))
                       for k in (f"{self.keys.root}/**", self.keys.status(), self.keys.errors())]
         self._stop = threading.Event()
+        self._drain_lock = threading.Lock()
         self._drainer = threading.Thread(target=self._drain, name="recorder", daemon=True)
         self._drainer.start()
 
@@ -65,15 +66,19 @@ class Recorder:
         except (AttributeError, OSError):
             pass  # not Linux: the thread keeps the process's priority
         while not self._stop.is_set():
-            got = 0
-            for sub in self._subs:
-                try:
-                    while (sample := sub.try_recv()) is not None:
-                        self._on_sample(sample)
-                        got += 1
-                except zenoh.ZError:
-                    return  # session closed
+            try:
+                self.sync()
+            except zenoh.ZError:
+                return  # session closed
             self._stop.wait(DRAIN_S)
+
+    def sync(self) -> None:
+        """Take everything the channels hold now (the drainer does it every DRAIN_S; every read
+        does it first, so what a caller reads is complete up to the moment it asks)."""
+        with self._drain_lock:  # one taker at a time keeps the arrival order
+            for sub in self._subs:
+                while (sample := sub.try_recv()) is not None:
+                    self._on_sample(sample)
 
     def _on_sample(self, sample: zenoh.Sample) -> None:
         if sample.kind != zenoh.SampleKind.PUT:
@@ -118,12 +123,14 @@ class Recorder:
 
     def get(self, kind: str, segment: int | None = None) -> list[Any]:
         """Every valid message recorded on ``kind`` (see :func:`common.wire.keys.key_kind`) of ``segment``."""
+        self._read_sync()
         with self._lock:
             self._decode_pending((kind, segment))
             return list(self._decoded.get((kind, segment), []))
 
     def latest(self, kind: str, segment: int | None = None) -> Any | None:
         """The newest valid message on ``kind`` of ``segment`` (decodes only what it must), or None."""
+        self._read_sync()
         with self._lock:
             self._sort_arrived()
             for key, payload in reversed(self._raw.get((kind, segment), [])):
@@ -136,6 +143,7 @@ class Recorder:
     @property
     def invalid(self) -> list[tuple[str, str]]:
         """(key, reason) of every recorded payload that does not decode."""
+        self._read_sync()
         with self._lock:
             self._sort_arrived()
             for where in list(self._raw):
@@ -145,6 +153,7 @@ class Recorder:
     @property
     def data(self) -> dict[tuple[str, int | None], list[msg.Message]]:
         """Every valid message, by (kind, segment)."""
+        self._read_sync()
         with self._lock:
             self._sort_arrived()
             for where in list(self._raw):
@@ -152,8 +161,15 @@ class Recorder:
             return {k: list(v) for k, v in self._decoded.items()}
 
     def latest_status(self, service: str, segment: int | None = None) -> msg.Status | None:
+        self._read_sync()
         with self._lock:
             return self.status.get((service, segment))
+
+    def _read_sync(self) -> None:
+        try:
+            self.sync()
+        except zenoh.ZError:
+            pass  # closed: what was taken is all there is
 
     def wait_quiet(self, quiet_s: float = 0.5, timeout: float = 10.0) -> bool:
         """Wait until no message arrived for ``quiet_s`` (everything in flight is recorded)."""
