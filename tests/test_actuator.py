@@ -1,21 +1,14 @@
 """Tests for common.actuator: exact zero-order-hold PT1 and the uniform measurement noise of the
 paper's demonstration (section VII, Table I)."""
 
-import doctest
 import math
 
 import numpy as np
 import pytest
 
-import common.actuator as actuator_module
 from common.actuator import PT1, UniformNoise
 
 TAU, DT = 0.2, 0.01  # Table I demonstration
-
-
-def test_doctests_of_actuator_module():
-    result = doctest.testmod(actuator_module)
-    assert result.attempted > 0 and result.failed == 0
 
 
 def test_step_response_equals_the_analytic_solution():

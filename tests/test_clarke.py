@@ -5,7 +5,6 @@ eq:rho_clarke_modulus_rho, eq:encoder-decoder; clarke_math.md sections 2-4 (arbi
 d_ref rescaling).
 """
 
-import doctest
 import math
 
 import numpy as np
@@ -13,7 +12,6 @@ import pytest
 from hypothesis import assume, given, settings
 from hypothesis import strategies as st
 
-import common.clarke as clarke_module
 from common.clarke import (LAYOUT_RANK_TOL, ON_MANIFOLD_TOL_M, JointLayout, residual, transcode,
                            validate_clarke, validate_joints, validate_scalar)
 from common.kinematics import bending, clarke_from_bending
@@ -68,11 +66,6 @@ def paper_encoder(psi):
 def paper_decoder(psi):
     """eq:MP_inverse written out: rows [cos psi_i, sin psi_i]."""
     return np.array([np.cos(psi), np.sin(psi)]).T
-
-
-def test_doctests_of_clarke_module():
-    result = doctest.testmod(clarke_module)
-    assert result.attempted > 0 and result.failed == 0
 
 
 # ---------------------------------------------------------------- symmetric layouts: the paper

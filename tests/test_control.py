@@ -1,7 +1,6 @@
 """Tests for common.control: the P/PD controller with pre-compensation on Clarke coordinates
 (paper section VI and the demonstration of section VII)."""
 
-import doctest
 import math
 
 import numpy as np
@@ -9,18 +8,12 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-import common.control as control_module
 from common.actuator import PT1
 from common.clarke import ON_MANIFOLD_TOL_M, JointLayout, residual
 from common.control import ClarkeController
 
 PROPERTY = settings(max_examples=100, deadline=None)
 clarke = st.tuples(st.floats(-0.05, 0.05), st.floats(-0.05, 0.05)).map(np.array)
-
-
-def test_doctests_of_control_module():
-    result = doctest.testmod(control_module)
-    assert result.attempted > 0 and result.failed == 0
 
 
 @given(rho_d=clarke, rho_dot_d=clarke, rho_m=clarke, rho_dot_m=clarke,

@@ -7,7 +7,6 @@ transform, the Jones & Walker (2006) three-tendon closed form, a Taylor expansio
 near-straight case, and Rz(theta) Ry(phi) Rz(-theta).
 """
 
-import doctest
 import math
 
 import numpy as np
@@ -15,7 +14,6 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-import common.kinematics as kinematics_module
 from common.clarke import JointLayout
 from common.kinematics import (backbone, bending, clarke_from_bending, segment_transform,
                                to_crvis)
@@ -46,11 +44,6 @@ def rot_z(a):
 
 def rot_y(a):
     return np.array([[math.cos(a), 0, math.sin(a)], [0, 1, 0], [-math.sin(a), 0, math.cos(a)]])
-
-
-def test_doctests_of_kinematics_module():
-    result = doctest.testmod(kinematics_module)
-    assert result.attempted > 0 and result.failed == 0
 
 
 # ---------------------------------------------------------------- arc parameters

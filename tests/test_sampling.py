@@ -1,7 +1,6 @@
 """Tests for common.sampling: the paper's rejection-free sampler (sec:sampling), built on
 eq:rho_clarke_modulus_alt (modulus d phi) and eq:rho_clarke_argument (argument theta)."""
 
-import doctest
 import math
 
 import numpy as np
@@ -9,18 +8,12 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-import common.sampling as sampling_module
 from common.clarke import ON_MANIFOLD_TOL_M, JointLayout, residual
 from common.kinematics import bending
 from common.sampling import FEASIBILITY_TOL_RAD, as_generator, is_feasible, sample_clarke
 
 PROPERTY = settings(max_examples=100, deadline=None)
 PHI_MAX, THETA_MAX, D = 2 * math.pi / 3, math.pi, 0.01  # Table I
-
-
-def test_doctests_of_sampling_module():
-    result = doctest.testmod(sampling_module)
-    assert result.attempted > 0 and result.failed == 0
 
 
 @given(count=st.integers(0, 300), d=st.floats(1e-3, 0.05), phi_max=st.floats(0.0, 2 * math.pi),

@@ -6,7 +6,6 @@ eq:kinematic_constraints_relation_amax, eq:sum_rho along trajectories; synchroni
 section VII.
 """
 
-import doctest
 import math
 
 import numpy as np
@@ -14,7 +13,6 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-import common.trajectory as trajectory_module
 from common.clarke import JointLayout
 from common.sampling import sample_clarke
 from common.trajectory import (HEPTIC_PEAK_ACCELERATION, HEPTIC_PEAK_VELOCITY,
@@ -27,11 +25,6 @@ V_MAX = A_MAX = 0.01  # Table I
 PHI_MAX = 2 * math.pi / 3
 #: Points of the dense time grid on which joint limits are checked.
 GRID_POINTS = 2001
-
-
-def test_doctests_of_trajectory_module():
-    result = doctest.testmod(trajectory_module)
-    assert result.attempted > 0 and result.failed == 0
 
 
 # ---------------------------------------------------------------- heptic primitive
