@@ -8,6 +8,9 @@ import os
 from common.wire.config import DEFAULT_ENDPOINT, BusSettings, Config, ConfigError, default_config_path, load_config
 from common.wire.keys import DEFAULT_ROBOT
 
+RESTART_ENV = "CLARKEFLOW_RESTART"
+"""Environment variable the launcher gives every process it starts: its restart count (0 = first start)."""
+
 
 def add_bus_arguments(parser: argparse.ArgumentParser) -> None:
     """Add the bus options every service takes (``--connect`` is repeatable)."""

@@ -30,14 +30,12 @@ from common.wire import messages as msg
 from common.runtime.node import Node, alive_services
 from common.wire.keys import service_id
 from common.wire.config import ConfigError
-from common.runtime.cli import load, service_parser
+from common.runtime.cli import RESTART_ENV, load, service_parser
 
 SERVICES = ("sim", "encoder", "controller", "trajectory", "planner", "logger")
 PER_SEGMENT = ("encoder", "controller")
 RESTART_POLICIES = ("never", "on-failure", "always")
 STOP_GRACE_S = 5.0
-RESTART_ENV = "CLARKEFLOW_RESTART"
-"""Environment variable every started process gets: its restart count (0 = first start)."""
 MAX_BACKOFF_S = 8.0
 DEFAULTS = {"host": "local", "restart": "on-failure", "max_restarts": 5, "backoff_s": 0.5, "connect": []}
 ENTRY_KEYS = {"name", "segments", "args", "external", *DEFAULTS}
