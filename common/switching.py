@@ -11,7 +11,7 @@ Limits are enforced **in joint space, exactly**: with the segment's decoder rows
 ``r_i = row_i(M_P^-1)`` (shape (n, 2)) the decoded joint velocity is ``r_i . rho_bar_dot``, so the
 limiter keeps ``||M_P^-1 rho_bar_dot||_inf <= v_max`` and ``||M_P^-1 Delta rho_bar_dot||_inf <=
 a_max dt`` on every tick (radial scaling into the feasible polygon keeps the direction). The
-joint semi-norm ``jnorm(x) = max_i |r_i . x|`` is a norm for every valid (rank-2) layout, so the
+joint norm ``joint_norm(x) = max_i |r_i . x|`` is a norm for every valid (rank-2) layout, so the
 triangle inequality holds and a budget can be split between the target's own acceleration and
 the approach.
 
@@ -36,7 +36,7 @@ import math
 
 import numpy as np
 
-__all__ = ["SetpointLimiter", "clarke_limits", "joint_norm", "GUARD_REL_TOL", "LOCK_M"]
+__all__ = ["SetpointLimiter", "GUARD_REL_TOL", "LOCK_M"]
 
 GUARD_REL_TOL = 1e-6
 """Relative slack on v_max / a_max when checking that a source is a feasible continuation."""
@@ -47,41 +47,6 @@ LOCK_M = 1e-9
 BRAKE_FLOOR = 0.1
 """Smallest fraction of the acceleration budget kept for the approach when the target itself
 accelerates hard (an infeasible target is then tracked with the clips doing the rest)."""
-
-
-def clarke_limits(layout, v_max: float, a_max: float) -> tuple[float, float]:
-    """Direction-independent norm bounds on Clarke velocity (m/s) and acceleration (m/s^2).
-
-    ``|rho_bar_dot|_2 <= v_max / max_i |row_i(M_P^-1)|`` keeps every joint within ``v_max`` in any
-    direction (likewise for the acceleration). Conservative by up to the ratio of the largest row
-    norm to the direction's joint norm; :class:`SetpointLimiter` uses the exact joint norm instead.
-    """
-    gain = float(np.max(np.linalg.norm(layout.decoder, axis=1)))
-    return v_max / gain, a_max / gain
-
-
-def joint_norm(decoder, x) -> float:
-    """``max_i |row_i(decoder) . x|``: the largest decoded joint magnitude of a Clarke 2-vector.
-
-    Parameters
-    ----------
-    decoder : array_like, shape (n, 2)
-        ``M_P^-1`` of the segment.
-    x : array_like, shape (2,)
-        A Clarke vector (m, m/s or m/s^2).
-
-    Returns
-    -------
-    float
-        In the unit of ``x``.
-
-    Examples
-    --------
-    >>> joint_norm([[1.0, 0.0], [0.0, 1.0], [-1.0, 0.0]], [0.3, -0.4])
-    0.4
-    """
-    rows = np.asarray(decoder, dtype=np.float64)
-    return float(np.max(np.abs(rows @ np.asarray(x, dtype=np.float64))))
 
 
 def _hyp(x: float, y: float) -> float:
@@ -140,18 +105,21 @@ class SetpointLimiter:
         self._min_time_s = 0.0
 
     # ------------------------------------------------------------------ helpers
-    def jnorm(self, x: float, y: float) -> float:
-        """Joint norm of the Clarke vector (x, y): largest decoded joint magnitude."""
+    def joint_norm(self, x: float, y: float) -> float:
+        """``max_i |r_i . (x, y)|``: the largest decoded joint magnitude of the Clarke vector (x, y).
+
+        In the unit of x and y (m, m/s or m/s^2); the decoder rows ``r_i`` are the constructor's.
+        """
         return max(abs(a * x + b * y) for a, b in self._rows)
 
     def stopping_point(self) -> np.ndarray:
         """Where the output comes to rest braking at a_max along its velocity (m, Clarke).
 
-        ``pos + vel * jnorm(vel) / (2 a_max)``: the continuous stopping distance
-        ``|v|^2 / (2 A)`` with the direction's Clarke acceleration ``A = a_max / jnorm(v_hat)``.
+        ``pos + vel * joint_norm(vel) / (2 a_max)``: the continuous stopping distance
+        ``|v|^2 / (2 A)`` with the direction's Clarke acceleration ``A = a_max / joint_norm(v_hat)``.
         """
         vx, vy = self.vel
-        return self.pos + self.vel * (self.jnorm(vx, vy) / (2.0 * self.a_max))
+        return self.pos + self.vel * (self.joint_norm(vx, vy) / (2.0 * self.a_max))
 
     def feasible(self, target_pos, target_vel) -> bool:
         """True if (target_pos, target_vel) may follow the last output within v_max and a_max."""
@@ -160,9 +128,9 @@ class SetpointLimiter:
         vx, vy = float(target_vel[0]), float(target_vel[1])
         p0x, p0y = self.pos
         v0x, v0y = self.vel
-        return (self.jnorm(vx, vy) <= self.v_max * tol
-                and self.jnorm(px - p0x, py - p0y) <= self.v_max * self.dt * tol
-                and self.jnorm(vx - v0x, vy - v0y) <= self._a_hand * self.dt * tol)
+        return (self.joint_norm(vx, vy) <= self.v_max * tol
+                and self.joint_norm(px - p0x, py - p0y) <= self.v_max * self.dt * tol
+                and self.joint_norm(vx - v0x, vy - v0y) <= self._a_hand * self.dt * tol)
 
     # ------------------------------------------------------------------ control
     def reset(self, pos, vel=(0.0, 0.0)) -> None:
@@ -179,7 +147,7 @@ class SetpointLimiter:
         ----------
         min_time_s : float
             ``[external] switch_time_s``: if > 0, the hand-over acceleration is lowered to
-            ``max(4 |gap| / T^2, 0.1 a_max, 2 jnorm(a_target))`` (at most a_max), so that a
+            ``max(4 |gap| / T^2, 0.1 a_max, 2 joint_norm(a_target))`` (at most a_max), so that a
             rest-to-rest hand-over over the first step's gap takes about T or longer.
         """
         self.locked = False
@@ -198,7 +166,7 @@ class SetpointLimiter:
         -------
         pos, vel, acc : numpy.ndarray, shape (2,)
             New arrays. While locked they equal the source; otherwise ``pos = pos_prev + vel dt``,
-            ``jnorm(vel) <= v_max`` and ``jnorm(acc) <= a_max``.
+            ``joint_norm(vel) <= v_max`` and ``joint_norm(acc) <= a_max``.
         """
         tp = np.array(target_pos, dtype=np.float64)
         tv = np.array(target_vel, dtype=np.float64)
@@ -215,7 +183,7 @@ class SetpointLimiter:
         p0x, p0y = float(self.pos[0]), float(self.pos[1])
         v0x, v0y = float(self.vel[0]), float(self.vel[1])
         tvx, tvy = float(tv[0]), float(tv[1])
-        a_t = self.jnorm(float(ta[0]), float(ta[1]))
+        a_t = self.joint_norm(float(ta[0]), float(ta[1]))
         gx = float(tp[0]) - p0x - tvx * dt
         gy = float(tp[1]) - p0y - tvy * dt
         g = _hyp(gx, gy)
@@ -228,16 +196,16 @@ class SetpointLimiter:
         if g > 0.0:
             nx, ny = gx / g, gy / g
             budget = max(a_hand - a_t, BRAKE_FLOOR * a_hand)
-            A = budget / self.jnorm(nx, ny)  # Clarke acceleration available along the gap
+            A = budget / self.joint_norm(nx, ny)  # Clarke acceleration available along the gap
             s = min(g / dt, 0.5 * (math.sqrt((A * dt) ** 2 + 8.0 * A * g) - A * dt))
             ux += nx * s
             uy += ny * s
-        speed = self.jnorm(ux, uy)
+        speed = self.joint_norm(ux, uy)
         if speed > self.v_max:
             ux, uy = ux * (self.v_max / speed), uy * (self.v_max / speed)
             self.limited = True
         dvx, dvy = ux - v0x, uy - v0y
-        dv = self.jnorm(dvx, dvy)
+        dv = self.joint_norm(dvx, dvy)
         if dv > a_hand * dt:
             dvx, dvy = dvx * (a_hand * dt / dv), dvy * (a_hand * dt / dv)
             self.limited = True

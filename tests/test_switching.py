@@ -8,7 +8,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from common.clarke import JointLayout
-from common.switching import GUARD_REL_TOL, SetpointLimiter, clarke_limits, joint_norm
+from common.switching import GUARD_REL_TOL, SetpointLimiter
 
 V_MAX, A_MAX, DT = 0.01, 0.01, 0.01
 TOL = 1.0 + GUARD_REL_TOL
@@ -37,12 +37,17 @@ def check_step(layout, prev_pos, prev_vel, pos, vel, what=""):
     assert np.abs(dec @ (vel - prev_vel)).max() <= A_MAX * DT * TOL + 1e-15, what
 
 
+def joint_max(layout, x) -> float:
+    """The largest decoded joint magnitude of a Clarke vector (the limiter's joint norm, computed apart)."""
+    return float(np.abs(layout.decode(x)).max())
+
+
 def bang_bang_time(layout, gap):
     """Rest-to-rest minimum time over a Clarke gap with the direction's limits (continuous)."""
     g = float(np.hypot(*gap))
     if g == 0:
         return 0.0
-    jn = joint_norm(layout.decoder, gap / g)
+    jn = joint_max(layout, gap / g)
     V, A = V_MAX / jn, A_MAX / jn
     return 2 * math.sqrt(g / A) if g < V * V / A else g / V + V / A
 
@@ -56,7 +61,7 @@ vec = st.tuples(st.floats(-0.02, 0.02), st.floats(-0.02, 0.02)).map(np.array)
 def test_limits_hold_for_any_target_sequence(layout, start, v0, targets):
     """Random jumps, infeasible velocities and accelerations: every output step stays within limits."""
     lim = SetpointLimiter(layout.decoder, V_MAX, A_MAX, DT, start)
-    v0 = v0 * (V_MAX / max(joint_norm(layout.decoder, v0), 1e-300)) * 0.9 if np.any(v0) else v0
+    v0 = v0 * (V_MAX / max(joint_max(layout, v0), 1e-300)) * 0.9 if np.any(v0) else v0
     lim.vel = v0
     lim.start()
     pos, vel = lim.pos.copy(), lim.vel.copy()
@@ -90,7 +95,7 @@ def test_static_target_from_rest_locks_exactly_without_overshoot(layout, start, 
 @given(layout=layouts(), start=vec, p0=vec, direction=st.floats(-math.pi, math.pi), frac=st.floats(0.0, 0.8))
 def test_constant_velocity_feasible_target_is_caught_and_tracked_exactly(layout, start, p0, direction, frac):
     u = np.array([math.cos(direction), math.sin(direction)])
-    v = u * frac * V_MAX / joint_norm(layout.decoder, u)
+    v = u * frac * V_MAX / joint_max(layout, u)
     lim = SetpointLimiter(layout.decoder, V_MAX, A_MAX, DT, start)
     lim.start()
     locked_at = None
@@ -180,14 +185,12 @@ def test_switch_time_slows_a_short_hand_over():
     assert ticks[0.0] * DT < 1.0 and ticks[2.0] * DT >= 2.0 * 0.95
 
 
-def test_clarke_limits_and_joint_norm_match_the_decoder():
+def test_joint_norm_is_the_largest_decoded_joint():
     rng = np.random.default_rng(501)
     layout = JointLayout([0.1, 2.0, 4.0, 5.0], [0.01, 0.012, 0.008, 0.01])
-    v_lim, a_lim = clarke_limits(layout, V_MAX, A_MAX)
-    for x in rng.normal(size=(100, 2)):
-        assert joint_norm(layout.decoder, x) == pytest.approx(np.abs(layout.decode(x)).max(), rel=1e-14)
-        u = x / np.hypot(*x)
-        assert np.abs(layout.decode(u * v_lim)).max() <= V_MAX * (1 + 1e-12)
+    lim = SetpointLimiter(layout.decoder, V_MAX, A_MAX, DT)
+    for x, y in rng.normal(size=(100, 2)):
+        assert lim.joint_norm(x, y) == pytest.approx(joint_max(layout, [x, y]), rel=1e-14)
 
 
 @pytest.mark.parametrize("bad", [dict(v_max=0.0), dict(a_max=-1.0), dict(dt=0.0), dict(v_max=float("nan"))])
