@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import asdict, dataclass, field, fields
+from dataclasses import dataclass, field, fields
 from typing import Any, ClassVar, TypeVar
 
 import msgpack
@@ -425,8 +425,3 @@ def decode(cls: type[T], payload: bytes | bytearray | memoryview) -> T:
     except Exception as e:  # msgpack raises a few more (UnpackValueError, OutOfData, ...)
         raise MessageError(f"{cls.TYPE}: not msgpack ({type(e).__name__})") from None
     return cls.from_wire(m)
-
-
-def as_dict(msg: Message) -> dict[str, Any]:
-    """The message as a plain dict (for JSON summaries and logs)."""
-    return asdict(msg)
