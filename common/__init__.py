@@ -23,7 +23,7 @@ from .control import ClarkeController
 from .kinematics import backbone, bending, clarke_from_bending, segment_transform, to_crvis
 from .sampling import FEASIBILITY_TOL_RAD, as_generator, is_feasible, sample_clarke
 from .trajectory import (HEPTIC_PEAK_ACCELERATION, HEPTIC_PEAK_VELOCITY,
-                         HEPTIC_TAU_PEAK_ACCELERATION, LIMIT_REL_TOL, PointToPoint, duration,
+                         HEPTIC_TAU_PEAK_ACCELERATION, LIMIT_REL_TOL, PlanMode, PointToPoint, duration,
                          heptic, manifold_limits, max_joint_rates, plan, segment_durations)
 
 __all__ = [
@@ -53,6 +53,7 @@ __all__ = [
     "HEPTIC_PEAK_ACCELERATION",
     "HEPTIC_TAU_PEAK_ACCELERATION",
     "LIMIT_REL_TOL",
+    "PlanMode",
     "heptic",
     "duration",
     "manifold_limits",

@@ -26,6 +26,7 @@ trajectory is the joint-space straight line of eq. ``eq:trajectory`` and stays o
 from __future__ import annotations
 
 import math
+from enum import StrEnum
 
 import numpy as np
 
@@ -37,6 +38,7 @@ __all__ = [
     "HEPTIC_PEAK_ACCELERATION",
     "HEPTIC_TAU_PEAK_ACCELERATION",
     "LIMIT_REL_TOL",
+    "PlanMode",
     "heptic",
     "duration",
     "manifold_limits",
@@ -55,7 +57,14 @@ HEPTIC_TAU_PEAK_ACCELERATION = 0.5 - math.sqrt(5.0) / 10.0
 #: Relative tolerance with which planned trajectories respect v_max / a_max (rounding only).
 LIMIT_REL_TOL = 1e-9
 
-_MODES = ("paper", "exact")
+
+class PlanMode(StrEnum):
+    """Duration rule of :func:`plan` (see the module docstring); compares equal to its string."""
+
+    PAPER = "paper"
+    """The paper's manifold limits (eq. ``eq:kinematic_constraints_relation_vmax``), conservative."""
+    EXACT = "exact"
+    """The decoded joint step and the joint limits themselves (eq. ``eq:rho_infty``)."""
 
 
 def heptic(tau):
@@ -325,7 +334,7 @@ def segment_durations(starts, goals, layouts, v_max, a_max, t_user=0.0, mode="pa
         Joint limits in m/s and m/s^2, > 0.
     t_user : float
         Minimum duration in s, >= 0.
-    mode : {"paper", "exact"}
+    mode : PlanMode or its string, "paper" or "exact"
 
     Returns
     -------
@@ -333,8 +342,9 @@ def segment_durations(starts, goals, layouts, v_max, a_max, t_user=0.0, mode="pa
         Durations in s.
     """
     s, g, layouts = _check_plan_inputs(starts, goals, layouts)
-    if mode not in _MODES:
-        raise ValueError(f"mode = {mode!r}; expected one of {_MODES}")
+    modes = tuple(m.value for m in PlanMode)
+    if mode not in modes:
+        raise ValueError(f"mode = {mode!r}; expected one of {modes}")
     v_max = validate_scalar("v_max", v_max, minimum=0.0, strict=True)
     a_max = validate_scalar("a_max", a_max, minimum=0.0, strict=True)
     step = g - s
@@ -370,7 +380,7 @@ def plan(starts, goals, layouts, v_max, a_max, t_user=0.0, mode="paper", t0=0.0)
         Joint velocity (m/s) and acceleration (m/s^2) limits, > 0.
     t_user : float
         Minimum duration in s, >= 0.
-    mode : {"paper", "exact"}
+    mode : PlanMode or its string, "paper" or "exact"
         Duration rule, see the module docstring.
     t0 : float
         Start time of the trajectories in s.
