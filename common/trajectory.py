@@ -153,6 +153,19 @@ def _limit_factor(n) -> float:
     return math.sqrt(2.0 / n)
 
 
+def _direction_ratio(step):
+    """``||step||_inf`` (m) and ``||step||_inf / ||step||_2`` of Clarke steps, shape (..., 2) -> (...,).
+
+    The direction term of eqs. ``eq:kinematic_constraints_relation_vmax``/``_amax``; for a zero
+    step (direction undefined) the direction-independent bound ``1/sqrt 2`` (see
+    :func:`manifold_limits`).
+    """
+    norm_inf = np.max(np.abs(step), axis=-1)
+    norm_2 = np.hypot(step[..., 0], step[..., 1])
+    ratio = np.where(norm_2 > 0.0, norm_inf / np.where(norm_2 > 0.0, norm_2, 1.0), 1.0 / math.sqrt(2.0))
+    return norm_inf, ratio
+
+
 def manifold_limits(rho_bar_start, rho_bar_goal, n, v_max, a_max):
     """Kinematic limits on the manifold that keep the decoded joints within v_max and a_max.
 
@@ -199,12 +212,8 @@ def manifold_limits(rho_bar_start, rho_bar_goal, n, v_max, a_max):
     factor = _limit_factor(n)
     v_max = validate_scalar("v_max", v_max, minimum=0.0, strict=True)
     a_max = validate_scalar("a_max", a_max, minimum=0.0, strict=True)
-    step = goal - start
-    norm_inf = np.max(np.abs(step), axis=-1)
-    norm_2 = np.hypot(step[..., 0], step[..., 1])
-    ratio = np.where(norm_2 > 0.0, norm_inf / np.where(norm_2 > 0.0, norm_2, 1.0),
-                     1.0 / math.sqrt(2.0))
-    return factor * ratio * v_max, factor * ratio * a_max
+    scale = factor * _direction_ratio(goal - start)[1]
+    return scale * v_max, scale * a_max
 
 
 class PointToPoint:
@@ -349,12 +358,9 @@ def segment_durations(starts, goals, layouts, v_max, a_max, t_user=0.0, mode="pa
     a_max = validate_scalar("a_max", a_max, minimum=0.0, strict=True)
     step = g - s
     if mode == "paper":
-        factor = np.array([1.0 / layout.decoder_norm for layout in layouts])
-        norm_inf = np.max(np.abs(step), axis=-1)
-        norm_2 = np.hypot(step[:, 0], step[:, 1])
-        ratio = np.where(norm_2 > 0.0, norm_inf / np.where(norm_2 > 0.0, norm_2, 1.0),
-                         1.0 / math.sqrt(2.0))
-        return duration(norm_inf, factor * ratio * v_max, factor * ratio * a_max, t_user)
+        norm_inf, ratio = _direction_ratio(step)
+        scale = np.array([_limit_factor(layout) for layout in layouts]) * ratio
+        return duration(norm_inf, scale * v_max, scale * a_max, t_user)
     delta = np.array([np.max(np.abs(step[k].dot(layout.decoder.T)))
                       for k, layout in enumerate(layouts)])
     return duration(delta, v_max, a_max, t_user)
