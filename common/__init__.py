@@ -21,7 +21,7 @@ from .clarke import (LAYOUT_RANK_TOL, ON_MANIFOLD_TOL_M, SYMMETRY_TOL, JointLayo
                      transcode, validate_clarke, validate_joints, validate_scalar)
 from .control import ClarkeController
 from .kinematics import backbone, bending, clarke_from_bending, segment_transform, to_crvis
-from .sampling import FEASIBILITY_TOL_RAD, as_generator, is_feasible, sample_clarke
+from .sampling import FEASIBILITY_TOL_RAD, as_generator, feasibility_error, is_feasible, sample_clarke
 from .trajectory import (HEPTIC_PEAK_ACCELERATION, HEPTIC_PEAK_VELOCITY,
                          HEPTIC_TAU_PEAK_ACCELERATION, LIMIT_REL_TOL, PlanMode, PointToPoint, duration,
                          heptic, manifold_limits, max_joint_rates, plan, segment_durations)
@@ -47,6 +47,7 @@ __all__ = [
     "FEASIBILITY_TOL_RAD",
     "sample_clarke",
     "is_feasible",
+    "feasibility_error",
     "as_generator",
     # trajectory
     "HEPTIC_PEAK_VELOCITY",

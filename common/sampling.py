@@ -8,8 +8,9 @@ from __future__ import annotations
 import numpy as np
 
 from .clarke import validate_clarke, validate_scalar
+from .kinematics import bending
 
-__all__ = ["FEASIBILITY_TOL_RAD", "sample_clarke", "is_feasible", "as_generator"]
+__all__ = ["FEASIBILITY_TOL_RAD", "sample_clarke", "is_feasible", "feasibility_error", "as_generator"]
 
 #: Angular slack (rad) of :func:`is_feasible` on phi and |theta|, covering the rounding of the
 #: modulus/argument round trip (~1e-16 rad).
@@ -89,11 +90,23 @@ def sample_clarke(count: int, d, phi_max, theta_max, rng=None, uniform_area: boo
     return np.stack([modulus * np.cos(arg), modulus * np.sin(arg)], axis=-1)
 
 
+def _within_bounds(rho_bar, d, phi_max, theta_max, tol):
+    """Validated inputs; ``(phi, theta, phi_ok, theta_ok)``, each of shape (...,): the one bounds check."""
+    rb = validate_clarke(rho_bar)
+    d = validate_scalar("d", d, minimum=0.0, strict=True)
+    phi_max = float(validate_scalar("phi_max", phi_max, minimum=0.0))
+    theta_max = float(validate_scalar("theta_max", theta_max, minimum=0.0, maximum=np.pi))
+    tol = float(validate_scalar("tol", tol, minimum=0.0))
+    phi, theta = bending(rb, d)
+    return phi, theta, phi <= phi_max + tol, (np.abs(theta) <= theta_max + tol) | (phi == 0.0)
+
+
 def is_feasible(rho_bar, d, phi_max, theta_max, tol: float = FEASIBILITY_TOL_RAD):
     """Whether Clarke coordinates lie inside the sampler's bounds.
 
     ``|rho_bar|/d <= phi_max + tol`` and ``|arg rho_bar| <= theta_max + tol`` (the straight
-    configuration, whose argument is undefined, is always feasible).
+    configuration, whose argument is undefined, is always feasible). :func:`feasibility_error`
+    says why a single vector is not.
 
     Parameters
     ----------
@@ -115,11 +128,49 @@ def is_feasible(rho_bar, d, phi_max, theta_max, tol: float = FEASIBILITY_TOL_RAD
     >>> is_feasible([[0.01, 0.0], [0.03, 0.0]], 0.01, 2.0, np.pi).tolist()
     [True, False]
     """
-    rb = validate_clarke(rho_bar)
-    d = validate_scalar("d", d, minimum=0.0, strict=True)
-    phi_max = float(validate_scalar("phi_max", phi_max, minimum=0.0))
-    theta_max = float(validate_scalar("theta_max", theta_max, minimum=0.0, maximum=np.pi))
-    tol = float(validate_scalar("tol", tol, minimum=0.0))
-    phi = np.hypot(rb[..., 0], rb[..., 1]) / d
-    theta = np.abs(np.arctan2(rb[..., 1], rb[..., 0]))
-    return (phi <= phi_max + tol) & ((theta <= theta_max + tol) | (phi == 0.0))
+    _, _, phi_ok, theta_ok = _within_bounds(rho_bar, d, phi_max, theta_max, tol)
+    return phi_ok & theta_ok
+
+
+def feasibility_error(rho_bar, d, phi_max, theta_max=np.pi, tol: float = FEASIBILITY_TOL_RAD) -> str | None:
+    """Why one Clarke vector lies outside the sampler's bounds, or None when it is feasible.
+
+    The check of :func:`is_feasible`; the text names the quantity, its value and the bound (rad,
+    4 decimals), as the ``reason`` of an Error: a service prefixes the field it checked, e.g.
+    ``f"rho: {why}"``.
+
+    Parameters
+    ----------
+    rho_bar : array_like, shape (2,)
+        Clarke coordinates ``[re, im]`` in m.
+    d : float
+        Joint distance (``d_ref``) in m, > 0.
+    phi_max : float
+        Largest bending angle in rad, >= 0.
+    theta_max : float
+        Largest |bending-plane angle| in rad, in [0, pi]; pi (the default) admits every plane.
+    tol : float
+        Angular slack in rad, >= 0.
+
+    Returns
+    -------
+    str or None
+
+    Examples
+    --------
+    >>> feasibility_error([0.03, 0.0], 0.01, 2.0)
+    'bending angle phi = 3.0000 rad exceeds phi_max = 2.0000 rad'
+    >>> feasibility_error([0.0, 0.01], 0.01, 2.0, theta_max=np.pi / 4)
+    'bending plane theta = 1.5708 rad outside [-0.7854, 0.7854] rad'
+    >>> feasibility_error([0.01, 0.0], 0.01, 2.0) is None
+    True
+    """
+    if np.shape(rho_bar) != (2,):
+        raise ValueError(f"rho_bar has shape {np.shape(rho_bar)}; expected (2,) (one Clarke vector)")
+    phi, theta, phi_ok, theta_ok = _within_bounds(rho_bar, d, phi_max, theta_max, tol)
+    if not phi_ok:
+        return f"bending angle phi = {float(phi):.4f} rad exceeds phi_max = {float(phi_max):.4f} rad"
+    if not theta_ok:
+        return (f"bending plane theta = {float(theta):.4f} rad outside "
+                f"[-{float(theta_max):.4f}, {float(theta_max):.4f}] rad")
+    return None

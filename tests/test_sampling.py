@@ -10,7 +10,7 @@ from hypothesis import strategies as st
 
 from common.clarke import ON_MANIFOLD_TOL_M, JointLayout, residual
 from common.kinematics import bending
-from common.sampling import FEASIBILITY_TOL_RAD, as_generator, is_feasible, sample_clarke
+from common.sampling import FEASIBILITY_TOL_RAD, as_generator, feasibility_error, is_feasible, sample_clarke
 
 PROPERTY = settings(max_examples=100, deadline=None)
 PHI_MAX, THETA_MAX, D = 2 * math.pi / 3, math.pi, 0.01  # Table I
@@ -98,6 +98,23 @@ def test_is_feasible_bounds():
     edge = [D * (phi_max + FEASIBILITY_TOL_RAD / 2), 0.0]
     assert is_feasible(edge, D, phi_max, theta_max)
     assert is_feasible(np.zeros((2, 3, 2)), D, phi_max, theta_max).shape == (2, 3)
+
+
+def test_feasibility_error_agrees_with_is_feasible_and_names_value_and_bound():
+    rng = np.random.default_rng(131)
+    phi_max, theta_max = 1.0, 2.0
+    for rb in rng.uniform(-1.5 * D, 1.5 * D, (400, 2)):
+        why = feasibility_error(rb, D, phi_max, theta_max)
+        assert (why is None) == bool(is_feasible(rb, D, phi_max, theta_max)), rb
+        if why is not None and np.hypot(*rb) / D > phi_max:
+            assert why == f"bending angle phi = {np.hypot(*rb) / D:.4f} rad exceeds phi_max = 1.0000 rad"
+        elif why is not None:
+            theta = math.atan2(rb[1], rb[0])
+            assert why == f"bending plane theta = {theta:.4f} rad outside [-2.0000, 2.0000] rad"
+    assert feasibility_error([0.0, 0.0], D, phi_max, 0.0) is None  # straight: any plane
+    assert feasibility_error([D * (phi_max + FEASIBILITY_TOL_RAD / 2), 0.0], D, phi_max) is None
+    with pytest.raises(ValueError, match=r"rho_bar has shape \(2, 2\); expected \(2,\)"):
+        feasibility_error(np.zeros((2, 2)), D, phi_max)
 
 
 @pytest.mark.parametrize("args, match", [
