@@ -329,7 +329,7 @@ def _check_plan_inputs(starts, goals, layouts):
     return s, g, layouts
 
 
-def segment_durations(starts, goals, layouts, v_max, a_max, t_user=0.0, mode="paper"):
+def segment_durations(starts, goals, layouts, v_max, a_max, t_user=0.0, mode=PlanMode.PAPER):
     """Own (unsynchronised) duration of each segment's move; see :func:`plan` for the modes.
 
     Parameters
@@ -357,7 +357,7 @@ def segment_durations(starts, goals, layouts, v_max, a_max, t_user=0.0, mode="pa
     v_max = validate_scalar("v_max", v_max, minimum=0.0, strict=True)
     a_max = validate_scalar("a_max", a_max, minimum=0.0, strict=True)
     step = g - s
-    if mode == "paper":
+    if mode == PlanMode.PAPER:
         norm_inf, ratio = _direction_ratio(step)
         scale = np.array([_limit_factor(layout) for layout in layouts]) * ratio
         return duration(norm_inf, scale * v_max, scale * a_max, t_user)
@@ -366,7 +366,7 @@ def segment_durations(starts, goals, layouts, v_max, a_max, t_user=0.0, mode="pa
     return duration(delta, v_max, a_max, t_user)
 
 
-def plan(starts, goals, layouts, v_max, a_max, t_user=0.0, mode="paper", t0=0.0):
+def plan(starts, goals, layouts, v_max, a_max, t_user=0.0, mode=PlanMode.PAPER, t0=0.0):
     """Synchronised heptic trajectories on the manifold for the K segments of a robot.
 
     Each segment's own duration comes from :func:`segment_durations` (``"paper"``: the paper's

@@ -17,7 +17,7 @@ from common.actuator import PT1, UniformNoise
 from common.clarke import ON_MANIFOLD_TOL_M, JointLayout, residual
 from common.control import ClarkeController
 from common.sampling import is_feasible, sample_clarke
-from common.trajectory import plan
+from common.trajectory import PlanMode, plan
 
 N, D, L = 5, 0.01, 0.07
 PHI_MAX, THETA_MAX = 2 * math.pi / 3, math.pi
@@ -27,7 +27,7 @@ NOISE_AMPLITUDE_M = 1e-4
 SETTLE_S = 2.0
 
 
-def run_closed_loop(seed, tau_ff, noise_amplitude, mode="paper"):
+def run_closed_loop(seed, tau_ff, noise_amplitude, mode=PlanMode.PAPER):
     """Simulate one move; return times, desired and true Clarke coordinates, joints, goal."""
     rng = np.random.default_rng(seed)
     layout = JointLayout.symmetric(N, D)
@@ -81,6 +81,6 @@ def test_pre_compensation_tracks_better_than_plain_p():
 def test_tracking_error_with_noise_stays_small_in_exact_mode():
     """Exact-mode durations (faster) keep the noisy tracking error below the noise amplitude."""
     times, desired, actual, _, goal, _, t_sync = run_closed_loop(
-        705, tau_ff=TAU, noise_amplitude=NOISE_AMPLITUDE_M, mode="exact")
+        705, tau_ff=TAU, noise_amplitude=NOISE_AMPLITUDE_M, mode=PlanMode.EXACT)
     assert np.hypot(*(actual - desired).T).max() < NOISE_AMPLITUDE_M
     assert np.hypot(*(actual[-1] - goal)) < NOISE_AMPLITUDE_M

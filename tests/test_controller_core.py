@@ -22,7 +22,7 @@ TOL = 1 + GUARD_REL_TOL
 
 def ext_setpoint(seq, rho, rho_dot=(0.0, 0.0), rho_ddot=(0.0, 0.0)):
     return msg.Setpoint(seq=seq, t=0.0, rho=tuple(rho), rho_dot=tuple(rho_dot), rho_ddot=tuple(rho_ddot),
-                        source="external")
+                        source=msg.SetpointSource.EXTERNAL)
 
 
 def traj_setpoint(seq, traj):
@@ -86,7 +86,7 @@ def test_switching_both_ways_while_moving_stays_within_limits_and_locks_on():
     run = Run()
     core = run.core
     traj = PointToPoint(np.zeros(2), np.zeros(2), 0.0)  # trajectory at rest at the origin
-    events = {100: "external", 400: "trajectory", 480: "external", 900: "trajectory"}
+    events = {100: msg.SetpointSource.EXTERNAL, 400: msg.SetpointSource.TRAJECTORY, 480: msg.SetpointSource.EXTERNAL, 900: msg.SetpointSource.TRAJECTORY}
     locked_ext = []
     for k in range(1200):
         core.add_setpoint(traj_setpoint(k, traj))
@@ -95,13 +95,13 @@ def test_switching_both_ways_while_moving_stays_within_limits_and_locks_on():
         if k in events:
             assert core.set_source(events[k])
         run.tick()
-        if core.source == "external" and core.limiter.locked:
+        if core.source == msg.SetpointSource.EXTERNAL and core.limiter.locked:
             locked_ext.append(k)
             np.testing.assert_allclose(core.last.rho, p, atol=1e-15)
     assert run.within_limits(), run.worst
     assert locked_ext and locked_ext[0] < 480 and locked_ext[-1] < 900
     assert core.limiter.locked and np.allclose(core.last.rho, 0.0)  # back on the trajectory
-    assert not core.set_source("trajectory")  # no change, no new hand-over
+    assert not core.set_source(msg.SetpointSource.TRAJECTORY)  # no change, no new hand-over
 
 
 @settings(max_examples=40, deadline=None)
@@ -121,7 +121,7 @@ def test_random_switches_and_infeasible_external_streams_never_exceed_limits(swi
         p, v, a = circle(k * DT, r, period, theta0)
         core.add_external(ext_setpoint(k, p + offset, v, a), now=k * DT)
         if k in switch_ticks:
-            core.set_source("external" if core.source == "trajectory" else "trajectory")
+            core.set_source(msg.SetpointSource.EXTERNAL if core.source == msg.SetpointSource.TRAJECTORY else msg.SetpointSource.TRAJECTORY)
         run.tick()
     assert run.within_limits(), run.worst
 
@@ -130,7 +130,7 @@ def test_silent_external_stream_dead_reckons_then_brakes_then_reports_holding():
     run = Run()
     core = run.core
     c = CONFIG.controller
-    core.set_source("external")
+    core.set_source(msg.SetpointSource.EXTERNAL)
     last = None
     for k in range(600):  # the stream: a straight line at 3 mm/s, locked on by the end
         p = np.array([0.002 + 0.003 * k * DT, 0.0])
@@ -176,7 +176,7 @@ def test_switching_to_external_before_any_external_setpoint_holds_and_says_so():
         run.tick()
     v0 = core.last.rho_dot.copy()
     assert np.hypot(*v0) > 1e-3
-    core.set_source("external")
+    core.set_source(msg.SetpointSource.EXTERNAL)
     for k in range(60, 260):
         core.add_setpoint(traj_setpoint(k, traj))
         _, _, d = run.tick()
@@ -206,7 +206,7 @@ def test_command_extras_report_what_was_tracked():
     run.tick()
     extras = run.core.command_extras()
     assert extras == {"desired": {"rho": (0.0, 0.0), "rho_dot": (0.0, 0.0), "rho_ddot": (0.0, 0.0)},
-                      "source": "trajectory", "locked": True, "held": False}
+                      "source": msg.SetpointSource.TRAJECTORY, "locked": True, "held": False}
     detail = run.core.status_detail(now=0.0)
     assert set(detail) == {"source", "holding", "locked", "limited_ticks", "external_age_s"}
 
@@ -216,7 +216,7 @@ def test_switch_time_config_slows_the_hand_over():
     ticks = []
     for config in (CONFIG, slow):
         run = Run(config)
-        run.core.set_source("external")
+        run.core.set_source(msg.SetpointSource.EXTERNAL)
         for k in range(1000):
             run.core.add_external(ext_setpoint(k, (0.002, 0.0)), now=k * DT)
             run.tick()
@@ -253,7 +253,7 @@ def test_before_any_setpoint_the_controller_holds_where_the_robot_is():
 
 def test_an_external_source_selected_before_the_first_tick_is_still_rate_limited():
     run = Run()
-    run.core.set_source("external")
+    run.core.set_source(msg.SetpointSource.EXTERNAL)
     run.core.add_external(ext_setpoint(0, (0.006, 0.0)), now=0.0)
     for k in range(50):
         run.core.add_external(ext_setpoint(k, (0.006, 0.0)), now=k * DT)

@@ -175,7 +175,7 @@ def test_output_stamps_and_trace_fields():
     m = msg.Joints(seq=7, t=123.4, stamp_ns=42, q=tuple(q), layout=WIRE_A)
     out = c.step(m, t_clock=2.5, stamp_ns=99)
     sp = setpoint_of(out)
-    assert (sp.seq, sp.t, sp.stamp_ns, sp.source) == (1, 2.5, 99, "external")
+    assert (sp.seq, sp.t, sp.stamp_ns, sp.source) == (1, 2.5, 99, msg.SetpointSource.EXTERNAL)
     assert extras_of(out) == {"input_seq": 7, "input_t": 123.4, "input_stamp_ns": 42, "projected": False}
     raw = msgpack.unpackb(wire(out))
     assert raw["input_seq"] == 7 and msg.decode(msg.Setpoint, wire(out)) == sp

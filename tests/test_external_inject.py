@@ -51,7 +51,7 @@ def test_its_messages_decode_with_the_contract_schemas_and_drive_the_encoder():
     q, q_dot = inject.robot_a_joints(0.5, 1.2, 0.8)
     j = msg.decode(msg.Joints, inject.joints_message(3, 0.25, q, q_dot))
     assert (j.seq, j.t, j.q, j.q_dot) == (3, 0.25, tuple(q), tuple(q_dot))
-    assert msg.decode(msg.Source, inject.source_message("external")).source == "external"
+    assert msg.decode(msg.Source, inject.source_message("external")).source == msg.SetpointSource.EXTERNAL
     robot_b = JointLayout.symmetric(5, 0.01)
     out = ExternalEncoderCore(robot_b, tolerance_m=1e-4, phi_max=2.0, window_s=0.05).step(j)
     assert not out.rejects
@@ -116,7 +116,7 @@ def test_injector_streams_at_its_rate_and_switches_the_source_there_and_back():
     ts = np.array([m["t"] for m in got["joints"][::2]])
     assert np.all(np.diff(ts) > 0) and np.median(np.diff(ts)) == pytest.approx(0.01, abs=0.003)
     sources = [m["source"] for m in got["source"]]
-    assert sources == ["external"] * (2 * inject.SWITCH_REPEATS) + ["trajectory"] * 2
+    assert sources == [msg.SetpointSource.EXTERNAL] * (2 * inject.SWITCH_REPEATS) + [msg.SetpointSource.TRAJECTORY] * 2
     first = msg.decode(msg.Joints, msgpack.packb(got["joints"][0]))
     assert first.q_dot is not None and first.layout is not None
 

@@ -12,6 +12,7 @@ from common.runtime.node import wait_for
 from common.runtime.session import zenoh_config
 from common.wire.config import BusSettings
 from common.wire.keys import Keys
+from common.wire.messages import State
 from common.runtime.health import PeerHealth
 from services.tools.demo import free_port
 
@@ -29,7 +30,7 @@ def pair():
     a.close()
 
 
-def status(state: str) -> bytes:
+def status(state: State) -> bytes:
     return msgpack.packb({"v": 1, "seq": 1, "t": 0.0, "service": "x", "segment": None, "state": state})
 
 
@@ -44,7 +45,7 @@ def test_dead_frozen_resumed_restarted(pair):
         pub = b.declare_publisher(f"{ROOT}/@status/controller/1")
         # a beating peer is never frozen
         for _ in range(10):
-            pub.put(status("running"))
+            pub.put(status(State.RUNNING))
             silent_from = time.monotonic()
             time.sleep(0.05)
         assert health.frozen() == []
@@ -55,7 +56,7 @@ def test_dead_frozen_resumed_restarted(pair):
         frozen = [e for e in events if e.kind == "frozen"]
         assert len(frozen) == 1 and 0.3 < frozen[0].silent_s < 0.4
         # a heartbeat again: resumed
-        pub.put(status("running"))
+        pub.put(status(State.RUNNING))
         assert wait_for(lambda: health.frozen() == [], 2.0)
         assert events[-1].kind == "resumed"
         # token lost without a clean stop: dead, at once
@@ -69,7 +70,7 @@ def test_dead_frozen_resumed_restarted(pair):
         assert wait_for(lambda: health.dead() == [] and health.alive() == ["controller/1"], 2.0)
         assert events[-1].kind == "restarted"
         # a clean stop (final Status "stopped", then the token goes) is not a death
-        pub.put(status("stopped"))
+        pub.put(status(State.STOPPED))
         time.sleep(0.05)
         token.undeclare()
         assert wait_for(lambda: events[-1].kind == "stopped", 2.0), events[-1]

@@ -39,7 +39,7 @@ def synthetic_run(config, ticks: int = 60, seed: int = 0):
     T = (ticks - 10) * dt
     trajs = [PointToPoint([0.0, 0.0], goals[k], T, t0=2 * dt) for k in range(K)]
     out = []
-    plan = msg.Plan(seq=1, t=2 * dt, t0=2 * dt, T=T, mode="paper", goal_seq=1,
+    plan = msg.Plan(seq=1, t=2 * dt, t0=2 * dt, T=T, mode=msg.PlanMode.PAPER, goal_seq=1,
                     segments=tuple(msg.PlanSegment(start=(0.0, 0.0), goal=tuple(goals[k]), T_own=T) for k in range(K)))
     for i in range(ticks):
         t = i * dt
@@ -64,7 +64,7 @@ def synthetic_run(config, ticks: int = 60, seed: int = 0):
         if i % 10 == 0:
             for name, seg in (("sim", None), ("controller", 1)):
                 out.append((KEYS.status(name, seg), msg.Status(seq=i // 10 + 1, t=t, service=name, segment=seg,
-                                                                state="running" if i else "waiting",
+                                                                state=msg.State.RUNNING if i else msg.State.WAITING,
                                                                 rate_hz=100.0, missed=i // 20)))
         if i == 30:
             out.append((KEYS.errors("encoder", 2), msg.Error(seq=1, t=t, key=KEYS.joints_measured(2),
@@ -195,7 +195,7 @@ def test_messages_become_columns_on_message_timelines():
     st, stime, rate = rows_of(cols[("status/controller/1", "scalars")])
     assert st.tolist() == [0, 10, 20, 30, 40, 50] and np.all(rate == 100.0)
     _, _, states = rows_of(cols[("status/controller/1", "state")])
-    assert states == ["waiting", "running"]
+    assert states == [msg.State.WAITING, msg.State.RUNNING]
     _, _, missed = rows_of(cols[("missed/sim", "scalars")])
     assert missed[:, 0].tolist() == [0, 0, 1, 1, 2, 2]
     et, _, text = rows_of(cols[("errors/encoder/2", "text")])
@@ -317,7 +317,7 @@ def test_keys_of_unknown_segments_and_huge_plans_are_harmless():
     assert not model.add("clarke/demo/seg/9/measured", msg.Clarke(seq=1, t=0.01, rho=(0.0, 0.0)))
     assert not model.add("clarke/demo/seg/x/measured", msg.Clarke(seq=1, t=0.01, rho=(0.0, 0.0)))
     assert model.ignored == 2
-    huge = msg.Plan(seq=1, t=0.0, t0=0.0, T=1e7, mode="paper",
+    huge = msg.Plan(seq=1, t=0.0, t0=0.0, T=1e7, mode=msg.PlanMode.PAPER,
                     segments=tuple(msg.PlanSegment(start=(0.0, 0.0), goal=(0.001, 0.0), T_own=1e7)
                                    for _ in range(CONFIG.K)))
     assert model.add(KEYS.plan, huge)

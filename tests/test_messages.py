@@ -23,15 +23,15 @@ EXAMPLES = {
     "Tick": msg.Tick(seq=12, t=0.12, stamp_ns=1_700_000_000_000_000_000, dt=0.01, lockstep=True),
     "Clarke": msg.Clarke(seq=3, t=0.03, stamp_ns=5, rho=(1.5e-3, -2.5e-3)),
     "Setpoint": msg.Setpoint(seq=4, t=0.04, stamp_ns=6, rho=(1e-3, 2e-3), rho_dot=(3e-4, -4e-4),
-                             rho_ddot=(-5e-5, 6e-5), source="external"),
+                             rho_ddot=(-5e-5, 6e-5), source=msg.SetpointSource.EXTERNAL),
     "Joints": msg.Joints(seq=5, t=0.05, stamp_ns=7, q=(1e-3, -2e-3, 3e-3, -4e-3, 2e-3),
                          layout={"psi": (0.0, 1.0, 2.0, 3.0, 4.0), "d": (0.01,) * 5},
                          q_dot=(0.0, 1e-4, -1e-4, 2e-4, -2e-4)),
-    "Plan": msg.Plan(seq=2, t=1.5, stamp_ns=8, t0=1.5, T=4.25, mode="exact", goal_seq=2,
+    "Plan": msg.Plan(seq=2, t=1.5, stamp_ns=8, t0=1.5, T=4.25, mode=msg.PlanMode.EXACT, goal_seq=2,
                      segments=(msg.PlanSegment(start=(0.0, 0.0), goal=(0.01, -0.005), T_own=4.25),
                                msg.PlanSegment(start=(1e-3, 1e-3), goal=(-2e-3, 4e-3), T_own=2.0))),
-    "Source": msg.Source(seq=1, t=0.0, stamp_ns=9, source="external"),
-    "Status": msg.Status(seq=10, t=2.0, stamp_ns=10, service="controller", segment=2, state="running",
+    "Source": msg.Source(seq=1, t=0.0, stamp_ns=9, source=msg.SetpointSource.EXTERNAL),
+    "Status": msg.Status(seq=10, t=2.0, stamp_ns=10, service="controller", segment=2, state=msg.State.RUNNING,
                          rate_hz=99.5, missed=3, last_error="bad", detail={"holding": "", "n": 4}),
     "Error": msg.Error(seq=1, t=0.5, stamp_ns=11, key="clarke/demo/seg/0/goal", reason="phi too big",
                        input_seq=7),
@@ -90,7 +90,7 @@ def test_optional_fields_default():
     tick = decode(msg.Tick, pack({"v": 1, "seq": 0, "t": 0.0, "dt": 0.01}))
     assert tick.lockstep is False
     # a bare source switch from a user's script
-    assert decode(msg.Source, pack({"v": 1, "source": "external"})).source == "external"
+    assert decode(msg.Source, pack({"v": 1, "source": "external"})).source == msg.SetpointSource.EXTERNAL
 
 
 def test_numpy_values_encode_as_plain_floats():
@@ -237,7 +237,7 @@ def test_wrong_header_types_are_rejected(field, value):
     ("Plan", "goal_seq", -2),
     ("Source", "source", "joystick"),
     ("Status", "segment", -1), ("Status", "segment", "2"), ("Status", "missed", -1), ("Status", "detail", [1]),
-    ("Status", "rate_hz", math.inf), ("Status", "state", 3),
+    ("Status", "rate_hz", math.inf), ("Status", "state", 3), ("Status", "state", "asleep"),
     ("Error", "key", 5), ("Error", "reason", None), ("Error", "input_seq", -5),
 ])
 def test_wrong_field_values_are_rejected(name, field, value):
@@ -271,6 +271,18 @@ def test_reason_names_field_index_value_and_bound():
     with pytest.raises(MessageError) as e:
         decode(msg.Clarke, pack({**wire("Clarke"), "rho": [0.0, 0.0, 0.0]}))
     assert "rho" in str(e.value) and "2" in str(e.value) and "3" in str(e.value)
+
+
+@pytest.mark.parametrize("name,field,enum", [("Setpoint", "source", msg.SetpointSource), ("Source", "source", msg.SetpointSource),
+                                             ("Plan", "mode", msg.PlanMode), ("Status", "state", msg.State)])
+def test_enum_fields_decode_to_their_members_and_travel_as_plain_strings(name, field, enum):
+    for member in enum:
+        m = decode(msg.MESSAGE_TYPES[name], pack({**wire(name), field: member.value}))
+        assert getattr(m, field) is member
+        assert type(m.to_wire()[field]) is str and m.to_wire()[field] == member.value
+    with pytest.raises(MessageError) as e:
+        decode(msg.MESSAGE_TYPES[name], pack({**wire(name), field: "nonsense"}))
+    assert str(e.value) == f"{field}: 'nonsense' is not one of {[m.value for m in enum]}"
 
 
 def test_payload_size_bound():

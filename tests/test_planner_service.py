@@ -17,7 +17,7 @@ CONFIG = load_config(ROOT / "deploy" / "demo.toml")
 
 def plan_for(goal_seq, t0, T, K=4):
     seg = msg.PlanSegment(start=(0.0, 0.0), goal=(0.0, 0.0), T_own=T)
-    return msg.Plan(seq=goal_seq, t=t0, t0=t0, T=T, mode="paper", goal_seq=goal_seq, segments=(seg,) * K)
+    return msg.Plan(seq=goal_seq, t=t0, t0=t0, T=T, mode=msg.PlanMode.PAPER, goal_seq=goal_seq, segments=(seg,) * K)
 
 
 def test_goals_are_seeded_and_feasible():

@@ -42,6 +42,14 @@ def test_every_message_type_and_field_is_in_the_message_table():
                 assert f"`{f.name}" in row, f"{name}.{f.name} is not documented"
 
 
+def test_every_enum_and_its_values_are_in_the_enum_table():
+    for enum in (messages.State, messages.SetpointSource, messages.PlanMode, messages.ClockMode):
+        row = next((line for line in README.splitlines() if line.startswith(f"| `{enum.__name__}` |")), None)
+        assert row is not None, f"{enum.__name__} has no row in the README's enum table"
+        values = row.split("|")[3]
+        assert re.findall(r"`([a-z]+)`", values) == [m.value for m in enum], f"{enum.__name__}: {values}"
+
+
 def test_every_command_and_launch_key_is_documented():
     for name in COMMANDS:
         assert f"`clarkeflow {name}" in README, f"clarkeflow {name} missing from the README"

@@ -16,7 +16,7 @@ from hypothesis import strategies as st
 from common.clarke import JointLayout
 from common.sampling import sample_clarke
 from common.trajectory import (HEPTIC_PEAK_ACCELERATION, HEPTIC_PEAK_VELOCITY,
-                               HEPTIC_TAU_PEAK_ACCELERATION, LIMIT_REL_TOL, PointToPoint,
+                               HEPTIC_TAU_PEAK_ACCELERATION, LIMIT_REL_TOL, PlanMode, PointToPoint,
                                duration, heptic, manifold_limits, max_joint_rates, plan,
                                segment_durations)
 
@@ -301,7 +301,7 @@ def test_planned_trajectories_respect_joint_limits_in_both_modes(case):
     v_max / a_max on a dense time grid; exact never longer than paper; exact reaches a limit."""
     starts, goals, layouts, v_max, a_max, t_user = case
     results = {}
-    for mode in ("paper", "exact"):
+    for mode in PlanMode:
         t_sync, trajs = plan(starts, goals, layouts, v_max, a_max, t_user=t_user, mode=mode)
         own = segment_durations(starts, goals, layouts, v_max, a_max, t_user, mode)
         assert t_sync == pytest.approx(own.max(), rel=1e-15) and t_sync >= t_user
@@ -320,13 +320,13 @@ def test_planned_trajectories_respect_joint_limits_in_both_modes(case):
             assert v_grid == pytest.approx(v_peak.max(), rel=1e-9, abs=1e-18)
             assert a_grid <= a_peak.max() * (1 + 1e-9) + 1e-18
         results[mode] = (t_sync, own)
-    assert results["exact"][0] <= results["paper"][0] * (1 + 1e-12)
-    assert np.all(results["exact"][1] <= results["paper"][1] * (1 + 1e-12))
+    assert results[PlanMode.EXACT][0] <= results[PlanMode.PAPER][0] * (1 + 1e-12)
+    assert np.all(results[PlanMode.EXACT][1] <= results[PlanMode.PAPER][1] * (1 + 1e-12))
     # exact mode is tight: the segment defining T_sync reaches a joint limit (unless t_user wins)
-    t_exact, own_exact = results["exact"]
+    t_exact, own_exact = results[PlanMode.EXACT]
     if t_exact > t_user * (1 + 1e-9):
         k = int(np.argmax(own_exact))
-        traj = plan(starts, goals, layouts, v_max, a_max, t_user=t_user, mode="exact")[1][k]
+        traj = plan(starts, goals, layouts, v_max, a_max, t_user=t_user, mode=PlanMode.EXACT)[1][k]
         v_peak, a_peak = max_joint_rates(traj, layouts[k])
         assert max(v_peak.max() / v_max, a_peak.max() / a_max) == pytest.approx(1.0, rel=1e-9)
 
@@ -345,7 +345,7 @@ def test_eq_rhoclarke_Linf_and_eq_rho_infty_in_plan_durations():
     t_sync, trajs = plan(starts, goals, layouts, V_MAX, A_MAX)
     assert t_sync == pytest.approx(own.max(), rel=1e-15)
     # exact mode: eq:duration in joint space with eq:rho_infty of the decoded step
-    own_exact = segment_durations(starts, goals, layouts, V_MAX, A_MAX, mode="exact")
+    own_exact = segment_durations(starts, goals, layouts, V_MAX, A_MAX, mode=PlanMode.EXACT)
     for k in range(4):
         delta = np.abs(layouts[k].decode(goals[k]) - layouts[k].decode(starts[k])).max()
         assert own_exact[k] == pytest.approx(float(duration(delta, V_MAX, A_MAX)), rel=1e-14)
@@ -357,7 +357,7 @@ def test_plan_all_holds_and_t0():
     t_sync, trajs = plan(starts, starts, layouts, V_MAX, A_MAX)
     assert t_sync == 0.0 and all(tr.T == 0.0 for tr in trajs)
     np.testing.assert_array_equal(trajs[1].sample(5.0)[0], starts[1])
-    t_sync, trajs = plan(starts, -starts, layouts, V_MAX, A_MAX, t0=10.0, mode="exact")
+    t_sync, trajs = plan(starts, -starts, layouts, V_MAX, A_MAX, t0=10.0, mode=PlanMode.EXACT)
     assert all(tr.t0 == 10.0 and tr.t_end == 10.0 + t_sync for tr in trajs)
 
 
@@ -372,6 +372,14 @@ def test_max_joint_rates_joint_space_and_hold():
     np.testing.assert_array_equal(a, 0.0)
     with pytest.raises(ValueError, match=r"expected a PointToPoint"):
         max_joint_rates("traj")
+
+
+def test_mode_is_the_enum_or_its_string():
+    starts, goals = np.zeros((2, 2)), np.array([[0.01, 0.0], [0.0, -0.004]])
+    layouts = [JointLayout.symmetric(5, 0.01), JointLayout([0.0, 2.0, 4.0], [0.01, 0.012, 0.009])]
+    for mode in PlanMode:
+        np.testing.assert_array_equal(segment_durations(starts, goals, layouts, V_MAX, A_MAX, mode=mode),
+                                      segment_durations(starts, goals, layouts, V_MAX, A_MAX, mode=mode.value))
 
 
 @pytest.mark.parametrize("kwargs, match", [
@@ -402,6 +410,6 @@ def test_table_one_four_segments_exact_is_faster():
     goals = sample_clarke(4, 0.01, PHI_MAX, np.pi, rng=rng)
     assert np.abs(goals - starts).max() > 1e-3  # this seed gives real moves
     t_paper, _ = plan(starts, goals, layouts, V_MAX, A_MAX)
-    t_exact, _ = plan(starts, goals, layouts, V_MAX, A_MAX, mode="exact")
+    t_exact, _ = plan(starts, goals, layouts, V_MAX, A_MAX, mode=PlanMode.EXACT)
     assert t_exact < t_paper
     assert t_paper / t_exact <= math.sqrt(5 / 2) / math.cos(math.pi / 10) * (1 + 1e-12)

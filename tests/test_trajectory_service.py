@@ -104,7 +104,7 @@ def test_plan_is_synchronised_and_respects_the_joint_limits():
     core = TrajectoryCore(CONFIG)
     goal_set(core, 1, GOALS)
     p = core.maybe_plan(0.5)
-    assert p.seq == 1 and p.goal_seq == 1 and p.t0 == 0.5 and p.mode == "paper"
+    assert p.seq == 1 and p.goal_seq == 1 and p.t0 == 0.5 and p.mode == msg.PlanMode.PAPER
     own = [s.T_own for s in p.segments]
     assert p.T == pytest.approx(max(own)) and min(own) < p.T
     for s, g in zip(p.segments, GOALS):
@@ -223,9 +223,9 @@ def test_adopt_rejects_plans_for_another_robot_or_older_ones():
     core.maybe_plan(0.0)
     goal_set(core, 2, GOALS / 2)
     newest = core.maybe_plan(100.0)
-    older = msg.Plan(seq=1, t=0.0, t0=0.0, T=1.0, mode="paper", goal_seq=1, segments=newest.segments)
+    older = msg.Plan(seq=1, t=0.0, t0=0.0, T=1.0, mode=msg.PlanMode.PAPER, goal_seq=1, segments=newest.segments)
     assert not core.adopt(older)
-    three = msg.Plan(seq=9, t=0.0, t0=0.0, T=1.0, mode="paper", goal_seq=9, segments=newest.segments[:3])
+    three = msg.Plan(seq=9, t=0.0, t0=0.0, T=1.0, mode=msg.PlanMode.PAPER, goal_seq=9, segments=newest.segments[:3])
     assert not core.adopt(three)
 
 

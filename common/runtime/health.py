@@ -28,6 +28,7 @@ import msgpack
 import zenoh
 
 from common.wire.config import HEARTBEAT_TIMEOUT_S
+from common.wire.messages import State
 EVENT_HISTORY = 256
 """Events kept in :attr:`PeerHealth.events`."""
 
@@ -123,7 +124,7 @@ class PeerHealth:
                 if not p.alive:
                     return
                 p.alive, p.frozen, p.ever_dead = False, False, True
-                kind = "stopped" if p.state == "stopped" else "dead"
+                kind = "stopped" if p.state == State.STOPPED else "dead"
                 event = HealthEvent(kind, name, now, 0.0, time.time_ns())
         self._emit(event)
 
@@ -175,7 +176,7 @@ class PeerHealth:
         """Peers whose token went away without a clean stop and has not come back (sorted)."""
         with self._lock:
             return sorted(n for n, p in self._peers.items()
-                          if not p.alive and p.ever_dead and p.state != "stopped")
+                          if not p.alive and p.ever_dead and p.state != State.STOPPED)
 
     def frozen(self) -> list[str]:
         """Peers alive by liveliness but silent for longer than the timeout (sorted)."""

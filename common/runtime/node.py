@@ -105,7 +105,7 @@ class Node:
         self.sim_time = 0.0
         self.missed = 0
         self.detail: dict[str, Any] = {}
-        self._state = "starting"
+        self._state = msg.State.STARTING
         self._last_error = ""
         self._errors_seq = 0
         self._status_seq = 0
@@ -205,8 +205,8 @@ class Node:
         if self.health is not None:
             self.health.close()
         try:
-            if self._state not in ("failed",):
-                self._state = "stopped"
+            if self._state != msg.State.FAILED:
+                self._state = msg.State.STOPPED
             self.publish_status()
             time.sleep(STOPPED_GRACE_S)  # let the final "stopped" Status overtake the token's DELETE
             self._alive.undeclare()
@@ -231,11 +231,12 @@ class Node:
         print(f"[{self.name}] {text}", file=sys.stderr, flush=True)
 
     @property
-    def state(self) -> str:
+    def state(self) -> msg.State:
         return self._state
 
-    def set_state(self, state: str) -> None:
-        """Change the lifecycle state and publish a Status at once."""
+    def set_state(self, state: msg.State) -> None:
+        """Change the lifecycle state and publish a Status at once (a state's string is accepted too)."""
+        state = msg.State(state)
         if state != self._state:
             self._state = state
             self.publish_status()

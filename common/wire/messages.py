@@ -8,16 +8,25 @@ allowed on the wire and ignored on decode, so newer senders stay readable.
 ``decode(cls, payload)`` raises :class:`MessageError` (a ``ValueError``) whose text names the field,
 the index, the value and the bound; services publish that text as the ``reason`` of an ``Error``.
 The README's message table is tested against :data:`MESSAGE_TYPES`.
+
+Fields with a fixed set of values are ``StrEnum``s: :class:`State` (Status ``state``),
+:class:`SetpointSource` (Setpoint and Source ``source``), :class:`~common.trajectory.PlanMode`
+(Plan ``mode``, defined with the planning math and re-exported here) and :class:`ClockMode` (the
+sim's ``lockstep``/``realtime``). Decoding returns the member; a member compares equal to its
+string and travels as a plain string.
 """
 
 from __future__ import annotations
 
 import math
 import time
+from enum import StrEnum
 from dataclasses import dataclass, field, fields
 from typing import Any, ClassVar, TypeVar
 
 import msgpack
+
+from common.trajectory import PlanMode
 
 SCHEMA_VERSION = 1
 MAX_PAYLOAD_BYTES = 1 << 20
@@ -31,10 +40,40 @@ rate or duration of a continuum robot comes near it); checked before any arithme
 inputs are one Error each and never an overflow."""
 MAX_TIME_S = 1e10
 """Largest sim time ``t`` (s), about 300 years."""
-SOURCES = ("trajectory", "external")
-PLAN_MODES = ("paper", "exact")
 
 T = TypeVar("T", bound="Message")
+
+
+class State(StrEnum):
+    """Lifecycle state of a service, the ``state`` of its Status."""
+
+    STARTING = "starting"
+    """Session open, not yet working (every Node starts here)."""
+    WAITING = "waiting"
+    """Working, but held up by others: the sim waiting for commands, the planner for the trajectory."""
+    RUNNING = "running"
+    DONE = "done"
+    """The planner: its last move has ended and settled; a run ends on it."""
+    HALTED = "halted"
+    """Up but refusing to act: a restarted sim, whose plant state died with the previous process."""
+    FAILED = "failed"
+    """The launcher: a process it supervises exited for good."""
+    STOPPED = "stopped"
+    """The final Status of a clean exit (a peer that stopped is not dead)."""
+
+
+class ClockMode(StrEnum):
+    """How the sim's clock runs (README, Time): ``lockstep`` or ``realtime``."""
+
+    LOCKSTEP = "lockstep"
+    REALTIME = "realtime"
+
+
+class SetpointSource(StrEnum):
+    """Which setpoint a controller follows: the ``source`` of Setpoint and Source messages."""
+
+    TRAJECTORY = "trajectory"
+    EXTERNAL = "external"
 
 
 class MessageError(ValueError):
@@ -86,12 +125,21 @@ def _int(name: str, value: Any, minimum: int | None = None, maximum: int | None 
     return value
 
 
-def _str(name: str, value: Any, choices: tuple[str, ...] | None = None) -> str:
+def _str(name: str, value: Any) -> str:
     if not isinstance(value, str):
         raise MessageError(f"{name}: expected a string, got {type(value).__name__}")
-    if choices is not None and value not in choices:
-        raise MessageError(f"{name}: {value!r} is not one of {list(choices)}")
     return value
+
+
+E = TypeVar("E", bound=StrEnum)
+
+
+def _choice(name: str, value: Any, enum: type[E]) -> E:
+    """The member of ``enum`` whose value is ``value``; the error lists the allowed values."""
+    member = enum._value2member_map_.get(_str(name, value))
+    if member is None:
+        raise MessageError(f"{name}: {value!r} is not one of {[m.value for m in enum]}")
+    return member
 
 
 @dataclass(frozen=True, slots=True)
@@ -166,6 +214,8 @@ def _plain(value: Any) -> Any:
     kind = type(value)
     if kind is float or kind is int or kind is str or value is None:
         return value  # the common case, before the general checks below
+    if isinstance(value, str):
+        return str(value)  # a StrEnum member (State, SetpointSource, ...): its plain value
     if kind is tuple and _FLOAT_ONLY.issuperset(map(type, value)):
         return list(value)
     if isinstance(value, (tuple, list)):
@@ -215,7 +265,7 @@ class Setpoint(Message):
     rho: tuple[float, float] = (0.0, 0.0)
     rho_dot: tuple[float, float] = (0.0, 0.0)
     rho_ddot: tuple[float, float] = (0.0, 0.0)
-    source: str = "trajectory"
+    source: SetpointSource = SetpointSource.TRAJECTORY
     TYPE: ClassVar[str] = "Setpoint"
 
     @classmethod
@@ -224,7 +274,7 @@ class Setpoint(Message):
             "rho": _vector("rho", m["rho"], 2),
             "rho_dot": _vector("rho_dot", m["rho_dot"], 2),
             "rho_ddot": _vector("rho_ddot", m["rho_ddot"], 2),
-            "source": _str("source", m["source"], SOURCES),
+            "source": _choice("source", m["source"], SetpointSource),
         }
 
 
@@ -284,7 +334,7 @@ class Plan(Message):
 
     t0: float = 0.0
     T: float = 0.0
-    mode: str = "paper"
+    mode: PlanMode = PlanMode.PAPER
     segments: tuple[PlanSegment, ...] = ()
     goal_seq: int = _opt(0)
     TYPE: ClassVar[str] = "Plan"
@@ -321,20 +371,20 @@ class Plan(Message):
         T_ = _finite("T", m["T"])
         if T_ < 0:
             raise MessageError(f"T: {T_} must be >= 0")
-        return {"t0": _finite("t0", m["t0"]), "T": T_, "mode": _str("mode", m["mode"], PLAN_MODES),
+        return {"t0": _finite("t0", m["t0"]), "T": T_, "mode": _choice("mode", m["mode"], PlanMode),
                 "segments": tuple(out), "goal_seq": _int("goal_seq", m.get("goal_seq", 0), 0)}
 
 
 @dataclass(frozen=True, slots=True)
 class Source(Message):
-    """Setpoint source selection for one segment: ``"trajectory"`` or ``"external"``."""
+    """Setpoint source selection for one segment (:class:`SetpointSource`)."""
 
-    source: str = "trajectory"
+    source: SetpointSource = SetpointSource.TRAJECTORY
     TYPE: ClassVar[str] = "Source"
 
     @classmethod
     def _body(cls, m):
-        return {"source": _str("source", m["source"], SOURCES)}
+        return {"source": _choice("source", m["source"], SetpointSource)}
 
     @classmethod
     def required(cls) -> tuple[str, ...]:
@@ -353,7 +403,7 @@ class Status(Message):
 
     service: str = ""
     segment: int | None = None
-    state: str = "starting"
+    state: State = State.STARTING
     rate_hz: float = 0.0
     missed: int = 0
     last_error: str = ""
@@ -369,7 +419,7 @@ class Status(Message):
         if not isinstance(detail, dict):
             raise MessageError("detail: expected a map")
         return {"service": _str("service", m["service"]), "segment": segment,
-                "state": _str("state", m["state"]), "rate_hz": _finite("rate_hz", m["rate_hz"]),
+                "state": _choice("state", m["state"], State), "rate_hz": _finite("rate_hz", m["rate_hz"]),
                 "missed": _int("missed", m["missed"], 0),
                 "last_error": _str("last_error", m["last_error"]), "detail": detail}
 

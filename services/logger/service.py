@@ -41,6 +41,7 @@ from common.runtime.scheduling import Scheduling
 from common.wire import messages as msg
 from common.wire.keys import key_kind, message_type
 from common.wire.config import Config
+from common.wire.messages import State
 from common.runtime.cli import load, service_parser
 from services.logger.blueprint import blueprint, service_style, static_entities
 from services.logger.geometry import RobotShape, robot_geometry
@@ -335,7 +336,7 @@ class Logger:
         node = self.node
         self.writer.write_static()
         self.subscribe()
-        node.set_state("running")
+        node.set_state(State.RUNNING)
         cpu0, wall0 = time.process_time(), time.monotonic()
         next_flush = wall0 + self.flush_s
         next_slow = wall0 + SLOW_FLUSH_S

@@ -21,6 +21,7 @@ from pathlib import Path
 from common.runtime.node import Node
 from common.wire.config import BusSettings
 from common.wire.config import ConfigError, default_config_path, load_config
+from common.wire.messages import ClockMode, State
 from services.tools.launcher import ProcessSpec, Supervisor, default_launch_path, load_launch
 from services.tools.recorder import Recorder
 from services.tools.summary import summarize
@@ -71,6 +72,7 @@ def run_demo(config_path: str, out: Path, lockstep: bool, seed: int | None, move
              launch_path: str, rrd: bool = True, timeout_s: float = 600.0, quiet: bool = False) -> dict:
     """Run the demo; returns the summary (also written to ``out/summary.json``)."""
     config = load_config(config_path)
+    mode = ClockMode.LOCKSTEP if lockstep else ClockMode.REALTIME
     seed = config.planner.seed if seed is None else seed
     moves = config.planner.moves if moves is None else moves
     if moves < 1:
@@ -112,16 +114,16 @@ def run_demo(config_path: str, out: Path, lockstep: bool, seed: int | None, move
             missing = sup.wait_alive(node, timeout=60.0)
             if missing:
                 raise RuntimeError(f"services not alive after 60 s: {sorted(missing)} (see {log_path})")
-            say(f"[demo] {len(specs)} services up on {endpoint} ({'lockstep' if lockstep else 'realtime'}), "
+            say(f"[demo] {len(specs)} services up on {endpoint} ({mode}), "
                 f"{moves} move(s), seed {seed}")
-            node.set_state("running")
+            node.set_state(State.RUNNING)
             deadline = time.monotonic() + timeout_s
             last_line = 0.0
             live = sys.stderr.isatty()  # one updating line on a terminal, a line every 2 s in a log
             while node.running:
                 sup.poll()
                 status = rec.latest_status("planner")
-                if status is not None and status.state == "done":
+                if status is not None and status.state == State.DONE:
                     break
                 if time.monotonic() > deadline:
                     raise RuntimeError(f"demo did not finish within {timeout_s} s (see {log_path})")
@@ -139,7 +141,7 @@ def run_demo(config_path: str, out: Path, lockstep: bool, seed: int | None, move
             missed = sim_status.missed if sim_status else 0
             processes = sup.report()
             wall = time.monotonic() - t_start
-            summary = summarize(rec, config, mode="lockstep" if lockstep else "realtime", seed=seed,
+            summary = summarize(rec, config, mode=mode, seed=seed,
                                 moves=moves, wall_time_s=wall, processes=processes, missed=missed)
             summary["missed_at"] = (sim_status.detail or {}).get("missed_at", []) if sim_status else []
     finally:

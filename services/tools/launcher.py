@@ -415,12 +415,12 @@ def main(argv: list[str], prog: str = "clarkeflow up") -> int:
             started = sup.start_ordered(node)
         except RuntimeError as e:
             sup.log(str(e))
-            node.set_state("failed")
+            node.set_state(msg.State.FAILED)
             started, failed = False, True
         if started:
             missing = sup.wait_alive(node, timeout=30.0)
             sup.log(f"not alive after 30 s: {sorted(missing)}" if missing else "all services alive")
-            node.set_state("running")
+            node.set_state(msg.State.RUNNING)
             while node.running:
                 sup.poll()
                 node.detail["processes"] = [{"name": pr.spec.name, "pid": pr.popen.pid if pr.popen else None,

@@ -25,6 +25,7 @@ import numpy as np
 
 from common.clarke import residual
 from common.wire.config import Config
+from common.wire.messages import ClockMode
 
 FINAL_WINDOW = 10
 CONSTRAINT_TOL_M = 1e-9
@@ -98,7 +99,7 @@ def synchronised(per: list[dict], plans, dt: float) -> bool:
     return plans[-1].t_end - 1e-9 <= t_end <= plans[-1].t_end + dt + 1e-9
 
 
-def summarize(rec, config: Config, *, mode: str, seed: int, moves: int, wall_time_s: float,
+def summarize(rec, config: Config, *, mode: ClockMode, seed: int, moves: int, wall_time_s: float,
               processes: list[dict], missed: int) -> dict:
     """The ``summary.json`` document (see README, "The demo")."""
     per = [segment_figures(rec, config, k) for k in range(config.K)]

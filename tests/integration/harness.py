@@ -20,6 +20,7 @@ import zenoh
 
 from common.runtime.session import zenoh_config
 from common.wire.config import BusSettings
+from common.wire.messages import State
 from common.wire.keys import Keys
 from services.tools.demo import free_port, wait_port
 from services.tools.recorder import Recorder
@@ -154,7 +155,7 @@ def wait_until(predicate, timeout: float, poll: float = 0.05, what: str = "condi
 
 def planner_done(rec: Recorder) -> bool:
     st = rec.latest_status("planner")
-    return st is not None and st.state == "done"
+    return st is not None and st.state == State.DONE
 
 
 def dump(obj) -> str:

@@ -53,7 +53,7 @@ def planner_issued(rec: Recorder) -> bool:
 
 def planner_done(rec: Recorder) -> bool:
     st = rec.latest_status("planner")
-    return st is not None and st.state == "done"
+    return st is not None and st.state == msg.State.DONE
 
 
 def start_planner_first(services: Services, rec: Recorder, planner_args: tuple[str, ...] = ("--moves", "1"),

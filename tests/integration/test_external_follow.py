@@ -47,6 +47,7 @@ import numpy as np
 
 from common.clarke import JointLayout
 from common.wire.config import load_config
+from common.wire.messages import SetpointSource
 from common.switching import GUARD_REL_TOL
 from tests.integration.harness import wait_until
 
@@ -80,7 +81,7 @@ class CommandTap:
         self._sub.undeclare()
 
 
-def put_source(session, k: int, source: str) -> None:
+def put_source(session, k: int, source: SetpointSource) -> None:
     session.put(f"clarke/demo/seg/{k}/source", msgpack.packb({"v": 1, "source": source}))
 
 
@@ -157,15 +158,15 @@ def test_robot_b_follows_injected_robot_a(services, recorder, session):
         wait_until(lambda: len(tap.get()) > 50, 60, what="the segment's control loop running")
         inject = services.start("inject", "--segment", "0", "--seconds", str(SECONDS), "--phi", str(PHI),
                                 "--period", str(PERIOD), config=CONFIG_PATH)
-        first_ext = wait_until(lambda: next((c for c in tap.get() if c["source"] == "external"), None), 30,
+        first_ext = wait_until(lambda: next((c for c in tap.get() if c["source"] == SetpointSource.EXTERNAL), None), 30,
                                what="the controller switched to external")
         t_ext0 = first_ext["stamp_ns"] * 1e-9
         wait_until(lambda: time.time() > t_ext0 + 3.0, 10, what="3 s on external")
-        put_source(session, 0, "trajectory")           # while B moves on the circle
+        put_source(session, 0, SetpointSource.TRAJECTORY)           # while B moves on the circle
         wait_until(lambda: time.time() > t_ext0 + 4.5, 10, what="1.5 s back on the trajectory")
-        put_source(session, 0, "external")             # while B is still braking toward the origin
+        put_source(session, 0, SetpointSource.EXTERNAL)             # while B is still braking toward the origin
         assert inject.wait(SECONDS + 20) == 0, services.log("inject")
-        last_traj = lambda: [c for c in tap.get() if c["source"] == "trajectory" and c["stamp_ns"] * 1e-9 > t_ext0 + 6]
+        last_traj = lambda: [c for c in tap.get() if c["source"] == SetpointSource.TRAJECTORY and c["stamp_ns"] * 1e-9 > t_ext0 + 6]
         wait_until(lambda: last_traj() and last_traj()[-1]["locked"] and len(last_traj()) > 100, 15,
                    what="the hand-over back to the trajectory completed")
     finally:
@@ -175,7 +176,7 @@ def test_robot_b_follows_injected_robot_a(services, recorder, session):
     cmds = sorted({c["seq"]: c for c in tap.get()}.values(), key=lambda c: c["seq"])
     sources = [c["source"] for c in cmds]
     switches = [i for i in range(1, len(cmds)) if sources[i] != sources[i - 1]]
-    assert [sources[i] for i in switches] == ["external", "trajectory", "external", "trajectory"], switches
+    assert [sources[i] for i in switches] == [SetpointSource.EXTERNAL, SetpointSource.TRAJECTORY] * 2, switches
 
     # --- limits through all four hand-overs (decoded desired setpoint the controller used), from the
     # first live setpoint on (before it the controller holds where the robot was first measured)
@@ -214,7 +215,7 @@ def test_robot_b_follows_injected_robot_a(services, recorder, session):
 
     # --- tracking after the last hand-over to external, on samples where the chain met its budget
     i_last_ext = switches[2]
-    lock = next((c for c in cmds[i_last_ext:] if c["locked"] and c["source"] == "external"), None)
+    lock = next((c for c in cmds[i_last_ext:] if c["locked"] and c["source"] == SetpointSource.EXTERNAL), None)
     assert lock is not None, "the limiter never locked on the external stream"
     handover_s = (lock["seq"] - cmds[i_last_ext]["seq"]) * dt  # reported; bounded in tests/test_switching.py
     window = cmds[i_last_ext:switches[3]]

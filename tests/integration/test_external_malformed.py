@@ -17,6 +17,7 @@ import numpy as np
 
 from common.clarke import JointLayout
 from common.wire.config import load_config
+from common.wire.messages import SetpointSource, State
 from common.switching import GUARD_REL_TOL
 from services.tools import inject
 from tests.integration.harness import wait_until
@@ -69,18 +70,18 @@ def test_malformed_external_input_is_rejected_and_segment_keeps_running(services
         start_segment(services)
         wait_until(lambda: len(tap.get()) > 50, 60, what="the segment's control loop running")
         wait_until(lambda: (recorder.latest_status("external", 0) or 0) and
-                   recorder.latest_status("external", 0).state == "running", 30, what="external/0 running")
+                   recorder.latest_status("external", 0).state == State.RUNNING, 30, what="external/0 running")
 
         # ---- phase 1: the README client streams; malformed messages go in between
         client = threading.Thread(target=inject.readme_client, kwargs={"endpoint": endpoint, "seconds": 5.0})
         client.start()
-        wait_until(lambda: any(c["source"] == "external" for c in tap.get()), 20, what="switched to external")
+        wait_until(lambda: any(c["source"] == SetpointSource.EXTERNAL for c in tap.get()), 20, what="switched to external")
         for _, payload, _ in MALFORMED:
             session.put(KEY, payload)
             time.sleep(0.25)
         client.join(30)
         assert not client.is_alive()
-        wait_until(lambda: tap.get()[-1]["source"] == "trajectory", 10, what="the README client switched back")
+        wait_until(lambda: tap.get()[-1]["source"] == SetpointSource.TRAJECTORY, 10, what="the README client switched back")
         wait_until(lambda: len(external_errors(recorder)) >= len(MALFORMED), 10, what="one error per malformed input")
         phase1_errors = external_errors(recorder)
         phase1_ext = ext_tap.get()
@@ -88,7 +89,7 @@ def test_malformed_external_input_is_rejected_and_segment_keeps_running(services
         # ---- phase 2: a fixed pose with two off-manifold episodes, then silence on the external source
         q_on = robot_a(0.3, 1.0)
         q_off = q_on + 1e-3  # [1, 1, 1] is normal to robot A's manifold: residual sqrt(3) mm > tolerance
-        put_source(session, 0, "external")
+        put_source(session, 0, SetpointSource.EXTERNAL)
         t0, seq = time.monotonic(), 0
         for block in ("on", "off", "on", "off", "on"):
             for _ in range(30):
@@ -103,8 +104,8 @@ def test_malformed_external_input_is_rejected_and_segment_keeps_running(services
         hold_after_s = time.monotonic() - silent_at
         n_hold = len(tap.get())
         wait_until(lambda: len(tap.get()) > n_hold + 50, 10, what="the segment running while holding")
-        put_source(session, 0, "trajectory")
-        wait_until(lambda: tap.get()[-1]["source"] == "trajectory", 10, what="back on the trajectory")
+        put_source(session, 0, SetpointSource.TRAJECTORY)
+        wait_until(lambda: tap.get()[-1]["source"] == SetpointSource.TRAJECTORY, 10, what="back on the trajectory")
     finally:
         tap.close()
         ext_tap.close()
@@ -129,7 +130,7 @@ def test_malformed_external_input_is_rejected_and_segment_keeps_running(services
     assert rep["max_joint_a"] <= config.limits.a_max * (1 + GUARD_REL_TOL)
     assert max(float(layout_b.residual(j.q)) for j in recorder.get("joints/command", 0)) <= 1e-9
     for service in ("external", "controller", "encoder"):
-        assert recorder.latest_status(service, 0).state == "running", service
+        assert recorder.latest_status(service, 0).state == State.RUNNING, service
 
     # off-manifold: projected, reported once per episode (two episodes), never silently accepted
     off_errors = [e for e in external_errors(recorder)[len(MALFORMED):]]
@@ -146,7 +147,7 @@ def test_malformed_external_input_is_rejected_and_segment_keeps_running(services
     assert episodes[0] and episodes[1], episodes
     # the hold: reported after the timeout, the setpoint came to rest and stayed there
     assert held and hold_after_s >= config.controller.external_timeout_s
-    rest = [c for c in cmds if c["source"] == "external" and c["held"]]
+    rest = [c for c in cmds if c["source"] == SetpointSource.EXTERNAL and c["held"]]
     assert rest and np.allclose([c["desired"]["rho_dot"] for c in rest[-30:]], 0.0)
     print(f"malformed: {len(MALFORMED)} errors; off-manifold episodes: {len(off_errors)}; "
           f"hold reported {hold_after_s:.2f} s after the stream stopped; limits {rep}")

@@ -26,6 +26,7 @@ import time
 
 import pytest
 
+from common.wire.messages import State
 from services.logger.read import read_recording
 
 from tests.integration.faults import DT, V_MAX, FaultRun
@@ -83,7 +84,7 @@ def test_sigkill_mid_move_restart_and_recover(endpoint, tmp_path, victim):
         proc = run.proc(victim)
         wait_until(lambda: proc.restarts == 1, 15, what=f"{victim} restarted\n{run.log_text()}")
         item = wait_until(lambda: run.status.first(
-            lambda name, st: name == victim and st.get("state") in ("running", "waiting", "done"),
+            lambda name, st: name == victim and st.get("state") in (State.RUNNING, State.WAITING, State.DONE),
             after=fault.at + 0.05), 30, what=f"{victim} running again")
         fault.recovered_s = item[0] - fault.at
         wait_until(lambda: len(run.rec.get("clock")) > ticks_before + 20, 30, what="the clock runs again")
@@ -137,7 +138,7 @@ def test_sigkill_sim_halts_safely(endpoint, tmp_path):
         ticks = {m.seq for m in run.rec.get("clock")}
         proc = run.proc("sim")
         wait_until(lambda: proc.restarts == 1, 15, what="sim restarted")
-        item = wait_until(lambda: run.status.first(lambda n, st: n == "sim" and st.get("state") == "halted",
+        item = wait_until(lambda: run.status.first(lambda n, st: n == "sim" and st.get("state") == State.HALTED,
                                                    after=fault.at), 30, what="restarted sim halted")
         fault.recovered_s = item[0] - fault.at
         assert "not resuming" in item[2]["last_error"]

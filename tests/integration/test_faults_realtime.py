@@ -149,7 +149,7 @@ def test_realtime_sigstop_controller_holds_and_resumes_rate_limited(endpoint, tm
         sent = [(m.stamp_ns, m.seq, np.asarray(m.q)) for m in run.rec.get("joints/command", SEG)]
         measured = {m.seq: np.asarray(m.q) for m in run.rec.get("joints/measured", SEG)}
         ticks = sorted((m.stamp_ns, m.seq) for m in run.rec.get("clock"))
-        assert d["mode"] == "realtime" and d.get("holding", []) == [], d
+        assert d["mode"] == msg.ClockMode.REALTIME and d.get("holding", []) == [], d
 
     # ---- the hold, by causality: u (tick s0) is the last command sent before SIGCONT, e the last tick
     u_ns, s0, u = max((c for c in sent if c[0] < cont_ns), key=lambda c: c[0])

@@ -49,12 +49,12 @@ for _k in range(K):
 
 SAMPLES = {
     msg.Tick: msg.Tick(seq=1, t=0.01, dt=0.01, lockstep=True),
-    msg.Plan: msg.Plan(seq=1, t=0.0, t0=0.0, T=1.0, mode="paper", goal_seq=1,
+    msg.Plan: msg.Plan(seq=1, t=0.0, t0=0.0, T=1.0, mode=msg.PlanMode.PAPER, goal_seq=1,
                        segments=tuple(msg.PlanSegment(start=(0.0, 0.0), goal=(0.001, 0.0), T_own=1.0)
                                       for _ in range(K))),
     msg.Clarke: msg.Clarke(seq=1, t=0.0, rho=(0.001, 0.0)),
     msg.Setpoint: msg.Setpoint(seq=1, t=0.0, rho=(0.0, 0.0), rho_dot=(0.0, 0.0), rho_ddot=(0.0, 0.0)),
-    msg.Source: msg.Source(seq=1, t=0.0, source="trajectory"),
+    msg.Source: msg.Source(seq=1, t=0.0, source=msg.SetpointSource.TRAJECTORY),
     msg.Joints: msg.Joints(seq=1, t=0.0, q=(0.0,) * CONFIG.segments[0].n),
 }
 POISON = [None, math.nan, math.inf, [math.nan], {"x": 1}]

@@ -17,6 +17,7 @@ import time
 import numpy as np
 import pytest
 
+from common.wire.messages import ClockMode
 from tests.integration.harness import wait_until
 from tests.integration.system import K, stop_and_check_all
 
@@ -64,7 +65,7 @@ def test_realtime_30s_at_100hz_with_4_segments(services, recorder, endpoint, cap
     }
     with capsys.disabled():
         print("\nrealtime 100 Hz x 4 segments:", json.dumps(report, indent=1))
-    assert sim.detail["ticks"] >= TICKS and sim.detail["mode"] == "realtime"
+    assert sim.detail["ticks"] >= TICKS and sim.detail["mode"] == ClockMode.REALTIME
     assert wall >= 0.95 * TICKS * 0.01, "the sim ticked faster than wall time"
     assert lat["n"] + sim.missed >= TICKS, "every tick is either measured or counted missed"
     assert lat["p50"] < 10.0, "the median loop latency must fit in one tick"

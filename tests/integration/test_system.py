@@ -79,7 +79,7 @@ def test_lockstep_run_checked_on_the_bus(services, recorder, session, endpoint):
     wait_until(lambda: recorder.get("plan"), RUN_TIMEOUT_S, what="the first plan")
     # keys nobody publishes in a trajectory-only run: a no-op source switch and an external stream
     for k in range(K):
-        session.put(KEYS.source(k), msg.encode(msg.Source(source="trajectory")))
+        session.put(KEYS.source(k), msg.encode(msg.Source(source=msg.SetpointSource.TRAJECTORY)))
     layout = {"psi": list(LAYOUT.psi), "d": list(LAYOUT.d)}
     for i in range(5):
         q = LAYOUT.decode([1e-3 * i, 0.0])
@@ -115,7 +115,7 @@ def test_lockstep_run_checked_on_the_bus(services, recorder, session, endpoint):
     clock = sorted({m.seq for m in recorder.get("clock")})
     assert len(clock) >= 0.99 * (clock[-1] + 1)
     sim = recorder.latest_status("sim")
-    assert sim.missed == 0 and sim.detail["mode"] == "lockstep"
+    assert sim.missed == 0 and sim.detail["mode"] == msg.ClockMode.LOCKSTEP
     print(json.dumps({"lockstep_latency_ms": sim.detail.get("latency_ms"), **figures}, indent=1))
 
 
@@ -140,7 +140,7 @@ def test_demo_summary(demo_runs):
     for field in ("ok", "mode", "segments", "n", "moves", "seed", "sim_time_s", "wall_time_s", "ticks",
                   "missed_deadlines", "v_max", "a_max", "max_constraint_residual", "processes", "per_segment"):
         assert field in s, field
-    assert (s["mode"], s["segments"], s["n"], s["moves"], s["seed"]) == ("lockstep", 4, 5, 1, CONFIG.planner.seed)
+    assert (s["mode"], s["segments"], s["n"], s["moves"], s["seed"]) == (msg.ClockMode.LOCKSTEP, 4, 5, 1, CONFIG.planner.seed)
     assert (s["v_max"], s["a_max"]) == (0.01, 0.01)
     assert s["missed_deadlines"] == 0 and s["max_constraint_residual"] <= 1e-9
     assert s["ticks"] >= 0.99 * round(s["sim_time_s"] / DT) and s["wall_time_s"] > 0
@@ -253,7 +253,7 @@ OFF_MANIFOLD_Q = [2e-3] * 5  # sum != 0: 4.5 mm from the manifold
 CLARKE = msg.Clarke(seq=INJECTED_SEQ, t=0.0, rho=(1e-3, 0.0)).to_wire()
 SETPOINT = msg.Setpoint(seq=INJECTED_SEQ, t=0.0).to_wire()
 TICK = msg.Tick(seq=INJECTED_SEQ, t=0.0, dt=0.01).to_wire()
-PLAN = msg.Plan(seq=99, t=0.0, t0=0.0, T=1.0, mode="paper", goal_seq=99,
+PLAN = msg.Plan(seq=99, t=0.0, t0=0.0, T=1.0, mode=msg.PlanMode.PAPER, goal_seq=99,
                 segments=(msg.PlanSegment((0.0, 0.0), (0.0, 0.0), 1.0),) * K).to_wire()
 GARBAGE = b"\x00\xffnot msgpack"
 SEG = 1
@@ -361,7 +361,7 @@ def test_up_runs_the_chain_and_stops_it_cleanly(services, recorder, endpoint, tm
     up = services.start("up", "--lockstep", "--launch", str(launch))
     wait_until(lambda: planner_done(recorder), RUN_TIMEOUT_S, what="planner done")
     launcher = recorder.latest_status("launcher")
-    assert launcher is not None and launcher.state == "running"
+    assert launcher is not None and launcher.state == msg.State.RUNNING
     children = {p["name"]: p["pid"] for p in launcher.detail["processes"]}
     assert set(children) == expected_services() and all(children.values()), children
     assert up.poll() is None

@@ -61,6 +61,7 @@ def ab(segments: int, n: int, ticks: int, variants: list[str], out: Path, realti
     combines patches); figures per variant."""
     from services.tools.bench.chain import run_chain
     from services.tools.bench.system import config_copy, loadavg, summary
+    from common.wire.messages import ClockMode
     cfg = config_copy(out, f"ab-{segments}x{n}", robot={"segments": segments, "n": n})
     rows = []
     for i, variant in enumerate(variants):
@@ -68,7 +69,7 @@ def ab(segments: int, n: int, ticks: int, variants: list[str], out: Path, realti
         r = run_chain(cfg, out / f"{i}-{variant}", lockstep=not realtime, max_ticks=ticks, run_timeout_s=ticks * 0.3 + 120,
                       idle_s=2.0, env={ENV: patches}, service_module="services.tools.bench.experiment")
         skip = r.warmup()
-        row = {"variant": variant, "segments": segments, "n": n, "mode": "realtime" if realtime else "lockstep",
+        row = {"variant": variant, "segments": segments, "n": n, "mode": ClockMode.REALTIME if realtime else ClockMode.LOCKSTEP,
                "cpu_ms_per_tick": r.cpu_ms_per_tick()["total"],
                "idle_cpu_percent_total": r.idle_cpu_percent.get("total"), "loadavg": loadavg()}
         if realtime:

@@ -27,7 +27,7 @@ from common.clarke import JointLayout, residual
 from common.control import ClarkeController
 from common.kinematics import backbone, segment_transform
 from common.sampling import sample_clarke
-from common.trajectory import plan
+from common.trajectory import PlanMode, plan
 
 D = 0.01                      # m, Table I
 L = 0.07                      # m
@@ -173,7 +173,7 @@ def run(quick: bool = False) -> dict:
     t = best_time(lambda: plan(starts, goals, layouts, 0.01, 0.01), mt)
     out["plan4_us"] = _us(t)
     out["plan4_per_s"] = _rate(1, t)
-    t = best_time(lambda: plan(starts, goals, layouts, 0.01, 0.01, mode="exact"), mt)
+    t = best_time(lambda: plan(starts, goals, layouts, 0.01, 0.01, mode=PlanMode.EXACT), mt)
     out["plan4_exact_us"] = _us(t)
 
     # ---- kinematics
