@@ -7,7 +7,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from common.wire.config import SCHEMA, ConfigError, default_config_path, load_config, parse_config
+from common.wire.config import (SCHEMA, ConfigError, ControllerConfig, PlannerConfig, RobotConfig,
+                                default_config_path, load_config, parse_config, table_keys)
+from common.wire.messages import PlanMode
 
 ROOT = Path(__file__).resolve().parents[1]
 DEMO = ROOT / "deploy" / "demo.toml"
@@ -30,7 +32,7 @@ def test_default_config_path_is_demo_toml():
 def test_demo_toml_holds_table_one():
     """Paper section VII / Table I and the simulation setup of the issue."""
     c = load_config(DEMO)
-    assert c.K == 4 and c.robot == "demo"
+    assert c.K == 4 and c.robot.name == "demo"
     for seg in c.segments:
         assert seg.n == 5
         assert seg.l == pytest.approx(0.07)
@@ -41,29 +43,40 @@ def test_demo_toml_holds_table_one():
     assert c.limits.v_max == 0.01 and c.limits.a_max == 0.01
     assert c.controller.kp == 10.0
     assert c.sim.dt == 0.01 and c.sim.tau == 0.2 and c.sim.noise == 1e-4
-    assert c.trajectory.mode == "paper"
+    assert c.trajectory.mode is PlanMode.PAPER
     assert c.planner.phi_max == pytest.approx(2 * math.pi / 3)
     assert c.planner.theta_max == pytest.approx(math.pi)
     assert c.planner.moves == 1
-    assert c.zenoh.connect == ["tcp/127.0.0.1:7447"]
+    assert c.zenoh.connect == ("tcp/127.0.0.1:7447",)
     bus = c.bus()
     assert bus.connect == ("tcp/127.0.0.1:7447",) and bus.robot == "demo"
 
 
 def test_empty_file_gives_the_schema_defaults():
+    """Also validates every default: parse_config checks a default like a value from the file."""
     c = parse_config({})
-    for table, spec in SCHEMA.items():
-        for key, (_typ, default, _check, _doc) in spec.items():
-            assert c.tables[table][key] == default, (table, key)
-    assert c.K == SCHEMA["robot"]["segments"][1]
+    for name, table in SCHEMA.items():
+        assert isinstance(getattr(c, name), table)
+        for f, _typ in table_keys(table):
+            assert getattr(getattr(c, name), f.name) == f.default, (name, f.name)
+    assert c.K == RobotConfig().segments
 
 
-def test_every_schema_entry_is_documented_and_its_default_valid():
-    for table, spec in SCHEMA.items():
-        for key, (typ, default, check, doc) in spec.items():
-            assert doc and isinstance(doc, str), (table, key)
-            assert isinstance(default, typ) or (typ is float and isinstance(default, int)), (table, key)
-            assert check is None or check(default), (table, key)
+def test_tables_are_typed_frozen_dataclasses():
+    c = load_config(DEMO)
+    assert isinstance(c.controller, ControllerConfig) and type(c.controller.kp) is float
+    assert type(c.planner.seed) is int and type(c.planner.uniform_area) is bool
+    assert [typ for _f, typ in table_keys(PlannerConfig)] == [float, float, int, int, float, bool]
+    with pytest.raises(AttributeError):
+        c.controller.kp = 1.0
+    with pytest.raises(AttributeError):
+        c.controller.kpp  # noqa: B018 - a typo is an error, not None
+
+
+def test_every_key_is_documented():
+    for name, table in SCHEMA.items():
+        for f, _typ in table_keys(table):
+            assert f.metadata["doc"] and isinstance(f.metadata["doc"], str), (name, f.name)
 
 
 def test_unknown_table():
@@ -89,7 +102,7 @@ def test_table_that_is_not_a_table():
     ("robot", "segments", 4.0, "expected int, got float"),
     ("robot", "n", "5", "expected int, got str"),
     ("robot", "name", 3, "expected str, got int"),
-    ("zenoh", "connect", "tcp/127.0.0.1:7447", "expected list, got str"),
+    ("zenoh", "connect", "tcp/127.0.0.1:7447", "expected a list of str, got str"),
     ("planner", "uniform_area", 1, "expected bool, got int"),
     ("planner", "seed", 1.5, "expected int, got float"),
 ])
@@ -100,16 +113,19 @@ def test_wrong_type(table, key, value, expected):
     assert f"[{table}] {key}" in text and expected in text and "x.toml" in text
 
 
-@pytest.mark.parametrize("table,key,value", [
-    ("sim", "dt", 0.0), ("sim", "dt", -0.01), ("sim", "tau", 0.0), ("sim", "noise", -1e-4),
-    ("sim", "seed", -1), ("robot", "segments", 0), ("robot", "n", 2), ("robot", "d", 0.0),
-    ("robot", "l", -0.07), ("limits", "v_max", 0.0), ("limits", "a_max", -1.0),
-    ("controller", "kp", -10.0), ("trajectory", "mode", "fast"), ("zenoh", "mode", "broker"),
-    ("planner", "phi_max", 0.0), ("planner", "moves", -1),
+@pytest.mark.parametrize("table,key,value,bound", [
+    ("sim", "dt", 0.0, "> 0"), ("sim", "dt", -0.01, "> 0"), ("sim", "tau", 0.0, "> 0"),
+    ("sim", "noise", -1e-4, ">= 0"), ("sim", "seed", -1, ">= 0"), ("robot", "segments", 0, "> 0"),
+    ("robot", "n", 2, ">= 3 (joints of a segment)"), ("robot", "d", 0.0, "> 0"), ("robot", "l", -0.07, "> 0"),
+    ("limits", "v_max", 0.0, "> 0"), ("limits", "a_max", -1.0, "> 0"), ("controller", "kp", -10.0, ">= 0"),
+    ("trajectory", "mode", "fast", "one of ['paper', 'exact']"),
+    ("zenoh", "mode", "broker", "one of ['peer', 'client', 'router']"),
+    ("planner", "phi_max", 0.0, "> 0"), ("planner", "moves", -1, ">= 0"),
 ])
-def test_impossible_value(table, key, value):
-    with pytest.raises(ConfigError, match=rf"\[{table}\] {key}: impossible value"):
-        parse_config(with_table(table, **{key: value}))
+def test_impossible_value_names_file_table_key_value_and_bound(table, key, value, bound):
+    with pytest.raises(ConfigError) as e:
+        parse_config(with_table(table, **{key: value}), "x.toml")
+    assert str(e.value) == f"x.toml: [{table}] {key}: impossible value {value!r} (must be {bound})"
 
 
 @pytest.mark.parametrize("value", [math.nan, math.inf, -math.inf])
@@ -119,9 +135,10 @@ def test_non_finite_value(value):
 
 
 def test_endpoints_must_look_like_endpoints():
-    with pytest.raises(ConfigError, match=r"\[zenoh\] connect: expected endpoints"):
-        parse_config(with_table("zenoh", connect=["127.0.0.1:7447"]))
-    with pytest.raises(ConfigError, match=r"\[zenoh\] router_listen"):
+    with pytest.raises(ConfigError, match=r"\[zenoh\] connect\[1\]: impossible value '127.0.0.1:7447' "
+                                          r"\(must be an endpoint like 'tcp/127.0.0.1:7447'\)"):
+        parse_config(with_table("zenoh", connect=["tcp/127.0.0.1:7447", "127.0.0.1:7447"]))
+    with pytest.raises(ConfigError, match=r"\[zenoh\] router_listen\[0\]: expected str, got int 7447"):
         parse_config(with_table("zenoh", router_listen=[7447]))
 
 
@@ -163,11 +180,11 @@ def test_bad_segment_index(index):
     ({"d": -0.01}, "every distance must be > 0"),
     ({"d": [0.01, 0.01, 0.0, 0.01, 0.01]}, "every distance must be > 0"),
     ({"psi": [0.0, math.pi, 0.0]}, "invalid joint layout: layout is rank-deficient"),
-    ({"psi": "0 1 2"}, "psi: expected a list of numbers"),
+    ({"psi": "0 1 2"}, "psi: expected a list of float, got str '0 1 2'"),
     ({"psi": [0.0, "1", 2.0]}, r"psi\[1\]: expected float"),
     ({"start": [0.0]}, "start: expected 2 values, got 1"),
-    ({"n": 2}, "n: impossible value 2"),
-    ({"l": 0.0}, "l: impossible value"),
+    ({"n": 2}, r"n: impossible value 2 \(must be >= 3"),
+    ({"l": 0.0}, r"l: impossible value 0.0 \(must be > 0\)"),
     ({"tendons": 5}, r"unknown key\(s\) \['tendons'\]"),
 ])
 def test_bad_segment_table(seg, expected):
@@ -200,7 +217,7 @@ def test_load_errors(tmp_path):
 def test_with_values_revalidates():
     c = load_config(DEMO)
     c2 = c.with_values(robot={"name": "other"}, sim={"seed": 3})
-    assert c2.robot == "other" and c2.sim.seed == 3 and c.sim.seed == 7
+    assert c2.robot.name == "other" and c2.sim.seed == 3 and c.sim.seed == 7
     with pytest.raises(ConfigError):
         c.with_values(sim={"dt": -1.0})
 

@@ -5,7 +5,7 @@ import re
 from pathlib import Path
 
 from common.wire import messages
-from common.wire.config import SCHEMA, SEGMENT_KEYS, reference_table
+from common.wire.config import SCHEMA, SEGMENT_KEYS, reference_table, table_keys
 from services.cli import COMMANDS
 from services.tools.launcher import DEFAULTS, ENTRY_KEYS
 
@@ -25,9 +25,9 @@ def test_config_reference_is_generated_from_the_schema():
 
 
 def test_every_config_key_is_in_the_reference_table():
-    for table, spec in SCHEMA.items():
-        for key in spec:
-            assert f"| `[{table}]` | `{key}` |" in README, f"[{table}] {key} missing from the README"
+    for name, table in SCHEMA.items():
+        for f, _typ in table_keys(table):
+            assert f"| `[{name}]` | `{f.name}` |" in README, f"[{name}] {f.name} missing from the README"
     for key in SEGMENT_KEYS:
         assert f"| `[segments.<k>]` | `{key}` |" in README, f"[segments.<k>] {key} missing"
 

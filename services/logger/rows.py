@@ -144,7 +144,7 @@ class LogModel:
     """
 
     def __init__(self, config: Config, robot: str | None = None, robot_every: int = 1) -> None:
-        self.root = robot or config.robot
+        self.root = robot or config.robot.name
         self.config = config
         self.K = config.K
         self.dt = config.sim.dt
@@ -405,7 +405,7 @@ def _matrix(values: list) -> np.ndarray | list:
 
 def entity_tree(config: Config, robot: str | None = None) -> dict[str, str]:
     """Every entity the logger writes for ``config`` (path -> what it holds); services excluded."""
-    root = robot or config.robot
+    root = robot or config.robot.name
     tree = {
         f"{root}/config": "TextDocument: Table I parameters, timing and every segment's layout (static)",
         f"{root}/clock": "Scalars [wall - sim time, s] of each Tick (0 at the first tick)",

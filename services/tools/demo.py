@@ -102,8 +102,8 @@ def run_demo(config_path: str, out: Path, lockstep: bool, seed: int | None, move
     try:
         if not wait_port(endpoint):
             raise RuntimeError(f"the router did not come up on {endpoint} (see {log_path})")
-        with Recorder(endpoint, config.robot) as rec, \
-                Node("demo", BusSettings(mode="client", connect=(endpoint,), robot=config.robot),
+        with Recorder(endpoint, config.robot.name) as rec, \
+                Node("demo", BusSettings(mode="client", connect=(endpoint,), robot=config.robot.name),
                      handle_signals=True, watch_peers=False) as node:
             try:  # the logger first (recording from tick 0), the planner until its first goals are out, the rest
                 started = sup.start_ordered(node)

@@ -184,7 +184,7 @@ def tab_blueprint(tab: str, path: Path, config_path: str | None = None, robot: s
     from services.logger.blueprint import blueprint
 
     config = load_config(config_path or default_config_path())
-    blueprint(config, robot or config.robot, active_tab=tab).save(APPLICATION_ID, path)
+    blueprint(config, robot or config.robot.name, active_tab=tab).save(APPLICATION_ID, path)
     return path
 
 
