@@ -21,7 +21,6 @@ import subprocess
 import sys
 import threading
 import time
-import tomllib
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Callable, Sequence
@@ -29,7 +28,7 @@ from typing import Callable, Sequence
 from common.wire import messages as msg
 from common.runtime.node import Node, alive_services
 from common.wire.keys import service_id
-from common.wire.config import ConfigError
+from common.wire.config import ConfigError, read_toml
 from common.runtime.cli import RESTART_ENV, load, service_parser
 
 SERVICES = ("sim", "encoder", "controller", "trajectory", "planner", "logger")
@@ -150,14 +149,8 @@ def parse_launch(raw: dict, K: int, path: str = "<launch>") -> list[ProcessSpec]
 
 
 def load_launch(path: str | Path, K: int) -> list[ProcessSpec]:
-    p = Path(path)
-    try:
-        raw = tomllib.loads(p.read_text())
-    except FileNotFoundError:
-        raise ConfigError(f"{p}: no such launch descriptor") from None
-    except tomllib.TOMLDecodeError as e:
-        raise ConfigError(f"{p}: not valid TOML: {e}") from None
-    return parse_launch(raw, K, str(p))
+    """Read and validate a launch descriptor (see :func:`parse_launch`)."""
+    return parse_launch(read_toml(path, "launch descriptor"), K, str(Path(path)))
 
 
 def _die_with_parent() -> None:

@@ -14,7 +14,6 @@ import signal
 import subprocess
 import sys
 import time
-import tomllib
 from pathlib import Path
 from typing import Any, Iterable, Sequence
 
@@ -195,12 +194,12 @@ def dump_toml(doc: dict[str, Any]) -> str:
 
 def config_copy(out_dir: Path, name: str, base: Path = DEMO_CONFIG, **tables: dict[str, Any]) -> Path:
     """Write a copy of ``base`` with some values replaced, e.g. ``robot={"segments": 8}``."""
-    doc = tomllib.loads(base.read_text())
+    from common.wire.config import load_config, read_toml
+    doc = read_toml(base)
     for t, values in tables.items():
         doc.setdefault(t, {}).update(values)
     path = out_dir / f"{name}.toml"
     path.write_text(dump_toml(doc))
-    from common.wire.config import load_config
     load_config(path)  # validate now: a bad copy fails here, not in 12 child processes
     return path
 
