@@ -35,7 +35,6 @@ from tests.integration.harness import wait_until
 DETECT_DEAD_S = 0.2
 HEARTBEAT_TIMEOUT_S = 0.5
 FREEZE_S = 1.5
-FIGURES: dict[str, dict] = {}
 _baseline: dict[str, float] = {}
 
 
@@ -49,7 +48,6 @@ def baseline(endpoint, tmp_path) -> dict[str, float]:
             run.check_recording_complete()
             d = run.sim_detail()
             _baseline.update(applied=d["max_applied_step_m"], state=d["max_state_step_m"])
-            FIGURES["fault-free"] = dict(_baseline)
     return _baseline
 
 
@@ -62,16 +60,17 @@ def check_steps(run: FaultRun, base: dict[str, float]) -> dict:
     return {"max_applied_step_m": applied, "max_state_step_m": state}
 
 
-def test_fault_free_baseline(endpoint, tmp_path):
+def test_fault_free_baseline(endpoint, tmp_path, figure):
     base = baseline(endpoint, tmp_path)
     assert 0 < base["state"] < 2 * V_MAX * DT, base
+    figure("fault-free", **base)
 
 
 KILL_VICTIMS = ["controller/2", "encoder/1", "trajectory", "planner"]
 
 
 @pytest.mark.parametrize("victim", KILL_VICTIMS)
-def test_sigkill_mid_move_restart_and_recover(endpoint, tmp_path, victim):
+def test_sigkill_mid_move_restart_and_recover(endpoint, tmp_path, victim, figure):
     base = baseline(endpoint, tmp_path)
     rrd = tmp_path / "run.rrd"
     with FaultRun(endpoint, tmp_path, rrd=rrd) as run:
@@ -95,15 +94,15 @@ def test_sigkill_mid_move_restart_and_recover(endpoint, tmp_path, victim):
         run.check_no_crash(allowed={victim})
         assert proc.exits == [-signal.SIGKILL]
     check_logger_has_every_tick(rrd, last)
-    FIGURES[f"SIGKILL {victim}"] = dict(detected_s=round(fault.detected_s, 4), by=by,
-                                        recovered_s=round(fault.recovered_s, 3), ticks=last, **steps)
+    figure(f"SIGKILL {victim}", detected_s=round(fault.detected_s, 4), by=by,
+           recovered_s=round(fault.recovered_s, 3), ticks=last, **steps)
 
 
 STOP_VICTIMS = ["controller/2", "encoder/1", "trajectory", "planner", "sim"]
 
 
 @pytest.mark.parametrize("victim", STOP_VICTIMS)
-def test_sigstop_sigcont_mid_move(endpoint, tmp_path, victim):
+def test_sigstop_sigcont_mid_move(endpoint, tmp_path, victim, figure):
     base = baseline(endpoint, tmp_path)
     with FaultRun(endpoint, tmp_path) as run:
         run.wait_mid_move(0.3)
@@ -124,11 +123,11 @@ def test_sigstop_sigcont_mid_move(endpoint, tmp_path, victim):
         steps = check_steps(run, base)
         run.check_no_crash()
         assert run.sim_detail().get("waiting_for", []) == []  # a lockstep wait was cleared again
-    FIGURES[f"SIGSTOP {victim}"] = dict(detected_s=round(fault.detected_s, 4), by=by,
-                                        resumed_s=round(fault.recovered_s, 3), ticks=last, **steps)
+    figure(f"SIGSTOP {victim}", detected_s=round(fault.detected_s, 4), by=by,
+           resumed_s=round(fault.recovered_s, 3), ticks=last, **steps)
 
 
-def test_sigkill_sim_halts_safely(endpoint, tmp_path):
+def test_sigkill_sim_halts_safely(endpoint, tmp_path, figure):
     """The one service that does not resume: a restarted sim halts and nothing moves."""
     with FaultRun(endpoint, tmp_path) as run:
         run.wait_mid_move(0.3)
@@ -149,18 +148,12 @@ def test_sigkill_sim_halts_safely(endpoint, tmp_path):
         assert len(run.rec.get("joints/command", 0)) == n_cmd
         assert all(t == sorted(ticks)[i] for i, t in enumerate(sorted(ticks)))
         run.check_no_crash(allowed={"sim"})
-    FIGURES["SIGKILL sim"] = dict(detected_s=round(fault.detected_s, 4), by=by,
-                                  halted_after_s=round(fault.recovered_s, 3), ticks=max(ticks))
+    figure("SIGKILL sim", detected_s=round(fault.detected_s, 4), by=by,
+           halted_after_s=round(fault.recovered_s, 3), ticks=max(ticks))
 
 
 def peers_frozen(status: dict) -> list[str]:
     return ((status.get("detail") or {}).get("peers") or {}).get("frozen", [])
-
-
-def test_zz_print_figures():
-    """Not a check: prints the figures of this module for the README (run with -s)."""
-    for name, fig in FIGURES.items():
-        print(f"FIGURE {name}: {fig}")
 
 
 def check_logger_has_every_tick(rrd, last_tick: int) -> None:

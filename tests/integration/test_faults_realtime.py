@@ -78,7 +78,6 @@ takes it in that tick or, arriving after the deadline, the next one; these ticks
 for 30 ms in transit (10x the median loop latency) before the model of the hold starts."""
 FLOAT_M = 1e-9
 """Float margin of the exact bounds (m): the PT1 and the noise are computed in doubles."""
-FIGURES: dict[str, dict] = {}
 _baseline: dict[str, float] = {}
 
 
@@ -94,7 +93,6 @@ def baseline(endpoint, tmp_path) -> dict[str, float]:
             _baseline.update(final_error_m=final, applied=d["max_applied_step_m"],
                              state=d["max_state_step_m"], resumes=d["resumes"], ticks=d["ticks"],
                              missed=run.status.latest("sim")["missed"])
-            FIGURES["realtime fault-free"] = dict(_baseline)
     return _baseline
 
 
@@ -118,13 +116,14 @@ def sim_status_after(run: FaultRun, after: float, pred):
     return run.status.first(lambda name, st: name == "sim" and pred(st.get("detail") or {}), after=after)
 
 
-def test_realtime_fault_free_baseline(endpoint, tmp_path):
+def test_realtime_fault_free_baseline(endpoint, tmp_path, figure):
     base = baseline(endpoint, tmp_path)
     assert 0 < base["state"] < 2 * V_MAX * DT, base
+    figure("realtime fault-free", **base)
 
 
 @pytest.mark.parametrize("freeze_s", [0.3, 0.8], ids=["below-command-timeout", "above-command-timeout"])
-def test_realtime_sigstop_controller_holds_and_resumes_rate_limited(endpoint, tmp_path, freeze_s):
+def test_realtime_sigstop_controller_holds_and_resumes_rate_limited(endpoint, tmp_path, freeze_s, figure):
     base = baseline(endpoint, tmp_path)
     with FaultRun(endpoint, tmp_path, lockstep=False) as run:
         run.wait_mid_move(0.3)
@@ -181,15 +180,10 @@ def test_realtime_sigstop_controller_holds_and_resumes_rate_limited(endpoint, tm
                     for a, b in zip(after, after[1:]) if b == a + 1)
     assert meas_step <= state_bound + 2 * NOISE + FLOAT_M, meas_step
 
-    FIGURES[f"SIGSTOP {VICTIM} {freeze_s} s"] = dict(
+    figure(
+        f"SIGSTOP {VICTIM} {freeze_s} s",
         hold_ticks=hold_ticks, model_ticks=len(hold), sim_ahead_ticks=t_u - s0, held_dev_m=round(dev, 7),
         reported=reported is not None, resumes=(resumes_before, d["resumes"]), jump_without_limiter_m=round(jump, 6),
         max_state_step_m=d["max_state_step_m"], state_bound_m=state_bound,
         max_applied_step_m=d["max_applied_step_m"], measured_step_m=round(meas_step, 7),
         final_error_m=final, ticks=d["ticks"], missed=missed)
-
-
-def test_zz_print_figures():
-    """Not a check: prints the figures of this module (run with -s)."""
-    for name, fig in FIGURES.items():
-        print(f"FIGURE {name}: {fig}")
