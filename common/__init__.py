@@ -16,6 +16,7 @@ middleware (zenoh, msgpack, rerun). Its subpackages, imported explicitly by whoe
 Dependencies point one way: math <- wire <- runtime <- services <- tools.
 """
 
+from . import actuator, clarke, control, kinematics, sampling, trajectory
 from .actuator import PT1, UniformNoise
 from .clarke import (LAYOUT_RANK_TOL, ON_MANIFOLD_TOL_M, SYMMETRY_TOL, JointLayout, residual,
                      transcode, validate_clarke, validate_joints, validate_scalar)
@@ -26,45 +27,6 @@ from .trajectory import (HEPTIC_PEAK_ACCELERATION, HEPTIC_PEAK_VELOCITY,
                          HEPTIC_TAU_PEAK_ACCELERATION, LIMIT_REL_TOL, PlanMode, PointToPoint, duration,
                          heptic, manifold_limits, max_joint_rates, plan, segment_durations)
 
-__all__ = [
-    # clarke
-    "ON_MANIFOLD_TOL_M",
-    "LAYOUT_RANK_TOL",
-    "SYMMETRY_TOL",
-    "JointLayout",
-    "transcode",
-    "residual",
-    "validate_joints",
-    "validate_clarke",
-    "validate_scalar",
-    # kinematics
-    "bending",
-    "clarke_from_bending",
-    "segment_transform",
-    "backbone",
-    "to_crvis",
-    # sampling
-    "FEASIBILITY_TOL_RAD",
-    "sample_clarke",
-    "is_feasible",
-    "feasibility_error",
-    "as_generator",
-    # trajectory
-    "HEPTIC_PEAK_VELOCITY",
-    "HEPTIC_PEAK_ACCELERATION",
-    "HEPTIC_TAU_PEAK_ACCELERATION",
-    "LIMIT_REL_TOL",
-    "PlanMode",
-    "heptic",
-    "duration",
-    "manifold_limits",
-    "PointToPoint",
-    "segment_durations",
-    "plan",
-    "max_joint_rates",
-    # control
-    "ClarkeController",
-    # actuator
-    "PT1",
-    "UniformNoise",
-]
+__all__ = [*clarke.__all__, *kinematics.__all__, *sampling.__all__, *trajectory.__all__, *control.__all__,
+           *actuator.__all__]
+"""Every module's public names (each module's ``__all__``, so a name is listed once)."""

@@ -29,3 +29,8 @@ def test_each_layer_imports_nothing_of_a_later_one():
                          check=True)
     loaded = json.loads(out.stdout)
     assert {m: bad for m, bad in loaded.items() if bad} == {}
+
+
+def test_the_math_package_exports_every_public_name_of_its_modules():
+    import common
+    assert [name for name in common.__all__ if not hasattr(common, name)] == []
