@@ -20,8 +20,8 @@ from __future__ import annotations
 
 import math
 import time
-from enum import StrEnum
 from dataclasses import dataclass, field, fields
+from enum import StrEnum
 from typing import Any, ClassVar, TypeVar
 
 import msgpack
