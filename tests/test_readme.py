@@ -47,7 +47,7 @@ def test_every_enum_and_its_values_are_in_the_enum_table():
         row = next((line for line in README.splitlines() if line.startswith(f"| `{enum.__name__}` |")), None)
         assert row is not None, f"{enum.__name__} has no row in the README's enum table"
         values = row.split("|")[3]
-        assert re.findall(r"`([a-z]+)`", values) == [m.value for m in enum], f"{enum.__name__}: {values}"
+        assert re.findall(r"`([a-z-]+)`", values) == [m.value for m in enum], f"{enum.__name__}: {values}"
 
 
 def test_every_command_and_launch_key_is_documented():

@@ -29,6 +29,7 @@ import zenoh
 
 from common.wire.config import HEARTBEAT_TIMEOUT_S
 from common.wire.messages import State
+
 EVENT_HISTORY = 256
 """Events kept in :attr:`PeerHealth.events`."""
 

@@ -49,6 +49,8 @@ class State(StrEnum):
 
     STARTING = "starting"
     """Session open, not yet working (every Node starts here)."""
+    CATCHING_UP = "catching-up"
+    """Reading the latched state (plan, goals) a late or restarted service continues from."""
     WAITING = "waiting"
     """Working, but held up by others: the sim waiting for commands, the planner for the trajectory."""
     RUNNING = "running"

@@ -1,9 +1,10 @@
 """What the logger records, as columns: decoded messages in, per-entity column batches out.
 
-Pure: numpy and the wire layer (:mod:`common.wire`: message types, key parsing, the config),
-no Rerun and no Zenoh (``tests/test_layers.py`` checks it), so it is unit-tested on synthetic messages. The logger
-feeds every decoded message to :meth:`LogModel.add` and calls :meth:`LogModel.take` every ~100 ms;
-:mod:`services.logger.service` turns each :class:`Columns` into one ``send_columns`` call.
+Pure: numpy and the wire layer (:mod:`common.wire`: message types, key parsing, the config), no
+Rerun and no Zenoh (``tests/test_layers.py`` checks it), so it is unit-tested on synthetic
+messages. The logger feeds every decoded message to :meth:`LogModel.add` and calls
+:meth:`LogModel.take` every ~100 ms; :mod:`services.logger.service` turns each :class:`Columns`
+into one ``send_columns`` call.
 
 Entity paths are relative to the recording root ``<robot>`` and mirror the key tree
 (``clarke/<robot>/seg/<k>/measured`` -> ``<robot>/seg/<k>/measured``); derived quantities are
