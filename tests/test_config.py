@@ -1,14 +1,13 @@
 """Tests for common.wire.config: deploy/demo.toml holds Table I; bad files fail with a clear ConfigError."""
 
 import math
-import tomllib
 from pathlib import Path
 
 import numpy as np
 import pytest
 
 from common.wire.config import (SCHEMA, ConfigError, ControllerConfig, PlannerConfig, RobotConfig,
-                                default_config_path, load_config, parse_config, table_keys)
+                                default_config_path, load_config, parse_config, read_toml, table_keys)
 from common.wire.messages import PlanMode
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -16,7 +15,7 @@ DEMO = ROOT / "deploy" / "demo.toml"
 
 
 def demo_raw() -> dict:
-    return tomllib.loads(DEMO.read_text())
+    return read_toml(DEMO)
 
 
 def with_table(table: str, **values) -> dict:
