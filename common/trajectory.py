@@ -26,6 +26,7 @@ trajectory is the joint-space straight line of eq. ``eq:trajectory`` and stays o
 from __future__ import annotations
 
 import math
+from enum import StrEnum
 
 import numpy as np
 
@@ -37,6 +38,7 @@ __all__ = [
     "HEPTIC_PEAK_ACCELERATION",
     "HEPTIC_TAU_PEAK_ACCELERATION",
     "LIMIT_REL_TOL",
+    "PlanMode",
     "heptic",
     "duration",
     "manifold_limits",
@@ -55,7 +57,14 @@ HEPTIC_TAU_PEAK_ACCELERATION = 0.5 - math.sqrt(5.0) / 10.0
 #: Relative tolerance with which planned trajectories respect v_max / a_max (rounding only).
 LIMIT_REL_TOL = 1e-9
 
-_MODES = ("paper", "exact")
+
+class PlanMode(StrEnum):
+    """Duration rule of :func:`plan` (see the module docstring); compares equal to its string."""
+
+    PAPER = "paper"
+    """The paper's manifold limits (eq. ``eq:kinematic_constraints_relation_vmax``), conservative."""
+    EXACT = "exact"
+    """The decoded joint step and the joint limits themselves (eq. ``eq:rho_infty``)."""
 
 
 def heptic(tau):
@@ -144,6 +153,19 @@ def _limit_factor(n) -> float:
     return math.sqrt(2.0 / n)
 
 
+def _direction_ratio(step):
+    """``||step||_inf`` (m) and ``||step||_inf / ||step||_2`` of Clarke steps, shape (..., 2) -> (...,).
+
+    The direction term of eqs. ``eq:kinematic_constraints_relation_vmax``/``_amax``; for a zero
+    step (direction undefined) the direction-independent bound ``1/sqrt 2`` (see
+    :func:`manifold_limits`).
+    """
+    norm_inf = np.max(np.abs(step), axis=-1)
+    norm_2 = np.hypot(step[..., 0], step[..., 1])
+    ratio = np.where(norm_2 > 0.0, norm_inf / np.where(norm_2 > 0.0, norm_2, 1.0), 1.0 / math.sqrt(2.0))
+    return norm_inf, ratio
+
+
 def manifold_limits(rho_bar_start, rho_bar_goal, n, v_max, a_max):
     """Kinematic limits on the manifold that keep the decoded joints within v_max and a_max.
 
@@ -190,12 +212,8 @@ def manifold_limits(rho_bar_start, rho_bar_goal, n, v_max, a_max):
     factor = _limit_factor(n)
     v_max = validate_scalar("v_max", v_max, minimum=0.0, strict=True)
     a_max = validate_scalar("a_max", a_max, minimum=0.0, strict=True)
-    step = goal - start
-    norm_inf = np.max(np.abs(step), axis=-1)
-    norm_2 = np.hypot(step[..., 0], step[..., 1])
-    ratio = np.where(norm_2 > 0.0, norm_inf / np.where(norm_2 > 0.0, norm_2, 1.0),
-                     1.0 / math.sqrt(2.0))
-    return factor * ratio * v_max, factor * ratio * a_max
+    scale = factor * _direction_ratio(goal - start)[1]
+    return scale * v_max, scale * a_max
 
 
 class PointToPoint:
@@ -311,7 +329,7 @@ def _check_plan_inputs(starts, goals, layouts):
     return s, g, layouts
 
 
-def segment_durations(starts, goals, layouts, v_max, a_max, t_user=0.0, mode="paper"):
+def segment_durations(starts, goals, layouts, v_max, a_max, t_user=0.0, mode=PlanMode.PAPER):
     """Own (unsynchronised) duration of each segment's move; see :func:`plan` for the modes.
 
     Parameters
@@ -325,7 +343,7 @@ def segment_durations(starts, goals, layouts, v_max, a_max, t_user=0.0, mode="pa
         Joint limits in m/s and m/s^2, > 0.
     t_user : float
         Minimum duration in s, >= 0.
-    mode : {"paper", "exact"}
+    mode : PlanMode or its string, "paper" or "exact"
 
     Returns
     -------
@@ -333,24 +351,22 @@ def segment_durations(starts, goals, layouts, v_max, a_max, t_user=0.0, mode="pa
         Durations in s.
     """
     s, g, layouts = _check_plan_inputs(starts, goals, layouts)
-    if mode not in _MODES:
-        raise ValueError(f"mode = {mode!r}; expected one of {_MODES}")
+    modes = tuple(m.value for m in PlanMode)
+    if mode not in modes:
+        raise ValueError(f"mode = {mode!r}; expected one of {modes}")
     v_max = validate_scalar("v_max", v_max, minimum=0.0, strict=True)
     a_max = validate_scalar("a_max", a_max, minimum=0.0, strict=True)
     step = g - s
-    if mode == "paper":
-        factor = np.array([1.0 / layout.decoder_norm for layout in layouts])
-        norm_inf = np.max(np.abs(step), axis=-1)
-        norm_2 = np.hypot(step[:, 0], step[:, 1])
-        ratio = np.where(norm_2 > 0.0, norm_inf / np.where(norm_2 > 0.0, norm_2, 1.0),
-                         1.0 / math.sqrt(2.0))
-        return duration(norm_inf, factor * ratio * v_max, factor * ratio * a_max, t_user)
+    if mode == PlanMode.PAPER:
+        norm_inf, ratio = _direction_ratio(step)
+        scale = np.array([_limit_factor(layout) for layout in layouts]) * ratio
+        return duration(norm_inf, scale * v_max, scale * a_max, t_user)
     delta = np.array([np.max(np.abs(step[k].dot(layout.decoder.T)))
                       for k, layout in enumerate(layouts)])
     return duration(delta, v_max, a_max, t_user)
 
 
-def plan(starts, goals, layouts, v_max, a_max, t_user=0.0, mode="paper", t0=0.0):
+def plan(starts, goals, layouts, v_max, a_max, t_user=0.0, mode=PlanMode.PAPER, t0=0.0):
     """Synchronised heptic trajectories on the manifold for the K segments of a robot.
 
     Each segment's own duration comes from :func:`segment_durations` (``"paper"``: the paper's
@@ -370,7 +386,7 @@ def plan(starts, goals, layouts, v_max, a_max, t_user=0.0, mode="paper", t0=0.0)
         Joint velocity (m/s) and acceleration (m/s^2) limits, > 0.
     t_user : float
         Minimum duration in s, >= 0.
-    mode : {"paper", "exact"}
+    mode : PlanMode or its string, "paper" or "exact"
         Duration rule, see the module docstring.
     t0 : float
         Start time of the trajectories in s.

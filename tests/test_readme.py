@@ -5,7 +5,7 @@ import re
 from pathlib import Path
 
 from common.wire import messages
-from common.wire.config import SCHEMA, SEGMENT_KEYS, reference_table
+from common.wire.config import SCHEMA, SEGMENT_KEYS, reference_table, table_keys
 from services.cli import COMMANDS
 from services.tools.launcher import DEFAULTS, ENTRY_KEYS
 
@@ -25,9 +25,9 @@ def test_config_reference_is_generated_from_the_schema():
 
 
 def test_every_config_key_is_in_the_reference_table():
-    for table, spec in SCHEMA.items():
-        for key in spec:
-            assert f"| `[{table}]` | `{key}` |" in README, f"[{table}] {key} missing from the README"
+    for name, table in SCHEMA.items():
+        for f, _typ in table_keys(table):
+            assert f"| `[{name}]` | `{f.name}` |" in README, f"[{name}] {f.name} missing from the README"
     for key in SEGMENT_KEYS:
         assert f"| `[segments.<k>]` | `{key}` |" in README, f"[segments.<k>] {key} missing"
 
@@ -40,6 +40,14 @@ def test_every_message_type_and_field_is_in_the_message_table():
         for f in dataclasses.fields(cls):
             if f.name not in header:
                 assert f"`{f.name}" in row, f"{name}.{f.name} is not documented"
+
+
+def test_every_enum_and_its_values_are_in_the_enum_table():
+    for enum in (messages.State, messages.SetpointSource, messages.PlanMode, messages.ClockMode):
+        row = next((line for line in README.splitlines() if line.startswith(f"| `{enum.__name__}` |")), None)
+        assert row is not None, f"{enum.__name__} has no row in the README's enum table"
+        values = row.split("|")[3]
+        assert re.findall(r"`([a-z-]+)`", values) == [m.value for m in enum], f"{enum.__name__}: {values}"
 
 
 def test_every_command_and_launch_key_is_documented():

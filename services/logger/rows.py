@@ -1,8 +1,10 @@
 """What the logger records, as columns: decoded messages in, per-entity column batches out.
 
-Pure (numpy only: no Rerun, no Zenoh), so it is unit-tested on synthetic messages. The logger
-feeds every decoded message to :meth:`LogModel.add` and calls :meth:`LogModel.take` every ~100 ms;
-:mod:`services.logger.service` turns each :class:`Columns` into one ``send_columns`` call.
+Pure: numpy and the wire layer (:mod:`common.wire`: message types, key parsing, the config), no
+Rerun and no Zenoh (``tests/test_layers.py`` checks it), so it is unit-tested on synthetic
+messages. The logger feeds every decoded message to :meth:`LogModel.add` and calls
+:meth:`LogModel.take` every ~100 ms; :mod:`services.logger.service` turns each :class:`Columns`
+into one ``send_columns`` call.
 
 Entity paths are relative to the recording root ``<robot>`` and mirror the key tree
 (``clarke/<robot>/seg/<k>/measured`` -> ``<robot>/seg/<k>/measured``); derived quantities are
@@ -143,7 +145,7 @@ class LogModel:
     """
 
     def __init__(self, config: Config, robot: str | None = None, robot_every: int = 1) -> None:
-        self.root = robot or config.robot
+        self.root = robot or config.robot.name
         self.config = config
         self.K = config.K
         self.dt = config.sim.dt
@@ -404,7 +406,7 @@ def _matrix(values: list) -> np.ndarray | list:
 
 def entity_tree(config: Config, robot: str | None = None) -> dict[str, str]:
     """Every entity the logger writes for ``config`` (path -> what it holds); services excluded."""
-    root = robot or config.robot
+    root = robot or config.robot.name
     tree = {
         f"{root}/config": "TextDocument: Table I parameters, timing and every segment's layout (static)",
         f"{root}/clock": "Scalars [wall - sim time, s] of each Tick (0 at the first tick)",

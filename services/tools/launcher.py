@@ -21,7 +21,6 @@ import subprocess
 import sys
 import threading
 import time
-import tomllib
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Callable, Sequence
@@ -29,15 +28,13 @@ from typing import Callable, Sequence
 from common.wire import messages as msg
 from common.runtime.node import Node, alive_services
 from common.wire.keys import service_id
-from common.wire.config import ConfigError
-from common.runtime.cli import load, service_parser
+from common.wire.config import ConfigError, read_toml
+from common.runtime.cli import RESTART_ENV, load, service_parser
 
 SERVICES = ("sim", "encoder", "controller", "trajectory", "planner", "logger")
 PER_SEGMENT = ("encoder", "controller")
 RESTART_POLICIES = ("never", "on-failure", "always")
 STOP_GRACE_S = 5.0
-RESTART_ENV = "CLARKEFLOW_RESTART"
-"""Environment variable every started process gets: its restart count (0 = first start)."""
 MAX_BACKOFF_S = 8.0
 DEFAULTS = {"host": "local", "restart": "on-failure", "max_restarts": 5, "backoff_s": 0.5, "connect": []}
 ENTRY_KEYS = {"name", "segments", "args", "external", *DEFAULTS}
@@ -152,14 +149,8 @@ def parse_launch(raw: dict, K: int, path: str = "<launch>") -> list[ProcessSpec]
 
 
 def load_launch(path: str | Path, K: int) -> list[ProcessSpec]:
-    p = Path(path)
-    try:
-        raw = tomllib.loads(p.read_text())
-    except FileNotFoundError:
-        raise ConfigError(f"{p}: no such launch descriptor") from None
-    except tomllib.TOMLDecodeError as e:
-        raise ConfigError(f"{p}: not valid TOML: {e}") from None
-    return parse_launch(raw, K, str(p))
+    """Read and validate a launch descriptor (see :func:`parse_launch`)."""
+    return parse_launch(read_toml(path, "launch descriptor"), K, str(Path(path)))
 
 
 def _die_with_parent() -> None:
@@ -417,12 +408,12 @@ def main(argv: list[str], prog: str = "clarkeflow up") -> int:
             started = sup.start_ordered(node)
         except RuntimeError as e:
             sup.log(str(e))
-            node.set_state("failed")
+            node.set_state(msg.State.FAILED)
             started, failed = False, True
         if started:
             missing = sup.wait_alive(node, timeout=30.0)
             sup.log(f"not alive after 30 s: {sorted(missing)}" if missing else "all services alive")
-            node.set_state("running")
+            node.set_state(msg.State.RUNNING)
             while node.running:
                 sup.poll()
                 node.detail["processes"] = [{"name": pr.spec.name, "pid": pr.popen.pid if pr.popen else None,
