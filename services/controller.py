@@ -89,7 +89,7 @@ class ControllerCore:
         self.stale_s = c.stale_s
         self.external_timeout_s = c.external_timeout_s
         self.external_extrapolate_s = c.external_extrapolate_s
-        self.source = "trajectory"
+        self.source = msg.SetpointSource.TRAJECTORY
         self.setpoints: dict[int, msg.Setpoint] = {}
         self.newest: msg.Setpoint | None = None
         self.external: msg.Setpoint | None = None
@@ -114,7 +114,7 @@ class ControllerCore:
         self.external = sp
         self.external_at = now
 
-    def set_source(self, source: str) -> bool:
+    def set_source(self, source: msg.SetpointSource) -> bool:
         """Select the setpoint source; starts a rate-limited hand-over. True if it changed."""
         if source == self.source:
             return False
@@ -126,7 +126,7 @@ class ControllerCore:
 
     def ready(self, tick: int) -> bool:
         """True when the setpoint for ``tick`` is known (always true on the external source)."""
-        return self.source == "external" or tick in self.setpoints
+        return self.source == msg.SetpointSource.EXTERNAL or tick in self.setpoints
 
     # ---- selection
     def _hold(self, reason: str) -> Desired:
@@ -143,7 +143,7 @@ class ControllerCore:
 
     def desired(self, tick: int, t: float, now: float) -> Desired:
         """The target of the selected source at tick ``tick`` / sim time ``t`` / wall ``now``."""
-        if self.source == "external":
+        if self.source == msg.SetpointSource.EXTERNAL:
             sp = self.external
             if sp is None:
                 return self._hold("no external setpoint yet")
@@ -176,7 +176,7 @@ class ControllerCore:
                 self.limiter.start(self.switch_time_s)
         target = self.desired(tick, t, now)
         if not target.held and self._adopt:
-            if self.source == "trajectory":  # a (re)started controller joins the planned motion unchanged
+            if self.source == msg.SetpointSource.TRAJECTORY:  # a (re)started controller joins the planned motion unchanged
                 self.limiter.reset(target.rho, target.rho_dot)
             self._adopt = False
         pos, vel, acc = self.limiter.step(target.rho, target.rho_dot, target.rho_ddot)
@@ -286,7 +286,7 @@ class ControllerService:
         node = self.node
         node.detail.update(self.core.status_detail(time.monotonic()))
         node.ready()
-        node.set_state("running")
+        node.set_state(msg.State.RUNNING)
         while node.running:
             wait_on, timeout = None, IDLE_S
             if self.pending is not None:

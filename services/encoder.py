@@ -63,7 +63,7 @@ def run(node: Node, layout: JointLayout, k: int) -> None:
     node.subscribe(keys.clock, msg.Tick, lambda tick, key: node.clock_mode(tick.lockstep), depth=1)
     node.subscribe(keys.joints_measured(k), msg.Joints, on_joints, trigger=True)
     node.ready()
-    node.set_state("running")
+    node.set_state(msg.State.RUNNING)
     while node.running:
         node.spin()
 

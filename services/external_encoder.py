@@ -43,6 +43,7 @@ from typing import Any
 
 import numpy as np
 
+from common.sampling import feasibility_error
 from common.wire import messages as msg
 from common.runtime.node import Node
 from common.runtime.scheduling import Scheduling
@@ -247,10 +248,9 @@ class ExternalEncoderCore:
         self.off_manifold = projected
         scale = self.layout_b.d_ref / layout_a.d_ref
         rho = layout_a.encode(q) * scale
-        phi = math.hypot(rho[0], rho[1]) / self.layout_b.d_ref
-        if phi > self.phi_max * (1.0 + 1e-9):
-            return self._reject(out, joints.seq, f"q: bending angle phi = {phi:.4f} rad exceeds [external] phi_max = "
-                                     f"{self.phi_max:.4f} rad")
+        why = feasibility_error(rho, self.layout_b.d_ref, self.phi_max)
+        if why:
+            return self._reject(out, joints.seq, f"q: {why} ([external] phi_max)")
         if new_stream:
             self.estimator.reset()
             out.note(f"new external stream (seq {joints.seq} after {self.last_seq}, t {joints.t:g} s "
@@ -264,7 +264,7 @@ class ExternalEncoderCore:
         self.accepted += 1
         return out.put("external/setpoint",
                        msg.Setpoint(seq=self.out_seq, t=float(t_clock), stamp_ns=int(stamp_ns), rho=msg.vec2(rho),
-                                    rho_dot=msg.vec2(v), rho_ddot=msg.vec2(a), source="external"),
+                                    rho_dot=msg.vec2(v), rho_ddot=msg.vec2(a), source=msg.SetpointSource.EXTERNAL),
                        {"input_seq": joints.seq, "input_t": joints.t, "input_stamp_ns": joints.stamp_ns,
                         "projected": projected})
 
@@ -299,7 +299,7 @@ def run(node: Node, core: ExternalEncoderCore, k: int) -> None:
     node.subscribe(keys.joints_external(k), msg.Joints, on_joints, depth=64, trigger=True)
     node.detail.update(core.detail())
     node.ready()
-    node.set_state("running")
+    node.set_state(msg.State.RUNNING)
     while node.running:
         node.spin()
         if newest:

@@ -115,10 +115,10 @@ def run(node: Node, config: Config, seed: int, moves: int) -> None:
     node.subscribe(keys.goal("*"), msg.Clarke, on_goal, depth=4 * core.K, latched=True)
     node.subscribe(keys.plan, msg.Plan, on_plan, depth=4, latched=True, trigger=True)
     node.subscribe(keys.clock, msg.Tick, on_tick, depth=1)
-    node.set_state("catching-up")
+    node.set_state(msg.State.CATCHING_UP)
     node.wait_latched()
     node.ready()
-    node.set_state("waiting")
+    node.set_state(msg.State.WAITING)
     while node.running:
         node.spin()
         t = clock[0] if clock else None
@@ -129,11 +129,11 @@ def run(node: Node, config: Config, seed: int, moves: int) -> None:
             for k, (pub, rho) in enumerate(zip(goal_pubs, core.goals(move))):
                 pub.put(msg.Clarke(seq=move, t=start, stamp_ns=stamp, rho=msg.vec2(rho)))
             core.saw_goal(move)
-            node.set_state("running")
+            node.set_state(msg.State.RUNNING)
             node.log(f"move {move}{'/' + str(moves) if moves else ''}: goals issued at t = "
                      f"{t if t is not None else 0.0:.2f} s, to start at t = {start:.2f} s")
         elif core.done(t):
-            node.set_state("done")
+            node.set_state(msg.State.DONE)
 
 
 def main(argv: list[str], prog: str = "clarkeflow planner") -> int:

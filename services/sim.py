@@ -54,7 +54,7 @@ from common.runtime.node import Node, alive_services
 from common.runtime.scheduling import Scheduling
 from common.clarke import residual
 from common.wire.config import Config
-from common.runtime.cli import load, service_parser
+from common.runtime.cli import RESTART_ENV, load, service_parser
 
 COMMAND_RESIDUAL_TOL_M = 1e-9
 """A joint command farther than this (m, Euclidean) from its segment's manifold is rejected."""
@@ -63,9 +63,6 @@ LATENCY_SAMPLES = 100_000
 
 MISSED_AT_KEPT = 20
 """Status ``detail["missed_at"]`` lists the [tick, segment] of the first this many missed deadlines."""
-
-RESTART_ENV = "CLARKEFLOW_RESTART"
-"""Set by the launcher to the restart count of the process it starts (0 or unset: first start)."""
 
 
 def on_time(arrival: float, deadline: float) -> bool:
@@ -303,7 +300,7 @@ class Sim:
     # ---- loops
     def wait_for_controllers(self) -> bool:
         wanted = {f"controller/{k}" for k in range(self.K)}
-        self.node.set_state("waiting")
+        self.node.set_state(msg.State.WAITING)
         while self.node.running:
             if wanted <= alive_services(self.node.session, self.node.keys, timeout=0.5):
                 return True
@@ -403,14 +400,14 @@ class Sim:
                    "not resuming, restart the run")
             self.node.set_last_error(why)
             self.node.log(why)
-            self.node.set_state("halted")
+            self.node.set_state(msg.State.HALTED)
             self.node.stop_event.wait()
             return
         if not self.wait_for_controllers():
             return
         self.node.clock_mode(self.lockstep)
         self.node.ready()
-        self.node.set_state("running")
+        self.node.set_state(msg.State.RUNNING)
         (self.run_lockstep if self.lockstep else self.run_realtime)()
         self.update_detail()
         self.latency_detail()
@@ -426,7 +423,7 @@ def main(argv: list[str], prog: str = "clarkeflow sim") -> int:
     args, config, settings = load(p, argv)
     with Node("sim", settings, watch_peers=("controller/*", "encoder/*"),
               scheduling=Scheduling.from_config(config, "chain")) as node:
-        node.detail["mode"] = "lockstep" if args.lockstep else "realtime"
+        node.detail["mode"] = msg.ClockMode.LOCKSTEP if args.lockstep else msg.ClockMode.REALTIME
         Sim(node, config, args.lockstep, args.max_ticks).run()
         while node.running and args.max_ticks:
             node.stop_event.wait(0.1)  # keep serving status until stopped

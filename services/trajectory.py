@@ -16,19 +16,16 @@ not jump and the move still ends at its goal.
 
 from __future__ import annotations
 
-import math
-
 import numpy as np
 
 from common.wire import messages as msg
 from common.runtime.node import Node
 from common.runtime.scheduling import Scheduling
 from common.wire.config import Config
+from common.sampling import feasibility_error
 from common.trajectory import PointToPoint, plan, segment_durations
 from common.runtime.cli import load, service_parser
 
-GOAL_TOL = 1e-9
-"""Relative slack when checking a goal against phi_max and theta_max."""
 MAX_GOAL_SETS_AHEAD = 1000
 """A goal set this far ahead of the last planned one is implausible (a planner counts up by one):
 rejected, so one absurd seq cannot make every real goal set after it look stale."""
@@ -40,13 +37,8 @@ START_TOL_S = 1e-9
 
 def goal_error(rho: tuple[float, float], d_ref: float, phi_max: float, theta_max: float) -> str | None:
     """Why a goal lies outside the sampled workspace (|rho| <= d phi_max, |theta| <= theta_max), or None."""
-    phi = math.hypot(*rho) / d_ref
-    if phi > phi_max * (1 + GOAL_TOL):
-        return f"rho: bending angle phi = {phi:.4f} rad exceeds phi_max = {phi_max:.4f} rad"
-    theta = math.atan2(rho[1], rho[0])
-    if phi > 0 and abs(theta) > theta_max * (1 + GOAL_TOL):
-        return f"rho: bending plane theta = {theta:.4f} rad outside [-{theta_max:.4f}, {theta_max:.4f}] rad"
-    return None
+    why = feasibility_error(rho, d_ref, phi_max, theta_max)
+    return f"rho: {why}" if why else None
 
 
 class TrajectoryCore:
@@ -192,10 +184,10 @@ def run(node: Node, config: Config) -> None:
     node.subscribe(keys.plan, msg.Plan, on_plan, depth=4, latched=True)
     node.subscribe(keys.goal("*"), msg.Clarke, on_goal, depth=4 * core.K, latched=True)
     node.subscribe(keys.clock, msg.Tick, on_tick, depth=8, trigger=True)
-    node.set_state("catching-up")
+    node.set_state(msg.State.CATCHING_UP)
     node.wait_latched()
     node.ready()
-    node.set_state("running")
+    node.set_state(msg.State.RUNNING)
     while node.running:
         node.spin()
 

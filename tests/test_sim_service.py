@@ -271,10 +271,11 @@ def test_realtime_a_late_command_in_an_on_time_batch_is_a_miss_applied_next_tick
 
 
 def test_run_realtime_counts_late_arrivals_as_missed():
-    """The real loop (wall time, 3 ticks of 10 ms) with a scripted input: on tick 1 segment 3's
-    command is in the batch but stamped after the deadline."""
+    """The real loop (wall time, 3 ticks of 0.25 s, long enough that a loaded machine does not
+    make it skip one) with a scripted input: on tick 1 segment 3's command is in the batch but
+    stamped after the deadline."""
     node = FakeNode()
-    s = Sim(node, CONFIG, lockstep=False, max_ticks=3)
+    s = Sim(node, CONFIG.with_values(sim={"dt": 0.25}), lockstep=False, max_ticks=3)
     q = LAYOUT.decode([1e-3, 0.0])
     served, applied_seq = set(), []
 

@@ -8,7 +8,8 @@ import pytest
 
 from common.wire import messages as msg
 from common.wire.config import load_config
-from services.trajectory import GOAL_TOL, TrajectoryCore, goal_error
+from common.sampling import FEASIBILITY_TOL_RAD
+from services.trajectory import TrajectoryCore, goal_error
 
 ROOT = Path(__file__).resolve().parents[1]
 CONFIG = load_config(ROOT / "deploy" / "demo.toml")
@@ -31,7 +32,7 @@ GOALS = np.array([[0.01, 0.0], [0.0, -0.015], [-0.005, 0.005], [0.002, 0.001]])
 # ---------------------------------------------------------------- goal_error
 
 @pytest.mark.parametrize("rho", [(0.0, 0.0), (D * PHI_MAX, 0.0), (0.0, -D * PHI_MAX), (-D * PHI_MAX, 0.0),
-                                 (D * PHI_MAX * (1 + GOAL_TOL / 2), 0.0), (1e-4, -1e-4)])
+                                 (D * (PHI_MAX + FEASIBILITY_TOL_RAD / 2), 0.0), (1e-4, -1e-4)])
 def test_goal_error_accepts_the_workspace(rho):
     assert goal_error(rho, D, PHI_MAX, math.pi) is None
 
