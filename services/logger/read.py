@@ -5,7 +5,9 @@
 >>> ticks, t, strips = rec.column("demo/robot/measured/backbone", "LineStrips3D:strips")  # doctest: +SKIP
 
 Rows of an entity are merged over its chunks and sorted by ``tick``; ``t`` is the ``sim_time``
-timeline in seconds. Works on files without a footer too (a logger that was killed).
+timeline in seconds. Works on files without a footer too (a logger that was killed). A recording
+rotated into numbered parts (``out/run.rrd``, ``out/run.1.rrd``, ...: :mod:`services.logger.parts`)
+is read as one from the path of its first part.
 """
 
 from __future__ import annotations
@@ -21,9 +23,12 @@ import pyarrow as pa
 
 @dataclass
 class Recording:
+    """The chunks of a recording (every part), by entity; ``recording_ids`` are the distinct ids in part order."""
+
     path: str
     recording_ids: list[str]
     blueprints: int
+    parts: list[str] = field(default_factory=list)
     temporal: dict[str, list[Any]] = field(default_factory=dict)   # entity -> chunks
     static: dict[str, list[Any]] = field(default_factory=dict)
 
@@ -71,14 +76,21 @@ class Recording:
         return {n for c in self.temporal.get(entity.strip("/"), []) for n in c.timeline_names}
 
 
-def read_recording(path: str | Path) -> Recording:
+def read_recording(path: str | Path, parts: bool = True) -> Recording:
+    """Read the recording at ``path``; with ``parts``, also its numbered parts (``<stem>.<n>.rrd``)."""
     from rerun.chunk import RrdReader
 
+    from services.logger.parts import existing_parts
+
+    files = (existing_parts(Path(path)) or [Path(path)]) if parts else [Path(path)]
+    rec = Recording(str(path), [], 0, [str(f) for f in files])
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")  # "no footer" on files of a killed logger
-        reader = RrdReader(str(path))
-        rec = Recording(str(path), [r.recording_id for r in reader.recordings()], len(reader.blueprints()))
-        for c in reader.stream().to_chunks():
-            target = rec.static if c.is_static else rec.temporal
-            target.setdefault(c.entity_path.lstrip("/"), []).append(c)
+        for f in files:
+            reader = RrdReader(str(f))
+            rec.recording_ids += [r.recording_id for r in reader.recordings() if r.recording_id not in rec.recording_ids]
+            rec.blueprints += len(reader.blueprints())
+            for c in reader.stream().to_chunks():
+                target = rec.static if c.is_static else rec.temporal
+                target.setdefault(c.entity_path.lstrip("/"), []).append(c)
     return rec

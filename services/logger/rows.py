@@ -57,6 +57,15 @@ class Columns:
     def __len__(self) -> int:
         return len(self.ticks)
 
+    def after(self, floor: int) -> "Columns":
+        """The rows whose tick is above ``floor`` (a restarted logger skips what its predecessor wrote)."""
+        keep = self.ticks > floor
+        if keep.all():
+            return self
+        index = np.flatnonzero(keep)
+        data = {name: (v[keep] if isinstance(v, np.ndarray) else [v[i] for i in index]) for name, v in self.data.items()}
+        return Columns(self.entity, self.kind, self.ticks[keep], self.times[keep], data)
+
 
 @dataclass
 class _Buf:

@@ -3,16 +3,21 @@
 Subscribes to ``clarke/<robot>/**`` and the ``@status``/``@errors`` spaces (``**`` does not match
 ``@`` chunks), decodes every message (a bad one is rejected on ``@errors`` like in every service),
 buffers rows per entity (:mod:`services.logger.rows`) and sends them with ``send_columns`` every
-``--flush-s`` (0.1 s with a viewer attached, 0.5 s when only writing a file; low-rate entities
-every 1 s), on the ``tick`` (sequence) and ``sim_time`` (duration) timelines taken from the
-messages, never from the logger's clock. The robot is drawn in 3D for every tick
-(:mod:`services.logger.geometry`); the viewer layout is built in code
-(:mod:`services.logger.blueprint`); :mod:`services.logger.read` reads a recording back.
+``--flush-s`` (0.1 s with a viewer attached; 10 s when only writing a file: fewer, fuller chunks
+make a file half the size, and the footer's per-chunk index, which the file sink keeps in memory,
+grows 15x slower; low-rate entities every 1 s), on the ``tick`` (sequence) and ``sim_time``
+(duration) timelines taken from the messages, never from the logger's clock. The robot is drawn
+in 3D on every ``--robot-every``-th tick (:mod:`services.logger.geometry`); the viewer layout is
+built in code (:mod:`services.logger.blueprint`); :mod:`services.logger.read` reads a recording back.
 
 Sinks (any combination; none given, or only an unreachable viewer = ``--rrd out/run.rrd``):
 
-- ``--rrd PATH``: an ``.rrd`` file, written as it goes (flushed every second, so it stays readable
-  if the logger is killed) and closed with a footer on SIGINT/SIGTERM (``rerun rrd verify`` passes).
+- ``--rrd PATH``: an ``.rrd`` file, written as it goes and closed with a footer on SIGINT/SIGTERM
+  (``rerun rrd verify`` passes). What reached the logger since the last file flush is in a journal
+  (:mod:`services.logger.parts`), so a killed logger loses nothing it received: restarted by
+  ``clarkeflow up``, it finalises the killed logger's file, replays the journal and writes on into
+  the next numbered part under the same recording id. ``--rrd-max-mb`` / ``--rrd-rotate-s`` start
+  a new part by size or age (file-only recordings).
 - ``--serve-web``: hosts a gRPC server and the web viewer on 127.0.0.1 (``--bind`` to change);
   prints the URL to open.
 - ``--connect-viewer [URL]``: streams to a running viewer (``rerun``); skipped with a warning if
@@ -36,14 +41,13 @@ import rerun as rr
 import rerun.components as rrc
 import zenoh
 
-from common.runtime.node import Node
-from common.runtime.scheduling import Scheduling
-from common.wire import messages as msg
+from common.runtime.node import Event, INBOX_DEPTH, Node
 from common.wire.keys import key_kind, message_type
 from common.wire.config import Config
 from common.runtime.cli import load, service_parser
 from services.logger.blueprint import blueprint, service_style, static_entities
 from services.logger.geometry import RobotShape, robot_geometry
+from services.logger.parts import RESTART_ENV, Journal, Recovered, clean, journal_path, part_path, recover
 from services.logger.rows import Columns, LogModel
 
 APPLICATION_ID = "clarkeflow"
@@ -51,17 +55,30 @@ DEFAULT_RRD = "out/run.rrd"
 DEFAULT_VIEWER_URL = "rerun+http://127.0.0.1:9876/proxy"
 FLUSH_S = 0.1
 """Send buffered columns this often (s) when a viewer is attached (--serve-web, --connect-viewer)."""
-FLUSH_FILE_S = 0.5
-"""... and this often when only writing a file: 5x fewer, fuller chunks (a smaller file that loads
-faster; each chunk carries ~1.5 kB of schema). A killed logger loses at most this plus SINK_FLUSH_S."""
+FLUSH_FILE_S = 10.0
+"""... and this often when only writing a file. Every flush writes one chunk per entity (~70), and
+each chunk costs schema bytes in the file and an index entry that the file sink keeps in memory
+until the footer is written: flushing every 10 s instead of every 0.5 s halves the file and makes
+the logger's memory flat (measured: README "Viewing a run in Rerun"). The journal covers the rows
+not yet flushed."""
 SLOW_FLUSH_S = 1.0
-"""Low-rate entities (status, missed deadlines, errors, plan, goals) are sent this often."""
-SINK_FLUSH_S = 1.0
+"""Low-rate entities (status, missed deadlines, errors, plan, goals) are sent this often; the sinks
+are flushed (and the journal emptied) after each such send."""
 CHANNEL = 1 << 17
 """Samples each subscription's FIFO channel holds: the logger must not drop a burst (lockstep runs
 ~6x real time, ~13 k messages/s for 4 segments)."""
-IDLE_S = 0.004
-"""Sleep between polls of the channels when they are empty."""
+IDLE_S = 0.02
+"""Sleep between polls of the channels when they are empty: the FIFO channels buffer meanwhile, so
+one poll takes ~40 samples at 100 Hz x 4 segments (fewer wake-ups); a SIGKILL loses at most what
+arrived during one such sleep (not yet in the journal)."""
+REPORT_S = 1.0
+"""The logger's own counters (messages, rows, CPU) go on its Status this often."""
+ROBOT_EVERY = 5
+"""Default ``--robot-every``: the 3D robot at 20 Hz (dt 10 ms); it is ~60 % of the bytes at every tick."""
+RRD_MAX_MB = 100.0
+"""Default ``--rrd-max-mb``: a part this large is closed and the next one started."""
+KEY_CACHE = 4096
+"""Keys whose (kind, message type) is remembered (bounded: garbage keys must not grow memory)."""
 
 
 # ---------------------------------------------------------------------------------- writer
@@ -110,10 +127,15 @@ class RerunWriter:
         self.shape = shape or RobotShape.from_config(config)
         self._styled: set[str] = set()
         self._indexes: dict[bytes, list] = {}
+        self.floors: dict[str, int] = {}
+        """entity -> newest tick a killed predecessor wrote: rows at or before it are not written again."""
         self.rows = 0
         self.calls = 0
 
     def write_static(self) -> None:
+        """The static entities (and, once more, the styles of services seen so far): every part of a
+        recording carries them."""
+        self._styled.clear()
         for entity, archetype in static_entities(self.config, self.root, self.shape):
             self.rec.log(entity, archetype, static=True)
             self._styled.add(entity)
@@ -121,6 +143,12 @@ class RerunWriter:
     def write(self, batch: list[Columns]) -> None:
         self._indexes = {}  # entities of one batch mostly share their ticks: build each index once
         for c in batch:
+            floor = self.floors.get(c.entity)
+            if floor is not None and len(c):
+                if c.ticks[0] > floor:  # (rows come in tick order) past the predecessor's rows for good
+                    del self.floors[c.entity]
+                else:
+                    c = c.after(floor)
             if len(c) == 0:
                 continue
             getattr(self, f"_{c.kind}")(c)
@@ -206,38 +234,82 @@ def web_viewer_url(web_port: int, grpc_url: str, host: str = "127.0.0.1") -> str
     return f"http://{host}:{web_port}/?url={urllib.parse.quote(grpc_url, safe='')}"
 
 
-def open_recording(args, config: Config, root: str, say=print) -> rr.RecordingStream:
+def file_sink_path(args, viewer_up: bool) -> Path | None:
+    """The ``.rrd`` path the flags ask for (see the module docstring), or None for viewer-only sinks;
+    ``viewer_up``: something listens at ``--connect-viewer``."""
+    if args.rrd:
+        return Path(args.rrd)
+    if not args.serve_web and not viewer_up:
+        return Path(DEFAULT_RRD)  # no sink given, or only a viewer nobody runs: keep the data in a file
+    return None
+
+
+class RrdFiles:
+    """The file sink of a recording: the part being written, rotation, the journal (:mod:`services.logger.parts`).
+
+    Parameters
+    ----------
+    base : path of part 0 (``--rrd``).
+    part : number of the part to write first (0, or the next one after a crash).
+    max_bytes : start a new part once the current one is this large (0 = never).
+    rotate_s : start a new part after this much wall time (0 = never).
+    rotate : False when other sinks (viewers) are attached: a new part replaces every sink.
+    """
+
+    def __init__(self, base: Path, part: int = 0, max_bytes: int = 0, rotate_s: float = 0.0,
+                 rotate: bool = True) -> None:
+        self.base, self.part = Path(base), part
+        self.max_bytes, self.rotate_s = (max_bytes, rotate_s) if rotate else (0, 0.0)
+        self.opened = time.monotonic()
+        self.journal = Journal(journal_path(self.base))
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+
+    @property
+    def path(self) -> Path:
+        return part_path(self.base, self.part)
+
+    def sink(self) -> rr.FileSink:
+        return rr.FileSink(str(self.path))
+
+    def due(self, now: float) -> bool:
+        """Whether the current part is full (size or age)."""
+        if self.rotate_s and now - self.opened >= self.rotate_s:
+            return True
+        return bool(self.max_bytes) and self.path.exists() and self.path.stat().st_size >= self.max_bytes
+
+    def next(self, now: float) -> rr.FileSink:
+        self.part += 1
+        self.opened = now
+        return self.sink()
+
+
+def open_recording(args, config: Config, root: str, recording_id: str, files: RrdFiles | None,
+                   viewer_up: bool, say=print) -> rr.RecordingStream:
     """A recording stream with the sinks the flags ask for (see the module docstring)."""
-    rec = rr.RecordingStream(APPLICATION_ID, recording_id=args.recording_id, send_properties=True)
-    sinks = []
-    rrd = args.rrd
-    if rrd is None and not args.serve_web and not args.connect_viewer:
-        rrd = DEFAULT_RRD
-    if rrd:
-        Path(rrd).parent.mkdir(parents=True, exist_ok=True)
-        sinks.append(rr.FileSink(str(rrd)))
+    rec = rr.RecordingStream(APPLICATION_ID, recording_id=recording_id, send_properties=True)
+    sinks = [files.sink()] if files else []
     server = None
     if args.serve_web:
         server = rr.GrpcServerSink(bind_ip=args.bind, port=args.grpc_port, server_memory_limit=args.memory_limit)
         sinks.append(server)
     if args.connect_viewer:
-        if _reachable(args.connect_viewer):
+        if viewer_up:
             sinks.append(rr.GrpcSink(args.connect_viewer))
         else:
             say(f"no viewer at {args.connect_viewer}: not streaming there (start `rerun` first)")
-    if not sinks:  # only --connect-viewer, and nobody there: keep the data in the default file
-        rrd = DEFAULT_RRD
-        Path(rrd).parent.mkdir(parents=True, exist_ok=True)
-        sinks.append(rr.FileSink(rrd))
     rec.set_sinks(*sinks, default_blueprint=blueprint(config, root))
-    rec.send_recording_name(f"clarkeflow {root}")
+    rec.send_recording_name(recording_name(root))
     if server is not None:
         grpc_url = f"rerun+http://{'127.0.0.1' if args.bind in ('0.0.0.0', '::') else args.bind}:{args.grpc_port}/proxy"
         rr.serve_web_viewer(web_port=args.web_port, open_browser=False, connect_to=grpc_url)
         say(f"web viewer: {web_viewer_url(args.web_port, grpc_url)}  (native: rerun --connect {grpc_url})")
-    if rrd:
-        say(f"recording to {rrd}  (view it with: rerun {rrd})")
+    if files:
+        say(f"recording {recording_id} to {files.path}  (view it with: rerun {files.path})")
     return rec
+
+
+def recording_name(root: str) -> str:
+    return f"clarkeflow {root}"
 
 
 def close_recording(rec: rr.RecordingStream, say=print) -> None:
@@ -252,28 +324,34 @@ def close_recording(rec: rr.RecordingStream, say=print) -> None:
 # ---------------------------------------------------------------------------------- service loop
 
 class Logger:
-    """The service: subscriptions, decode, buffer, periodic column writes."""
+    """The service: subscriptions, journal, decode, buffer, periodic column writes, rotation."""
 
-    def __init__(self, node: Node, config: Config, rec: rr.RecordingStream, flush_s: float = FLUSH_S,
-                 robot_every: int = 1) -> None:
-        self.node, self.config, self.rec, self.flush_s = node, config, rec, flush_s
+    def __init__(self, node: Node, config: Config, flush_s: float = FLUSH_S, robot_every: int = ROBOT_EVERY) -> None:
+        self.node, self.config, self.flush_s = node, config, flush_s
         self.root = node.keys.robot
         self.model = LogModel(config, self.root, robot_every=robot_every)
-        self.writer = RerunWriter(rec, config, self.root)
+        self.rec: rr.RecordingStream | None = None
+        self.writer: RerunWriter | None = None
+        self.files: RrdFiles | None = None
+        self._subs: list = []
+        self._types: dict[str, tuple[str, type | None]] = {}
         self.flushes = 0
         self.rejected = 0
         self.unknown = 0
+        self.parts = 1
+        self.replayed = 0
 
     def subscribe(self) -> None:
         """Data subscriptions with Zenoh FIFO channels (filled by Zenoh without taking the GIL, drained
         in batches by the main loop: cheaper than a Python callback per sample, and a busy main loop
-        does not stall Zenoh's receive threads). The latched plan and goals are also fetched as the
-        Node's inputs, so a late logger still gets them (duplicates are dropped by seq)."""
+        does not stall Zenoh's receive threads). The latched plan and goals go through the Node's
+        inbox so a late logger still gets them (duplicates are dropped by seq). Called before the
+        recording is opened, so nothing is missed while a restarted logger takes over its files."""
         keys, node = self.node.keys, self.node
         self._subs = [node.session.declare_subscriber(k, zenoh.handlers.FifoChannel(CHANNEL))
                       for k in (f"{keys.root}/**", keys.status(), keys.errors())]
-        node.subscribe(keys.plan, msg.Plan, self.record, latched=True)
-        node.subscribe(keys.goal("*"), msg.Clarke, self.record, latched=True)
+        node.subscribe(keys.plan, "plan", depth=INBOX_DEPTH, latched=True)
+        node.subscribe(keys.goal("*"), "goal", depth=INBOX_DEPTH, latched=True)
 
     def unsubscribe(self) -> None:
         for sub in self._subs:
@@ -284,38 +362,45 @@ class Logger:
         self._subs = []
 
     def poll(self) -> int:
-        """Handle everything the subscriptions hold now; the number of samples handled."""
-        n = 0
+        """Journal, then handle, everything the subscriptions hold now; the number of samples."""
+        frames = []
         for sub in self._subs:
             while (sample := sub.try_recv()) is not None:
                 if sample.kind == zenoh.SampleKind.PUT:
-                    self.handle(str(sample.key_expr), sample.payload.to_bytes())
-                    n += 1
-        return n + self.node.poll()
+                    frames.append((str(sample.key_expr), sample.payload.to_bytes()))
+        frames += [(ev.key, ev.payload) for ev in self.node.inbox.drain(0.0)]
+        self.take_in(frames)
+        return len(frames)
+
+    def take_in(self, frames: list[tuple[str, bytes]]) -> None:
+        """Raw samples (key, payload): into the journal first (a kill loses none of them), then decoded."""
+        if self.files is not None:
+            self.files.journal.append(frames)
+        for key, payload in frames:
+            self.handle(key, payload)
 
     def handle(self, key: str, payload: bytes) -> None:
-        kind, _ = key_kind(key)
-        typ = message_type(kind)
+        kinds = self._types.get(key)
+        if kinds is None:
+            kind, _ = key_kind(key)
+            kinds = (kind, message_type(kind))
+            if len(self._types) < KEY_CACHE:
+                self._types[key] = kinds
+        kind, typ = kinds
         if typ is None:
             self.unknown += 1
             return
-        try:
-            m = msg.decode(typ, payload)
-        except msg.MessageError as e:
+        m = self.node.decode(Event(0, "data", key, payload), typ)
+        if m is None:
             self.rejected += 1
-            self.node.reject_payload(key, str(e), payload)
             return
-        self.record(m, key)
-
-    def record(self, m, key: str) -> None:
-        """Add one valid message to the log model."""
         try:
             self.model.add(key, m)
         except Exception as e:  # no input may crash the logger: report it like a bad message
             self.rejected += 1
             self.node.reject(key, f"logger could not record it: {type(e).__name__}: {e}", m.seq)
             return
-        if isinstance(m, msg.Tick):
+        if kind == "clock":
             self.node.sim_time = m.t
             self.node.rate.mark()
 
@@ -323,23 +408,50 @@ class Logger:
         self.writer.write(self.model.take(final=final, slow=slow))
         self.flushes += 1
 
+    def sync(self, now: float) -> None:
+        """After a full flush: every sink flushed (the rows are in the file), the journal emptied, and a
+        full part closed (it gets its footer) for the next one."""
+        try:
+            self.rec.flush(timeout_sec=2.0)
+        except RuntimeError as e:
+            self.node.log(f"flush: {e} (the journal keeps the rows)")
+            return
+        files = self.files
+        if files is None:
+            return
+        files.journal.clear()
+        if files.due(now):
+            done = files.path
+            self.rec.set_sinks(files.next(now), default_blueprint=blueprint(self.config, self.root))
+            self.rec.send_recording_name(recording_name(self.root))
+            self.writer.write_static()
+            self.parts += 1
+            self.node.log(f"{done} complete ({done.stat().st_size / 1e6:.1f} MB); recording on into {files.path}")
+
     def _report(self, cpu0: float, wall0: float) -> tuple[float, float]:
         """CPU (utime + stime of the whole process, s) and wall time since the loop started, on Status."""
         cpu, wall = time.process_time() - cpu0, time.monotonic() - wall0
         self.node.detail.update(messages=self.model.count, duplicates=self.model.duplicates,
                                 rejected=self.rejected, rows=self.writer.rows, flushes=self.flushes,
-                                cpu_s=round(cpu, 3), cpu_share=round(cpu / wall, 4) if wall > 0 else 0.0)
+                                parts=self.parts, replayed=self.replayed, cpu_s=round(cpu, 3),
+                                cpu_share=round(cpu / wall, 4) if wall > 0 else 0.0)
         return cpu, wall
 
-    def run(self) -> None:
+    def run(self, rec: rr.RecordingStream, files: RrdFiles | None = None, recovered: Recovered | None = None) -> None:
+        """Record until the node stops; ``recovered`` is what a killed predecessor left (replayed first)."""
         node = self.node
+        self.rec, self.files = rec, files
+        self.writer = RerunWriter(rec, self.config, self.root)
         self.writer.write_static()
-        self.subscribe()
+        if recovered is not None:
+            self.writer.floors.update(recovered.floors)
+            self.take_in(recovered.replay)
+            self.replayed = len(recovered.replay)
         node.set_state("running")
         cpu0, wall0 = time.process_time(), time.monotonic()
         next_flush = wall0 + self.flush_s
         next_slow = wall0 + SLOW_FLUSH_S
-        next_sink_flush = wall0 + SINK_FLUSH_S
+        next_report = wall0
         while node.running:
             if not self.poll():
                 node.stop_event.wait(IDLE_S)
@@ -350,31 +462,32 @@ class Logger:
                 next_flush = now + self.flush_s
                 if slow:
                     next_slow = now + SLOW_FLUSH_S
+                    self.sync(now)
+            if now >= next_report:
                 self._report(cpu0, wall0)
-            if now >= next_sink_flush:  # the file stays readable if the process is killed
-                try:
-                    self.rec.flush(timeout_sec=0.5)
-                except RuntimeError:
-                    pass
-                next_sink_flush = now + SINK_FLUSH_S
+                next_report = now + REPORT_S
         self.poll()  # what arrived before the stop
         self.unsubscribe()
         self.flush(final=True)
         cpu, wall = self._report(cpu0, wall0)
         node.log(f"logged {self.model.count} messages ({self.model.duplicates} duplicates, {self.rejected} rejected) "
-                 f"as {self.writer.rows} rows in {self.flushes} flushes; cpu {cpu:.2f} s over {wall:.1f} s wall "
-                 f"({100 * cpu / max(wall, 1e-9):.1f}% of one core)")
+                 f"as {self.writer.rows} rows in {self.flushes} flushes, {self.parts} part(s); cpu {cpu:.2f} s "
+                 f"over {wall:.1f} s wall ({100 * cpu / max(wall, 1e-9):.1f}% of one core)")
 
 
 def default_recording_id(robot: str) -> str:
-    return os.environ.get("CLARKEFLOW_RUN_ID") or f"{robot}-{time.strftime('%Y%m%dT%H%M%S')}-{os.getpid()}"
+    return f"{robot}-{time.strftime('%Y%m%dT%H%M%S')}-{os.getpid()}"
 
 
 def main(argv: list[str], prog: str = "clarkeflow logger") -> int:
     p = service_parser(prog, __doc__.splitlines()[0])
     g = p.add_argument_group("rerun")
     g.add_argument("--rrd", metavar="PATH", help=f"save the recording to this .rrd file (default {DEFAULT_RRD} "
-                                                 f"when no other sink is given)")
+                                                 f"when no other sink is given); further parts PATH-stem.N.rrd")
+    g.add_argument("--rrd-max-mb", type=float, default=RRD_MAX_MB, metavar="MB",
+                   help=f"start a new numbered part once the file is this large (default {RRD_MAX_MB:g}; 0 = never)")
+    g.add_argument("--rrd-rotate-s", type=float, default=0.0, metavar="S",
+                   help="start a new numbered part after this many seconds (default 0 = never)")
     g.add_argument("--serve-web", action="store_true", help="host the web viewer and a gRPC server; prints the URL")
     g.add_argument("--web-port", type=int, default=9090, help="web viewer HTTP port (default 9090)")
     g.add_argument("--grpc-port", type=int, default=9876, help="gRPC server port of --serve-web (default 9876)")
@@ -384,27 +497,51 @@ def main(argv: list[str], prog: str = "clarkeflow logger") -> int:
     g.add_argument("--memory-limit", default="1GiB", help="--serve-web server memory limit (oldest data dropped)")
     g.add_argument("--connect-viewer", metavar="URL", nargs="?", const=DEFAULT_VIEWER_URL,
                    help=f"stream to a running viewer (default URL {DEFAULT_VIEWER_URL})")
-    g.add_argument("--recording-id", help="Rerun recording id (default $CLARKEFLOW_RUN_ID, else robot + time + pid); "
+    g.add_argument("--recording-id", help="Rerun recording id (default $CLARKEFLOW_RUN_ID, else the killed "
+                                          "predecessor's id when restarted, else robot + time + pid); "
                                           "processes with the same id merge into one recording")
     g.add_argument("--flush-s", type=float, help=f"send buffered columns this often, s (default {FLUSH_S} with a "
                                                  f"viewer sink, {FLUSH_FILE_S} when only writing a file)")
-    g.add_argument("--robot-every", type=int, default=1, metavar="N",
-                   help="draw the 3D robot on every N-th tick (default 1: every tick; plots keep every tick)")
+    g.add_argument("--robot-every", type=int, default=ROBOT_EVERY, metavar="N",
+                   help=f"draw the 3D robot on every N-th tick (default {ROBOT_EVERY}; 1 = every tick; "
+                        f"the plots keep every tick)")
     g.add_argument("--strict", action="store_true", help="Rerun strict mode: bad data raises (tests)")
     args, config, settings = load(p, argv)
-    if args.recording_id is None:
-        args.recording_id = default_recording_id(settings.robot)
+    for name in ("rrd_max_mb", "rrd_rotate_s"):
+        if getattr(args, name) < 0:
+            p.error(f"--{name.replace('_', '-')} must be >= 0")
     if args.strict:
         rr.set_strict_mode(True)
 
     def say(text: str) -> None:
         print(f"[logger] {text}", file=sys.stderr, flush=True)
 
-    rec = open_recording(args, config, settings.robot, say)
-    try:
-        with Node("logger", settings, scheduling=Scheduling.from_config(config, "observer")) as node:
-            flush_s = args.flush_s or (FLUSH_S if args.serve_web or args.connect_viewer else FLUSH_FILE_S)
-            Logger(node, config, rec, flush_s=flush_s, robot_every=args.robot_every).run()
-    finally:
-        close_recording(rec, say)
+    restarted = os.environ.get(RESTART_ENV, "0") not in ("", "0")
+    viewer_up = bool(args.connect_viewer) and _reachable(args.connect_viewer)
+    path = file_sink_path(args, viewer_up)
+    viewers = args.serve_web or viewer_up
+    with Node("logger", settings) as node:
+        flush_s = args.flush_s or (FLUSH_S if viewers else FLUSH_FILE_S)
+        logger = Logger(node, config, flush_s=flush_s, robot_every=args.robot_every)
+        logger.subscribe()  # before taking over the files: the channels buffer meanwhile
+        recovered = None
+        files = None
+        if path is not None:
+            if restarted:
+                recovered = recover(path, say)
+            else:
+                clean(path)
+            files = RrdFiles(path, part=recovered.next_part if recovered else 0,
+                             max_bytes=int(args.rrd_max_mb * 1e6), rotate_s=args.rrd_rotate_s, rotate=not viewers)
+        recording_id = (args.recording_id or os.environ.get("CLARKEFLOW_RUN_ID")
+                        or (recovered.recording_id if recovered else None) or default_recording_id(settings.robot))
+        rec = open_recording(args, config, settings.robot, recording_id, files, viewer_up, say)
+        complete = False
+        try:
+            logger.run(rec, files, recovered)
+            complete = True
+        finally:
+            close_recording(rec, say)
+            if files is not None:  # a complete recording needs no journal; otherwise the next logger replays it
+                files.journal.close(remove=complete)
     return 0

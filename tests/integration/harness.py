@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import contextlib
 import json
+import os
 import signal
 import subprocess
 import sys
@@ -37,7 +38,8 @@ class Services:
         self.endpoint, self.log_dir, self.config = endpoint, log_dir, config
         self.procs: list[tuple[str, subprocess.Popen]] = []
 
-    def start(self, service: str, *args: str, segment: int | None = None, config: Path | None = None) -> subprocess.Popen:
+    def start(self, service: str, *args: str, segment: int | None = None, config: Path | None = None,
+              env: dict[str, str] | None = None) -> subprocess.Popen:
         cmd = [sys.executable, "-m", "services.cli", service, "--config", str(config or self.config),
                "--connect", self.endpoint]
         if segment is not None:
@@ -45,7 +47,8 @@ class Services:
         cmd += list(args)
         name = service if segment is None else f"{service}-{segment}"
         log = open(self.log_dir / f"{name}-{len(self.procs)}.log", "w")
-        p = subprocess.Popen(cmd, cwd=ROOT, stdin=subprocess.DEVNULL, stdout=log, stderr=subprocess.STDOUT)
+        p = subprocess.Popen(cmd, cwd=ROOT, stdin=subprocess.DEVNULL, stdout=log, stderr=subprocess.STDOUT,
+                             env=None if env is None else {**os.environ, **env})
         log.close()
         self.procs.append((name, p))
         return p

@@ -1,5 +1,5 @@
 """The logger process on its own (real router, synthetic traffic from a test session): bad input,
-SIGTERM and SIGKILL, sinks without a viewer."""
+SIGTERM, SIGKILL and the restart that takes over, rotation, sinks without a viewer."""
 
 from __future__ import annotations
 
@@ -24,8 +24,9 @@ pytestmark = pytest.mark.integration
 RERUN = Path(sys.executable).parent / "rerun"
 
 
-def start_logger(services, recorder, *args):
-    p = services.start("logger", "--recording-id", "it-logger", "--strict", *args)
+def start_logger(services, recorder, *args, recording_id: str | None = "it-logger", env=None):
+    ids = ("--recording-id", recording_id) if recording_id else ()
+    p = services.start("logger", *ids, "--strict", *args, env=env)
     wait_until(lambda: p.poll() is not None or "logger" in alive_services(recorder.session, recorder.keys, 0.3),
                30, what="logger alive")
     assert p.poll() is None, services.log("logger")
@@ -44,12 +45,26 @@ def publish(session, items, rate_hz: float | None = None):
                 time.sleep(delay)
 
 
-def wait_logged(recorder, count: int) -> None:
-    """Wait until the logger's Status says it has handled ``count`` messages (all of them arrived)."""
-    def logged() -> int:
+def wait_logged(recorder, count: int, pid: int | None = None) -> dict:
+    """Wait until the logger's Status says it has handled ``count`` messages (all of them arrived),
+    besides those it replayed from a predecessor's journal; its Status ``detail``."""
+    def detail() -> dict:
         status = recorder.latest_status("logger")
-        return (status.detail or {}).get("messages", 0) if status else 0
-    wait_until(lambda: logged() >= count, 30, what=f"the logger handling {count} messages")
+        return (status.detail or {}) if status else {}
+    wait_until(lambda: detail().get("messages", 0) >= count + detail().get("replayed", 0), 30,
+               what=f"the logger handling {count} messages")
+    return detail()
+
+
+def verify(path) -> None:
+    v = subprocess.run([str(RERUN), "rrd", "verify", str(path)], capture_output=True, text=True, timeout=60)
+    assert v.returncode == 0, f"{path}: {v.stdout + v.stderr}"
+
+
+def split_at_ticks(items, *ticks):
+    """``items`` cut after the Tick of each of ``ticks`` (synthetic_run ends every tick with its Tick)."""
+    cuts = [i + 1 for i, (_, m) in enumerate(items) if isinstance(m, msg.Tick) and m.seq in ticks]
+    return [items[a:b] for a, b in zip([0] + cuts, cuts + [len(items)])]
 
 
 def stop_timed(services, p, sig=signal.SIGTERM) -> tuple[int, float]:
@@ -95,16 +110,65 @@ def test_sigterm_flushes_and_closes_a_complete_file(services, recorder, session,
     assert rt[-1] == last.seq  # the final, possibly incomplete, poses are written on exit too
 
 
-def test_a_killed_logger_leaves_a_readable_file(services, recorder, session, tmp_path):
+def test_a_killed_logger_is_taken_over_by_its_restart(services, recorder, session, tmp_path):
+    """SIGKILL, then the restart ``clarkeflow up`` does (``CLARKEFLOW_RESTART=1``): every file passes
+    ``rerun rrd verify``, one recording id (the killed logger's), and every tick that reached a
+    logger is in the files exactly once; the ticks published while no logger ran are the gap."""
     rrd = tmp_path / "killed.rrd"
-    p = start_logger(services, recorder, "--rrd", str(rrd))
-    publish(session, synthetic_run(services_config(), ticks=150), rate_hz=100.0)
-    time.sleep(1.5)  # > one sink flush period
+    items = synthetic_run(services_config(), ticks=300)
+    first, gap, second = split_at_ticks(items, 149, 199)
+    p = start_logger(services, recorder, "--rrd", str(rrd), "--flush-s", "0.2", recording_id=None)
+    publish(session, first, rate_hz=100.0)
+    wait_logged(recorder, len(first))  # the file holds the rows of the last sync, the journal the rest
     code, _ = stop_timed(services, p, signal.SIGKILL)
     assert code == -signal.SIGKILL
     services.procs = [(name, q) for name, q in services.procs if q is not p]  # killed on purpose
-    ticks, _, _ = read_recording(rrd).scalars("demo/seg/0/measured")
-    assert len(ticks) == 150
+    publish(session, gap)  # nobody records these
+    killed_id = read_recording(rrd).recording_ids
+    q = start_logger(services, recorder, "--rrd", str(rrd), recording_id=None, env={"CLARKEFLOW_RESTART": "1"})
+    publish(session, second, rate_hz=100.0)
+    detail = wait_logged(recorder, len(second))
+    code, took = stop_timed(services, q)
+    assert code == 0 and took < 5.0, services.log("logger")
+    parts = [rrd, tmp_path / "killed.1.rrd"]
+    assert set(tmp_path.glob("*.rrd")) == set(parts) and detail["replayed"] > 0, detail
+    for part in parts:
+        verify(part)
+    rec = read_recording(rrd)
+    assert rec.parts == [str(x) for x in parts] and rec.recording_ids == killed_id, rec.recording_ids
+    expected = list(range(150)) + list(range(200, 300))
+    for entity in ("demo/seg/0/measured", "demo/seg/3/joints/command", "demo/seg/2/setpoint/joints/open_loop",
+                   "demo/clock", "demo/seg/1/error"):
+        ticks, _, _ = rec.scalars(entity)
+        assert ticks.tolist() == expected, (entity, sorted(set(range(300)) - set(ticks.tolist()))[:20])
+    _, _, goals = rec.scalars("demo/seg/0/goal")
+    assert len(goals) == 1  # not written twice
+    assert not (tmp_path / ".killed.rrd.journal").exists()  # the complete recording needs none
+
+
+def test_rotation_by_age_keeps_every_tick_in_verified_parts(services, recorder, session, tmp_path):
+    rrd = tmp_path / "rot.rrd"
+    p = start_logger(services, recorder, "--rrd", str(rrd), "--rrd-rotate-s", "1", "--flush-s", "0.2",
+                     "--robot-every", "1")
+    items = synthetic_run(services_config(), ticks=350)
+    publish(session, items, rate_hz=100.0)
+    wait_logged(recorder, len(items))
+    code, _ = stop_timed(services, p)
+    assert code == 0, services.log("logger")
+    parts = sorted(tmp_path.glob("rot*.rrd"), key=lambda x: (len(x.name), x.name))
+    assert len(parts) >= 3 and parts[0] == rrd, parts
+    for part in parts:
+        verify(part)
+        alone = read_recording(part, parts=False)
+        assert alone.recording_ids == ["it-logger"] and alone.blueprints == 1
+        assert alone.static_value("demo/config", "TextDocument:text")  # each part stands alone
+    rec = read_recording(rrd)
+    assert len(rec.parts) == len(parts)
+    for entity in ("demo/seg/0/measured", "demo/seg/3/setpoint/joints", "demo/clock"):
+        ticks, _, _ = rec.scalars(entity)
+        assert ticks.tolist() == list(range(350)), entity
+    rt, _, _ = rec.column("demo/robot/measured/backbone", "LineStrips3D:strips")
+    assert rt.tolist() == list(range(350))
 
 
 def test_no_viewer_does_not_block_or_delay_exit(services, recorder, session, tmp_path):
