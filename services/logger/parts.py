@@ -140,17 +140,30 @@ def has_footer(path: Path) -> bool:
     return not any("no footer" in str(w.message) for w in caught)
 
 
-def finalize(path: Path) -> None:
-    """Give a part without a footer its footer (``rerun rrd optimize``, which also compacts its chunks);
-    the file is replaced only once the new one is complete."""
+def finalize(path: Path) -> Path | None:
+    """Give a part without a footer its footer (``rerun rrd optimize``, which also compacts its chunks).
+
+    A part cut off by a kill in the middle of a write is read up to its last whole message. Should
+    that fail, the readable rest is kept (``--continue-on-error``) and the original file moves to
+    ``<name>.orphan`` (returned), so nothing is deleted and every ``.rrd`` left verifies. The file is
+    replaced only once the new one is complete."""
     path = Path(path)
     tmp = path.with_name(f".{path.name}.finalize")
-    proc = subprocess.run([str(rerun_cli()), "rrd", "optimize", "--continue-on-error", str(path), "-o", str(tmp)],
-                          capture_output=True, text=True, timeout=FINALIZE_TIMEOUT_S)
-    if proc.returncode != 0 or not tmp.exists():
+    errors = []
+    for lenient in (False, True):
+        cmd = [str(rerun_cli()), "rrd", "optimize", *(["--continue-on-error"] if lenient else []), str(path),
+               "-o", str(tmp)]
+        proc = subprocess.run(cmd, capture_output=True, text=True, timeout=FINALIZE_TIMEOUT_S)
+        if proc.returncode == 0 and tmp.exists():
+            kept = None
+            if lenient:
+                kept = path.with_name(f"{path.name}.orphan")
+                os.replace(path, kept)
+            os.replace(tmp, path)
+            return kept
+        errors.append(f"({proc.returncode}) {proc.stderr.strip()[-300:]}")
         tmp.unlink(missing_ok=True)
-        raise RuntimeError(f"rerun rrd optimize {path} failed ({proc.returncode}): {proc.stderr.strip()[-400:]}")
-    os.replace(tmp, path)
+    raise RuntimeError(f"rerun rrd optimize {path} failed: {'; '.join(errors)}")
 
 
 def newest_ticks(path: Path) -> tuple[str | None, dict[str, int]]:
@@ -188,6 +201,7 @@ class Recovered:
     replay: list[tuple[str, bytes]] = field(default_factory=list)
     next_part: int = 0
     finalized: list[Path] = field(default_factory=list)
+    orphans: list[Path] = field(default_factory=list)
 
 
 def recover(base: Path, say=lambda text: None) -> Recovered:
@@ -205,8 +219,11 @@ def recover(base: Path, say=lambda text: None) -> Recovered:
             out.floors[e] = max(out.floors.get(e, t), t)
     for p in parts:
         if not has_footer(p):
-            finalize(p)
+            kept = finalize(p)
             out.finalized.append(p)
+            if kept is not None:
+                out.orphans.append(kept)
+                say(f"{p} was damaged: what could be read is kept in it, the original in {kept}")
     say(f"took over {len(parts)} part(s) of recording {out.recording_id} ({len(out.finalized)} finalised), "
         f"{len(out.replay)} journalled samples; writing on into {part_path(base, out.next_part)}")
     return out

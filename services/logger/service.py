@@ -145,10 +145,9 @@ class RerunWriter:
         for c in batch:
             floor = self.floors.get(c.entity)
             if floor is not None and len(c):
-                if c.ticks[0] > floor:  # (rows come in tick order) past the predecessor's rows for good
+                if c.ticks[-1] > floor:  # rows come in tick order: past the predecessor's rows for good
                     del self.floors[c.entity]
-                else:
-                    c = c.after(floor)
+                c = c.after(floor)
             if len(c) == 0:
                 continue
             getattr(self, f"_{c.kind}")(c)
