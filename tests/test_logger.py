@@ -200,9 +200,9 @@ def test_messages_become_columns_on_message_timelines():
     assert missed[:, 0].tolist() == [0, 0, 1, 1, 2, 2]
     et, _, text = rows_of(cols[("errors/encoder/2", "text")])
     assert et.tolist() == [30] and "expected 5 joint values" in text[0]
-    # plan: sampled at every tick of the move, on both timelines
+    # plan: sampled on every 5th tick of the move and at its end, on both timelines
     pt, ptimes, planned = rows_of(cols[("plan/seg/0", "scalars")])
-    assert pt[0] == 2 and pt[-1] == 52
+    assert pt.tolist() == list(range(2, 52, 5)) + [52]
     np.testing.assert_allclose(ptimes, pt * CONFIG.sim.dt)
     sp0 = {m.seq: m.rho for key, m in run if key == KEYS.setpoint(0)}
     np.testing.assert_allclose(planned[pt < 60], [sp0[t] for t in pt[pt < 60]], atol=1e-15)

@@ -32,8 +32,11 @@ from common.trajectory import PointToPoint
 TICK_INDEXED = ("clock", "setpoint", "measured", "command", "joints/command", "joints/measured")
 SEGMENT_KINDS = ("setpoint", "measured", "command", "joints/command", "joints/measured", "joints/external",
                  "external/setpoint", "goal", "source")
+PLAN_EVERY = 5
+"""A plan is sampled on every PLAN_EVERY-th tick of its move and at its end (a heptic polynomial: a
+curve sampled at 20 Hz looks the same; at every tick the plans were ~12 % of a recording's bytes)."""
 MAX_PLAN_SAMPLES = 20_000
-"""A plan is sampled at every tick of its move, at most this many samples (then evenly spaced)."""
+"""... and at most this many samples (then evenly spaced)."""
 THETA_NOISE_FACTOR = 3.0
 """theta is logged as NaN while phi < THETA_NOISE_FACTOR * [sim] noise / d_ref (straight: undefined)."""
 PENDING_TICKS = 400
@@ -282,8 +285,9 @@ class LogModel:
                      f"goals {goals}", "INFO")
         i0 = int(round(p.t0 / self.dt))
         i1 = int(math.ceil(p.t_end / self.dt - 1e-9))
-        ticks = np.arange(i0, max(i1, i0) + 1) if i1 - i0 < MAX_PLAN_SAMPLES else \
-            np.unique(np.linspace(i0, i1, MAX_PLAN_SAMPLES).round().astype(np.int64))
+        i1 = max(i1, i0)
+        ticks = np.unique(np.r_[np.arange(i0, i1 + 1, PLAN_EVERY), i1]) if i1 - i0 < MAX_PLAN_SAMPLES * PLAN_EVERY \
+            else np.unique(np.linspace(i0, i1, MAX_PLAN_SAMPLES).round().astype(np.int64))
         times = ticks * self.dt
         for k, s in enumerate(p.segments[: self.K]):
             traj = PointToPoint(s.start, s.goal, p.T, t0=p.t0) if p.T > 0 else \
@@ -446,7 +450,8 @@ def entity_tree(config: Config, robot: str | None = None) -> dict[str, str]:
             f"{s}/error": "Scalars [Re, Im, |e|] tracking error rho_d - rho_m of the same tick, m",
             f"{s}/goal": "Scalars [Re, Im] goal of each move (points), m",
             f"{root}/robot/measured/tip/{k}": "Transform3D + TransformAxes3D: segment-end frame",
-            f"{root}/plan/seg/{k}": "Scalars [Re, Im] planned trajectory, sampled at every tick of the plan, m",
+            f"{root}/plan/seg/{k}": "Scalars [Re, Im] planned trajectory, sampled on every 5th tick of the plan "
+                                    "and at its end, m",
             f"{root}/plan/seg/{k}/rho_dot": "Scalars [Re, Im] planned velocity, m/s",
             f"{root}/plan/seg/{k}/rho_ddot": "Scalars [Re, Im] planned acceleration, m/s^2",
         })

@@ -8,6 +8,9 @@ Runs the suite of :mod:`services.tools.bench` (it ships with the package):
     transport  raw Zenoh round trip between two processes, through the router and peer-to-peer
     realtime   4 segments at 100 Hz and 500 Hz: loop latency, missed deadlines, CPU per service
     lockstep   ticks/s for 1..16 segments and n = 3..64, vs real time and the transport limit
+    soak       ``clarkeflow up --moves 0`` for ``--minutes`` M: RSS slope per process, recording
+               bytes per minute, missed deadlines per minute (only with ``--only soak``, or
+               15 s with ``--quick``)
 
 and writes ``DIR/bench.json`` (format: README "Benchmarks"), ``DIR/bench.png`` (scaling curves) and
 prints a table. ``--quick`` is the same report from tiny counts (seconds; for CI's smoke test).
@@ -27,9 +30,11 @@ import traceback
 from pathlib import Path
 from typing import Any, Callable
 
-from services.tools.bench import lockstep, math_core, messages, realtime, system, transport
+from services.tools.bench import lockstep, math_core, messages, realtime, soak, system, transport
 
-SECTIONS = ("math", "messages", "transport", "realtime", "lockstep")
+SECTIONS = ("math", "messages", "transport", "realtime", "lockstep", "soak")
+ON_REQUEST = ("soak",)
+"""Sections a full run leaves out unless ``--only`` names them (the soak runs for an hour)."""
 
 
 # --------------------------------------------------------------------------- derived figures
@@ -154,6 +159,14 @@ def table(report: dict) -> str:
             lines.append(f"  {r['segments']:>11} {r['n']:>4} {_fmt(r['ticks_per_s']):>8} {_fmt(r['speedup']):>9} "
                          f"{_fmt(r['limit_ticks_per_s']):>10} {_fmt(r['limit_ratio']):>12} "
                          f"{_fmt(r['cpu_ms_per_tick']):>12} {r['bytes_per_tick']:>11}")
+    sk = report.get("soak")
+    if isinstance(sk, dict) and "error" not in sk:
+        r = sk["recording"]
+        lines.append(f"\nsoak ({sk['minutes']:g} min, after {sk['warmup_s']:g} s warm-up)   recording "
+                     f"{_fmt(r['mb_per_h'])} MB/h in {r['parts']} part(s), missed {_fmt(sk['missed_per_min'])}/min")
+        lines.append("  process          RSS MiB start -> end   slope MiB/h")
+        for name, v in sk["rss_mib"].items():
+            lines.append(f"  {name:<16} {_fmt(v['start']):>9} -> {_fmt(v['end']):<8} {_fmt(v['slope_mib_per_h']):>10}")
     tg = report.get("targets") or []
     if tg:
         lines.append("\ntargets")
@@ -238,9 +251,10 @@ def plot(report: dict, path: Path) -> bool:
 # --------------------------------------------------------------------------- orchestration
 
 def run_bench(quick: bool, only: list[str], out: Path, log_dir: Path | None = None,
-              say: Callable[[str], None] = lambda text: None) -> dict:
-    """Run the chosen sections (all by default); the report (also written to ``out``)."""
-    chosen = [s for s in SECTIONS if not only or s in only]
+              say: Callable[[str], None] = lambda text: None, minutes: float | None = None) -> dict:
+    """Run the chosen sections (all by default, the soak only when named or ``quick``); the report
+    (also written to ``out``). ``minutes``: the soak's duration."""
+    chosen = [s for s in SECTIONS if (s in only if only else (quick or s not in ON_REQUEST))]
     report: dict[str, Any] = {"version": 1, "quick": quick, "machine": system.machine_info()}
     report["machine"]["sections"] = {}
     rtt_peer: dict | None = None
@@ -276,6 +290,8 @@ def run_bench(quick: bool, only: list[str], out: Path, log_dir: Path | None = No
                 rtt_peer = tr.get("rtt_peer_us") if isinstance(tr, dict) else None
             mod = realtime if name == "realtime" else lockstep
             report[name] = section(name, lambda: mod.run(quick, rtt_us=rtt_peer, log_dir=logs(name)))
+        elif name == "soak":
+            report["soak"] = section("soak", lambda: soak.run(quick, minutes, logs("soak"), say))
     report["scaling"] = scaling(report)
     report["targets"] = targets(report)
     if isinstance(report.get("messages"), dict) and "Joints" in report["messages"]:
@@ -294,13 +310,16 @@ def main(argv: list[str], prog: str = "clarkeflow bench") -> int:
     p.add_argument("--only", action="append", metavar="SECTION", choices=SECTIONS,
                    help=f"run only this section (repeatable): {', '.join(SECTIONS)}")
     p.add_argument("--logs", metavar="DIR", help="keep the service logs of every run here")
+    p.add_argument("--minutes", type=float, metavar="M",
+                   help=f"duration of the soak section (default {soak.FULL_MIN:g}, {soak.QUICK_MIN:g} with --quick)")
     p.add_argument("--no-plot", action="store_true", help="do not write bench.png")
     args = p.parse_args(argv)
     out = Path(args.out)
     say = lambda text: print(text, file=sys.stderr, flush=True)  # noqa: E731
     t0 = time.monotonic()
     try:
-        report = run_bench(args.quick, args.only or [], out, Path(args.logs) if args.logs else None, say)
+        report = run_bench(args.quick, args.only or [], out, Path(args.logs) if args.logs else None, say,
+                           minutes=args.minutes)
     except RuntimeError as e:
         print(f"{prog}: {e}", file=sys.stderr)
         return 1
