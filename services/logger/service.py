@@ -73,8 +73,9 @@ one poll takes ~40 samples at 100 Hz x 4 segments (fewer wake-ups); a SIGKILL lo
 arrived during one such sleep (not yet in the journal)."""
 REPORT_S = 1.0
 """The logger's own counters (messages, rows, CPU) go on its Status this often."""
-ROBOT_EVERY = 5
-"""Default ``--robot-every``: the 3D robot at 20 Hz (dt 10 ms); it is ~60 % of the bytes at every tick."""
+ROBOT_EVERY = 10
+"""Default ``--robot-every``: the 3D robot at 10 Hz (dt 10 ms); drawn at every tick it is ~60 % of the
+bytes, at 20 Hz still ~25 %."""
 RRD_MAX_MB = 100.0
 """Default ``--rrd-max-mb``: a part this large is closed and the next one started."""
 KEY_CACHE = 4096

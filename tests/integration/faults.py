@@ -106,14 +106,14 @@ class FaultRun:
 
     def __init__(self, endpoint: str, tmp_path: Path, backoff_s: float = 0.2,
                  sim_args: tuple[str, ...] = (), moves: int = 1, rrd: Path | None = None,
-                 lockstep: bool = True) -> None:
+                 lockstep: bool = True, logger_restart: str = "never") -> None:
         self.endpoint = endpoint
         self.log_path = tmp_path / "supervised.log"
         self._log = open(self.log_path, "w")
         specs = system_specs(endpoint, backoff_s, sim_args, moves, lockstep)
         if rrd is not None:  # a logger, started (and alive) before the rest, like `clarkeflow demo`
             specs.insert(0, ProcessSpec("logger", None, args=("--rrd", str(rrd)), connect=(endpoint,),
-                                        restart="never"))
+                                        restart=logger_restart))
         self.sup = Supervisor(specs, str(DEMO_CONFIG),
                               log=lambda text: (self._log.write(f"[up] {text}\n"), self._log.flush()),
                               stdout=self._log, env={"PYTHONPATH": str(ROOT)})

@@ -22,10 +22,13 @@ plus the fault-free run's own largest state step.
 from __future__ import annotations
 
 import signal
+import subprocess
 import time
 
 import pytest
 
+from common.runtime.node import alive_services
+from services.logger.parts import existing_parts, rerun_cli
 from services.logger.read import read_recording
 
 from tests.integration.faults import DT, V_MAX, FaultRun
@@ -150,6 +153,49 @@ def test_sigkill_sim_halts_safely(endpoint, tmp_path):
         run.check_no_crash(allowed={"sim"})
     FIGURES["SIGKILL sim"] = dict(detected_s=round(fault.detected_s, 4), by=by,
                                   halted_after_s=round(fault.recovered_s, 3), ticks=max(ticks))
+
+
+def test_sigkill_logger_mid_move_restarted_files_verified_and_complete(endpoint, tmp_path):
+    """A killed logger (realtime, supervised with restart on failure): its restart finalises the file
+    and writes on into the next part under the same recording id; every part passes ``rerun rrd
+    verify``, no tick is written twice, and the only ticks missing are one block: those published
+    while no logger was subscribed (the restart gap, counted in the figures)."""
+    rrd = tmp_path / "run.rrd"
+    with FaultRun(endpoint, tmp_path, rrd=rrd, lockstep=False, logger_restart="on-failure") as run:
+        run.wait_mid_move(0.3)
+        killed_at_tick = run.rec.get("clock")[-1].seq
+        fault = run.inject("logger", signal.SIGKILL)
+        proc = run.proc("logger")
+        wait_until(lambda: proc.restarts == 1, 15, what=f"logger restarted\n{run.log_text()}")
+        wait_until(lambda: "logger" in alive_services(run.rec.session, run.rec.keys, 0.5), 30,
+                   what="the restarted logger alive")
+        alive_at_tick = run.rec.get("clock")[-1].seq
+        fault.recovered_s = time.monotonic() - fault.at
+        run.wait_done()  # (the control loop does not depend on the logger: its figures are checked above)
+        published = [{m.seq for m in run.rec.get("joints/measured", k)} for k in range(4)]
+        run.check_no_crash(allowed={"logger"})
+        assert proc.exits == [-signal.SIGKILL]
+    parts = existing_parts(rrd)
+    assert parts == [rrd, rrd.with_name("run.1.rrd")], parts
+    for part in parts:
+        v = subprocess.run([str(rerun_cli()), "rrd", "verify", str(part)], capture_output=True, text=True, timeout=120)
+        assert v.returncode == 0, f"{part}: {v.stdout + v.stderr}"
+    recording = read_recording(rrd)
+    assert len(recording.recording_ids) == 1, recording.recording_ids
+    gaps = []
+    for k in range(4):  # (realtime: the sim skips the ticks it is too late for, so compare with what it published)
+        ticks, _, _ = recording.scalars(f"demo/seg/{k}/joints/measured")
+        assert len(set(ticks.tolist())) == len(ticks), f"segment {k}: ticks written twice"
+        missing = sorted(published[k] - set(ticks.tolist()))  # what the test's own subscriber saw
+        if missing:  # one block, between the kill and the restarted logger's subscription
+            block = sorted(t for t in published[k] if missing[0] <= t <= missing[-1])
+            assert missing == block, missing[:20]
+            assert killed_at_tick - 20 <= missing[0] and missing[-1] <= alive_at_tick + 20, \
+                (missing[0], missing[-1], killed_at_tick, alive_at_tick)
+        gaps.append(len(missing))
+    FIGURES["SIGKILL logger"] = dict(gap_ticks=max(gaps), kill_to_alive_ticks=alive_at_tick - killed_at_tick,
+                                     restarted_alive_s=round(fault.recovered_s, 3), ticks=max(published[0]),
+                                     parts=len(parts))
 
 
 def peers_frozen(status: dict) -> list[str]:
