@@ -4,8 +4,8 @@ Subscribes to ``clarke/<robot>/**`` and the ``@status``/``@errors`` spaces (``**
 ``@`` chunks), decodes every message (a bad one is rejected on ``@errors`` like in every service),
 buffers rows per entity (:mod:`services.logger.rows`) and sends them with ``send_columns`` every
 ``--flush-s`` (0.1 s with a viewer attached; 10 s when only writing a file: fewer, fuller chunks
-make a file half the size, and the footer's per-chunk index, which the file sink keeps in memory,
-grows 15x slower; low-rate entities every 1 s), on the ``tick`` (sequence) and ``sim_time``
+make a smaller file, and the footer's per-chunk index, which the file sink keeps in memory, grows
+20x slower than with 0.5 s; low-rate entities every 1 s), on the ``tick`` (sequence) and ``sim_time``
 (duration) timelines taken from the messages, never from the logger's clock. The robot is drawn
 in 3D on every ``--robot-every``-th tick (:mod:`services.logger.geometry`); the viewer layout is
 built in code (:mod:`services.logger.blueprint`); :mod:`services.logger.read` reads a recording back.
@@ -58,9 +58,8 @@ FLUSH_S = 0.1
 FLUSH_FILE_S = 10.0
 """... and this often when only writing a file. Every flush writes one chunk per entity (~70), and
 each chunk costs schema bytes in the file and an index entry that the file sink keeps in memory
-until the footer is written: flushing every 10 s instead of every 0.5 s halves the file and makes
-the logger's memory flat (measured: README "Viewing a run in Rerun"). The journal covers the rows
-not yet flushed."""
+until the footer is written: flushing every 10 s instead of every 0.5 s writes 20x fewer chunks
+(measured: README "Viewing a run in Rerun"). The journal covers the rows not yet flushed."""
 SLOW_FLUSH_S = 1.0
 """Low-rate entities (status, missed deadlines, errors, plan, goals) are sent this often; the sinks
 are flushed (and the journal emptied) after each such send."""

@@ -87,6 +87,21 @@ def contract_problems(report: dict) -> list[str]:
         for r in ls:
             bad += [f"lockstep[{r.get('segments')}x{r.get('n')}].{k} = {r.get(k)!r}" for k in LOCKSTEP_FIELDS
                     if not number(r.get(k))]
+    sk = report.get("soak")
+    if not isinstance(sk, dict) or "error" in sk:
+        bad.append(f"soak: {sk!r:.400}")
+    else:
+        rss = sk.get("rss_mib")
+        if not isinstance(rss, dict) or not {"up", "sim", "logger", "controller/0"} <= set(rss):
+            bad.append(f"soak.rss_mib = {rss!r:.200}")
+        else:
+            bad += [f"soak.rss_mib[{n}].{k} = {v.get(k)!r}" for n, v in rss.items()
+                    for k in ("start", "end", "max", "slope_mib_per_h") if not number(v.get(k))]
+        rec = sk.get("recording") or {}
+        bad += [f"soak.recording.{k} = {rec.get(k)!r}" for k in ("bytes_per_min", "mb_per_h", "bytes", "parts")
+                if not number(rec.get(k))]
+        if not number(sk.get("missed_per_min")) or sk.get("up_exit") != 0:
+            bad.append(f"soak: missed_per_min = {sk.get('missed_per_min')!r}, up_exit = {sk.get('up_exit')!r}")
     msgs = report["messages"]
     for name in MESSAGE_TYPES:
         entry = msgs.get(name) if isinstance(msgs, dict) else None
@@ -116,3 +131,17 @@ def test_bench_quick_writes_a_well_formed_report(tmp_path: Path):
     png = out / "bench.png"
     assert png.exists() and png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     assert "lockstep" in proc.stdout and "targets" in proc.stdout  # the printed table
+
+
+def test_soak_figures_from_samples():
+    """RSS and size slopes by least squares after the warm-up, missed deadlines per minute, restarts."""
+    from services.tools.bench.soak import figures
+
+    samples = [{"t": t, "rss": {"sim": 50.0 + 0.01 * t, "logger": 100.0 if t < 30 else 130.0},
+                "pids": {"sim": 7 if t < 60 else 8, "logger": 9}, "bytes": int(1000 * t), "parts": 1,
+                "missed": int(t // 6)} for t in range(0, 121, 6)]
+    f = figures(samples, warmup=30.0, minutes=2.0, up_exit=0)
+    assert f["rss_mib"]["sim"]["slope_mib_per_h"] == 36.0 and f["rss_mib"]["logger"]["slope_mib_per_h"] == 0.0
+    assert f["rss_mib"]["logger"]["start"] == 130.0 and f["rss_slope_max_mib_per_h"] == 36.0
+    assert f["recording"]["bytes_per_min"] == 60_000 and f["recording"]["mb_per_h"] == 3.6
+    assert f["missed_per_min"] == 10.0 and f["restarts"] == {"sim": 1} and f["samples"] == 21
