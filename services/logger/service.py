@@ -41,7 +41,9 @@ import rerun as rr
 import rerun.components as rrc
 import zenoh
 
-from common.runtime.node import Event, INBOX_DEPTH, Node
+from common.runtime.node import Node
+from common.runtime.scheduling import Scheduling
+from common.wire import messages as msg
 from common.wire.keys import key_kind, message_type
 from common.wire.config import Config
 from common.runtime.cli import load, service_parser
@@ -78,7 +80,7 @@ bytes, at 20 Hz still ~25 %."""
 RRD_MAX_MB = 100.0
 """Default ``--rrd-max-mb``: a part this large is closed and the next one started."""
 KEY_CACHE = 4096
-"""Keys whose (kind, message type) is remembered (bounded: garbage keys must not grow memory)."""
+"""Keys whose message type is remembered (bounded: garbage keys must not grow memory)."""
 
 
 # ---------------------------------------------------------------------------------- writer
@@ -333,7 +335,7 @@ class Logger:
         self.writer: RerunWriter | None = None
         self.files: RrdFiles | None = None
         self._subs: list = []
-        self._types: dict[str, tuple[str, type | None]] = {}
+        self._types: dict[str, type | None] = {}
         self.flushes = 0
         self.rejected = 0
         self.unknown = 0
@@ -343,14 +345,14 @@ class Logger:
     def subscribe(self) -> None:
         """Data subscriptions with Zenoh FIFO channels (filled by Zenoh without taking the GIL, drained
         in batches by the main loop: cheaper than a Python callback per sample, and a busy main loop
-        does not stall Zenoh's receive threads). The latched plan and goals go through the Node's
-        inbox so a late logger still gets them (duplicates are dropped by seq). Called before the
-        recording is opened, so nothing is missed while a restarted logger takes over its files."""
+        does not stall Zenoh's receive threads). The latched plan and goals are also fetched as the
+        Node's inputs, so a late logger still gets them (duplicates are dropped by seq). Called before
+        the recording is opened, so nothing is missed while a restarted logger takes over its files."""
         keys, node = self.node.keys, self.node
         self._subs = [node.session.declare_subscriber(k, zenoh.handlers.FifoChannel(CHANNEL))
                       for k in (f"{keys.root}/**", keys.status(), keys.errors())]
-        node.subscribe(keys.plan, "plan", depth=INBOX_DEPTH, latched=True)
-        node.subscribe(keys.goal("*"), "goal", depth=INBOX_DEPTH, latched=True)
+        node.subscribe(keys.plan, msg.Plan, self.fetched, latched=True)
+        node.subscribe(keys.goal("*"), msg.Clarke, self.fetched, latched=True)
 
     def unsubscribe(self) -> None:
         for sub in self._subs:
@@ -367,9 +369,8 @@ class Logger:
             while (sample := sub.try_recv()) is not None:
                 if sample.kind == zenoh.SampleKind.PUT:
                     frames.append((str(sample.key_expr), sample.payload.to_bytes()))
-        frames += [(ev.key, ev.payload) for ev in self.node.inbox.drain(0.0)]
         self.take_in(frames)
-        return len(frames)
+        return len(frames) + self.node.poll()
 
     def take_in(self, frames: list[tuple[str, bytes]]) -> None:
         """Raw samples (key, payload): into the journal first (a kill loses none of them), then decoded."""
@@ -379,27 +380,37 @@ class Logger:
             self.handle(key, payload)
 
     def handle(self, key: str, payload: bytes) -> None:
-        kinds = self._types.get(key)
-        if kinds is None:
-            kind, _ = key_kind(key)
-            kinds = (kind, message_type(kind))
+        typ = self._types.get(key, False)
+        if typ is False:
+            typ = message_type(key_kind(key)[0])
             if len(self._types) < KEY_CACHE:
-                self._types[key] = kinds
-        kind, typ = kinds
+                self._types[key] = typ
         if typ is None:
             self.unknown += 1
             return
-        m = self.node.decode(Event(0, "data", key, payload), typ)
-        if m is None:
+        try:
+            m = msg.decode(typ, payload)
+        except msg.MessageError as e:
             self.rejected += 1
+            self.node.reject_payload(key, str(e), payload)
             return
+        self.record(m, key)
+
+    def fetched(self, m: msg.Message, key: str) -> None:
+        """A message of the Node's latched inputs (plan, goals): journalled like the rest, then recorded."""
+        if self.files is not None:
+            self.files.journal.append([(key, msg.encode(m))])
+        self.record(m, key)
+
+    def record(self, m: msg.Message, key: str) -> None:
+        """Add one valid message to the log model."""
         try:
             self.model.add(key, m)
         except Exception as e:  # no input may crash the logger: report it like a bad message
             self.rejected += 1
             self.node.reject(key, f"logger could not record it: {type(e).__name__}: {e}", m.seq)
             return
-        if kind == "clock":
+        if isinstance(m, msg.Tick):
             self.node.sim_time = m.t
             self.node.rate.mark()
 
@@ -519,7 +530,7 @@ def main(argv: list[str], prog: str = "clarkeflow logger") -> int:
     viewer_up = bool(args.connect_viewer) and _reachable(args.connect_viewer)
     path = file_sink_path(args, viewer_up)
     viewers = args.serve_web or viewer_up
-    with Node("logger", settings) as node:
+    with Node("logger", settings, scheduling=Scheduling.from_config(config, "observer")) as node:
         flush_s = args.flush_s or (FLUSH_S if viewers else FLUSH_FILE_S)
         logger = Logger(node, config, flush_s=flush_s, robot_every=args.robot_every)
         logger.subscribe()  # before taking over the files: the channels buffer meanwhile
