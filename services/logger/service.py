@@ -349,8 +349,13 @@ class Logger:
         Node's inputs, so a late logger still gets them (duplicates are dropped by seq). Called before
         the recording is opened, so nothing is missed while a restarted logger takes over its files."""
         keys, node = self.node.keys, self.node
-        self._subs = [node.session.declare_subscriber(k, zenoh.handlers.FifoChannel(CHANNEL))
-                      for k in (f"{keys.root}/**", keys.status(), keys.errors())]
+        # The data keys from other sessions only: the Node's own inputs wake its loop with
+        # session-local samples on their keys (plan, goals), which are not messages. The logger's
+        # own Status and Errors are recorded too (``**`` does not match the ``@`` chunks).
+        self._subs = [node.session.declare_subscriber(f"{keys.root}/**", zenoh.handlers.FifoChannel(CHANNEL),
+                                                      allowed_origin=zenoh.Locality.REMOTE)]
+        self._subs += [node.session.declare_subscriber(k, zenoh.handlers.FifoChannel(CHANNEL))
+                       for k in (keys.status(), keys.errors())]
         node.subscribe(keys.plan, msg.Plan, self.fetched, latched=True)
         node.subscribe(keys.goal("*"), msg.Clarke, self.fetched, latched=True)
 
