@@ -95,7 +95,10 @@ def test_check_is_pure_on_time(pair):
         found = health.check(now + 10.5)
         assert [e.peer for e in found] == ["sim"] and found[0].silent_s > 10.0
         assert health.check(now + 20.0) == []  # reported once
+        assert 5.0 <= health.silent_s("sim", now + 5.0) < 6.0  # counted from the token (no Status yet)
+        assert health.silent_s("planner") is None  # never seen
         tok.undeclare()
+        assert wait_for(lambda: health.silent_s("sim") is None, 5.0)  # token gone: nothing to time
     finally:
         health.close()
 

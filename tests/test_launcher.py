@@ -52,6 +52,15 @@ def test_defaults_and_entry_overrides():
     assert (planner.restart, planner.host, planner.args, planner.backoff_s) == ("always", "ctl", ("--moves", "3"), 0.25)
 
 
+def test_watchdog_s_defaults_to_four_heartbeat_timeouts_and_0_turns_it_off():
+    sim, planner, logger = parse_launch(entries({"name": "sim"}, {"name": "planner", "watchdog_s": 0},
+                                                {"name": "logger", "watchdog_s": 5}), 4)
+    assert sim.watchdog_s == launcher.WATCHDOG_S == 4 * launcher.HEARTBEAT_TIMEOUT_S
+    assert (planner.watchdog_s, logger.watchdog_s) == (0.0, 5.0)
+    assert {s.watchdog_s for s in parse_launch(entries({"name": "sim"}), 4, "x") if True} == {launcher.WATCHDOG_S}
+    assert parse_launch(entries({"name": "sim"}, watchdog_s=1.5), 4)[0].watchdog_s == 1.5
+
+
 def test_external_encoder_is_its_own_instance():
     raw = entries({"name": "encoder"}, {"name": "encoder", "external": True, "segments": [1]})
     specs = parse_launch(raw, 2)
@@ -73,6 +82,9 @@ def test_external_encoder_is_its_own_instance():
     (entries({"name": "sim", "max_restarts": True}), "max_restarts: expected an int >= 0"),
     (entries({"name": "sim", "backoff_s": -0.5}), "backoff_s: expected a number >= 0"),
     (entries({"name": "sim", "backoff_s": "1"}), "backoff_s: expected a number >= 0"),
+    (entries({"name": "sim", "watchdog_s": -1}), r"watchdog_s: expected a number >= 0 \(0 = off\)"),
+    (entries({"name": "sim", "watchdog_s": "2"}), "watchdog_s: expected a number >= 0"),
+    (entries({"name": "sim", "watchdog_s": float("inf")}), "watchdog_s: expected a number >= 0"),
     (entries({"name": "sim", "args": "--lockstep"}), "args: expected a list of strings"),
     (entries({"name": "sim", "args": [1]}), "args: expected a list of strings"),
     (entries({"name": "sim", "connect": "tcp/127.0.0.1:7447"}), "connect: expected a list of strings"),
@@ -347,3 +359,66 @@ def test_up_passes_seed_and_moves_on_to_the_planner(tmp_path):
     assert r.returncode == 0, r.stderr
     assert r.stdout.splitlines() == [f"clarkeflow sim --config {DEMO}",
                                      f"clarkeflow planner --config {DEMO} --moves 2 --seed 7 --moves 1"]
+
+
+# ---------------------------------------------------------------- watchdog (heartbeats stood in for)
+
+class SilentHealth:
+    """Stands in for PeerHealth: every named peer has been silent for ``silent`` s."""
+
+    def __init__(self, silent):
+        self.silent = silent
+
+    def silent_s(self, name, now=None):
+        return self.silent.get(name)
+
+
+def test_watchdog_sigkills_a_silent_process_and_restarts_it_under_its_policy():
+    lines = []
+    sup = Supervisor([fake("frozen", SLEEP_TERM_0, watchdog_s=1.0, backoff_s=0.0),
+                      fake("beating", SLEEP_TERM_0, watchdog_s=1.0),
+                      fake("unwatched", SLEEP_TERM_0, watchdog_s=0.0),
+                      fake("never", SLEEP_TERM_0, watchdog_s=1.0, restart="never")], "unused.toml", log=lines.append)
+    sup.start_all()
+    frozen, beating, unwatched, never = sup.procs
+    try:
+        for proc in sup.procs:  # pretend every process started long ago
+            proc.started_at[-1] -= 10.0
+        sup.health = SilentHealth({"frozen": 3.0, "beating": 0.5, "unwatched": 30.0, "never": 3.0})
+        sup.poll()
+        assert frozen.exits == [-9] and frozen.watchdog_kills == 1 and frozen.restarts == 0
+        assert never.exits == [-9] and never.given_up
+        assert beating.exits == [] and unwatched.exits == [] and beating.popen.poll() is None
+        wait(lambda: (sup.poll() or True) and frozen.restarts == 1)
+        first_pid = frozen.pids[0]
+        # the restarted process inherits the stale silence, but its own age bounds it: not killed again
+        sup.poll()
+        assert frozen.watchdog_kills == 1 and frozen.popen.poll() is None and frozen.pids[1] != first_pid
+        detail = sup.status_detail()
+        assert detail["watchdog_kills"] == 2
+        assert [e["name"] for e in detail["watchdog"]] == ["frozen", "never"]
+        assert detail["watchdog"][0]["pid"] == first_pid and detail["watchdog"][0]["silent_s"] == 3.0
+        rows = {r["name"]: r for r in detail["processes"]}
+        assert rows["frozen"]["watchdog_kills"] == 1 and rows["frozen"]["restarts"] == 1
+        assert rows["never"]["pid"] is None and rows["beating"]["watchdog_kills"] == 0
+        assert any(f"watchdog: frozen (pid {first_pid}) sent no Status for 3.00 s (watchdog_s 1): SIGKILL" in ln
+                   for ln in lines), lines
+    finally:
+        sup.stop_all(grace_s=2.0)
+    assert sup.health is None or isinstance(sup.health, SilentHealth)
+
+
+def test_watchdog_leaves_processes_alone_without_a_token_and_while_stopping():
+    sup = Supervisor([fake("starting", SLEEP_TERM_0, watchdog_s=0.5)], "unused.toml", log=lambda text: None)
+    sup.start_all()
+    try:
+        sup.procs[0].started_at[-1] -= 10.0
+        sup.health = SilentHealth({})  # no token yet (still importing) or dead: silent_s is None
+        sup.poll()
+        assert sup.procs[0].exits == []
+        sup.health, sup.stopping = SilentHealth({"starting": 30.0}), True
+        sup.poll()
+        assert sup.procs[0].exits == [] and sup.procs[0].popen.poll() is None
+    finally:
+        sup.stop_all(grace_s=2.0)
+    assert sup.watchdog_kills == 0 and sup.procs[0].exits != [-9]

@@ -186,6 +186,20 @@ class PeerHealth:
         with self._lock:
             return sorted(n for n, p in self._peers.items() if p.alive)
 
+    def silent_s(self, name: str, now: float | None = None) -> float | None:
+        """How long ``name`` has sent no Status heartbeat, s: counted from its newest Status, or from
+        the moment its token appeared if none came since; None while its token is not up (dead,
+        stopped, not started yet) or the peer is not watched. ``now`` is a time.monotonic() value.
+
+        This is what a supervisor's watchdog acts on (:class:`services.tools.launcher.Supervisor`):
+        unlike :meth:`frozen`, it lets every caller apply its own timeout."""
+        now = time.monotonic() if now is None else now
+        with self._lock:
+            p = self._peers.get(name)
+            if p is None or not p.alive:
+                return None
+            return max(0.0, now - max(p.heard_at, p.alive_at))
+
     def detail(self, recent: int = 8) -> dict[str, Any]:
         """What a Status ``detail["peers"]`` carries: dead, frozen and the newest events."""
         return {"dead": self.dead(), "frozen": self.frozen(), "timeout_s": self.timeout_s,

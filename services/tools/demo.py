@@ -103,6 +103,7 @@ def run_demo(config_path: str, out: Path, lockstep: bool, seed: int | None, move
         with Recorder(endpoint, config.robot) as rec, \
                 Node("demo", BusSettings(mode="client", connect=(endpoint,), robot=config.robot),
                      handle_signals=True, watch_peers=False) as node:
+            sup.watch(node)  # the watchdog replaces a frozen service (launch key watchdog_s)
             try:  # the logger first (recording from tick 0), the planner until its first goals are out, the rest
                 started = sup.start_ordered(node)
             except RuntimeError as e:
@@ -120,6 +121,7 @@ def run_demo(config_path: str, out: Path, lockstep: bool, seed: int | None, move
             live = sys.stderr.isatty()  # one updating line on a terminal, a line every 2 s in a log
             while node.running:
                 sup.poll()
+                node.detail.update(sup.status_detail())
                 status = rec.latest_status("planner")
                 if status is not None and status.state == "done":
                     break

@@ -5,7 +5,8 @@ controllers, which endpoints they connect to, restart policy), starts the entrie
 ``--host`` in stages (:data:`START_STAGES`: the logger first, so its recording starts at tick 0;
 then the planner, until its first goal set is out, so a lockstep run plans its first move at the
 tick the goals name; then the rest), waits until each one's liveliness token is up, restarts
-crashed processes with exponential back-off, and on SIGINT/SIGTERM stops them all (SIGTERM, then
+crashed processes with exponential back-off, SIGKILLs and restarts frozen ones (a watchdog on
+their Status heartbeat, ``watchdog_s``), and on SIGINT/SIGTERM stops them all (SIGTERM, then
 SIGKILL after a grace period). Children also get SIGTERM from the kernel if the launcher itself
 dies, so no orphans.
 """
@@ -29,7 +30,8 @@ from typing import Callable, Sequence
 from common.wire import messages as msg
 from common.runtime.node import Node, alive_services
 from common.wire.keys import service_id
-from common.wire.config import ConfigError
+from common.wire.config import HEARTBEAT_TIMEOUT_S, ConfigError
+from common.runtime.health import PeerHealth
 from common.runtime.cli import load, service_parser
 
 SERVICES = ("sim", "encoder", "controller", "trajectory", "planner", "logger")
@@ -39,7 +41,11 @@ STOP_GRACE_S = 5.0
 RESTART_ENV = "CLARKEFLOW_RESTART"
 """Environment variable every started process gets: its restart count (0 = first start)."""
 MAX_BACKOFF_S = 8.0
-DEFAULTS = {"host": "local", "restart": "on-failure", "max_restarts": 5, "backoff_s": 0.5, "connect": []}
+WATCHDOG_S = 4 * HEARTBEAT_TIMEOUT_S
+"""Default ``watchdog_s``: a process whose Status heartbeat has been silent this long (four heartbeat
+timeouts, 2 s) while it still exists is SIGKILLed and restarted under its restart policy, s."""
+DEFAULTS = {"host": "local", "restart": "on-failure", "max_restarts": 5, "backoff_s": 0.5, "connect": [],
+            "watchdog_s": WATCHDOG_S}
 ENTRY_KEYS = {"name", "segments", "args", "external", *DEFAULTS}
 START_STAGES = ("logger", "planner")
 """Services started one stage after the other, each waited for (see :class:`StartGates`), before the rest."""
@@ -62,6 +68,8 @@ class ProcessSpec:
     restart: str = "on-failure"
     max_restarts: int = 5
     backoff_s: float = 0.5
+    watchdog_s: float = WATCHDOG_S
+    """Heartbeat silence after which the supervisor SIGKILLs the still existing process, s (0 = off)."""
 
     @property
     def name(self) -> str:
@@ -118,6 +126,9 @@ def parse_launch(raw: dict, K: int, path: str = "<launch>") -> list[ProcessSpec]
         if isinstance(e["backoff_s"], bool) or not isinstance(e["backoff_s"], (int, float)) \
                 or not 0 <= e["backoff_s"] < float("inf"):
             raise ConfigError(f"{where} backoff_s: expected a number >= 0, got {e['backoff_s']!r}")
+        if isinstance(e["watchdog_s"], bool) or not isinstance(e["watchdog_s"], (int, float)) \
+                or not 0 <= e["watchdog_s"] < float("inf"):
+            raise ConfigError(f"{where} watchdog_s: expected a number >= 0 (0 = off), got {e['watchdog_s']!r}")
         if not isinstance(e["host"], str) or not e["host"]:
             raise ConfigError(f"{where} host: expected a non-empty string, got {e['host']!r}")
         for key in ("args", "connect"):
@@ -143,7 +154,7 @@ def parse_launch(raw: dict, K: int, path: str = "<launch>") -> list[ProcessSpec]
         for k in (segs if segs is not None else [None]):
             specs.append(ProcessSpec(service=name, segment=k, args=tuple(args), connect=tuple(e["connect"]),
                                      host=e["host"], restart=e["restart"], max_restarts=e["max_restarts"],
-                                     backoff_s=float(e["backoff_s"])))
+                                     backoff_s=float(e["backoff_s"]), watchdog_s=float(e["watchdog_s"])))
     names = [s.alive_name for s in specs]
     dup = {n for n in names if names.count(n) > 1}
     if dup:
@@ -180,7 +191,10 @@ class Proc:
     next_start: float = 0.0
     exits: list[int] = field(default_factory=list)
     pids: list[int] = field(default_factory=list)
+    started_at: list[float] = field(default_factory=list)
+    """time.monotonic() of each start, one per pid."""
     given_up: bool = False
+    watchdog_kills: int = 0
 
 
 def start_stages(procs: Sequence[Proc]) -> list[tuple[str | None, list[Proc]]]:
@@ -236,7 +250,14 @@ STAGE_READY = {"logger": "the liveliness token is up", "planner": "the first goa
 
 
 class Supervisor:
-    """Starts, watches, restarts and stops a set of service processes."""
+    """Starts, watches, restarts and stops a set of service processes.
+
+    Restarts follow each process's policy (``restart``, ``max_restarts``, ``backoff_s``). Once
+    :meth:`watch` gave it a session, a watchdog also replaces *frozen* processes: one whose Status
+    heartbeat has been silent for more than its ``watchdog_s`` (counted from its newest Status, at
+    most from its own start) while the process still exists is SIGKILLed in :meth:`poll` and then
+    restarted like any crashed process (exit -9, so ``on-failure`` and ``always`` restart it).
+    """
 
     def __init__(self, specs: Sequence[ProcessSpec], config_path: str, robot: str | None = None,
                  log=None, env: dict[str, str] | None = None, stdout=None) -> None:
@@ -247,6 +268,23 @@ class Supervisor:
         self.env = {"OPENBLAS_NUM_THREADS": "1", "OMP_NUM_THREADS": "1", **os.environ, **(env or {})}
         self.stdout = stdout
         self.stopping = False
+        self.health: PeerHealth | None = None
+        self._own_health = False
+        self.watchdog_kills = 0
+        self.watchdog_events: list[dict] = []
+        """One map per watchdog kill: ``name``, ``pid``, ``silent_s`` (heartbeat silence at the kill, s),
+        ``stamp_ns`` (wall clock of the kill)."""
+
+    def watch(self, node: Node) -> None:
+        """Arm the watchdog with heartbeats seen through ``node``: its own :class:`PeerHealth` if it
+        watches peers, else a new one on its session for the supervised services (closed by
+        :meth:`stop_all`)."""
+        if node.health is not None:
+            self.health = node.health
+        else:
+            self.health = PeerHealth(node.session, node.keys.root, node.name,
+                                     peers=sorted({p.spec.alive_name for p in self.procs}))
+            self._own_health = True
 
     def start(self, proc: Proc) -> None:
         """Start ``proc``; its environment says how often it was restarted (``CLARKEFLOW_RESTART``)."""
@@ -255,6 +293,7 @@ class Supervisor:
         proc.popen = subprocess.Popen(cmd, env=env, preexec_fn=_die_with_parent, stdin=subprocess.DEVNULL,
                                       stdout=self.stdout, stderr=self.stdout)
         proc.pids.append(proc.popen.pid)
+        proc.started_at.append(time.monotonic())
 
     def start_all(self) -> None:
         """Start every process at once (no order: see :meth:`start_ordered`)."""
@@ -312,10 +351,11 @@ class Supervisor:
         return missing
 
     def poll(self) -> list[str]:
-        """Reap exits, schedule and perform restarts; returns event lines."""
+        """Watchdog, reap exits, schedule and perform restarts; returns event lines."""
         events = []
         now = time.monotonic()
         for proc in self.procs:
+            self._watchdog(proc, now, events)
             p = proc.popen
             if p is not None and p.poll() is not None:
                 code = p.returncode
@@ -341,6 +381,34 @@ class Supervisor:
             self.log(e)
         return events
 
+    def _watchdog(self, proc: Proc, now: float, events: list[str]) -> None:
+        """SIGKILL ``proc`` (and reap it) if it exists but its heartbeat is older than ``watchdog_s``."""
+        p, limit = proc.popen, proc.spec.watchdog_s
+        if self.health is None or limit <= 0 or self.stopping or p is None or p.poll() is not None:
+            return
+        silent = self.health.silent_s(proc.spec.alive_name, now)
+        if silent is None:
+            return
+        silent = min(silent, now - proc.started_at[-1])  # a token left by a previous process does not count
+        if silent <= limit:
+            return
+        p.kill()
+        p.wait()
+        proc.watchdog_kills += 1
+        self.watchdog_kills += 1
+        self.watchdog_events.append({"name": proc.spec.name, "pid": p.pid, "silent_s": round(silent, 3),
+                                     "stamp_ns": time.time_ns()})
+        events.append(f"watchdog: {proc.spec.name} (pid {p.pid}) sent no Status for {silent:.2f} s "
+                      f"(watchdog_s {limit:g}): SIGKILL")
+
+    def status_detail(self) -> dict:
+        """What the supervising node's Status ``detail`` carries: every process (name, pid or None,
+        restarts, watchdog kills), the total of watchdog kills and the newest kills."""
+        return {"processes": [{"name": pr.spec.name, "pid": pr.popen.pid if pr.popen else None,
+                               "restarts": pr.restarts, "watchdog_kills": pr.watchdog_kills}
+                              for pr in self.procs],
+                "watchdog_kills": self.watchdog_kills, "watchdog": self.watchdog_events[-8:]}
+
     def running(self) -> list[Proc]:
         return [p for p in self.procs if p.popen is not None]
 
@@ -362,6 +430,9 @@ class Supervisor:
                 proc.popen.kill()
                 proc.popen.wait()
         self.poll()
+        if self._own_health and self.health is not None:
+            self.health.close()
+        self.health = None
 
     def _wait(self, procs: Sequence[Proc], grace_s: float) -> None:
         deadline = time.monotonic() + grace_s
@@ -413,6 +484,7 @@ def main(argv: list[str], prog: str = "clarkeflow up") -> int:
     sup = Supervisor(specs, args.config, args.robot)
     failed = False
     with Node("launcher", settings) as node:
+        sup.watch(node)
         try:
             started = sup.start_ordered(node)
         except RuntimeError as e:
@@ -425,8 +497,7 @@ def main(argv: list[str], prog: str = "clarkeflow up") -> int:
             node.set_state("running")
             while node.running:
                 sup.poll()
-                node.detail["processes"] = [{"name": pr.spec.name, "pid": pr.popen.pid if pr.popen else None,
-                                             "restarts": pr.restarts} for pr in sup.procs]
+                node.detail.update(sup.status_detail())
                 node.stop_event.wait(0.1)
         sup.log("stopping")
         sup.stop_all(order=("planner", "trajectory"))
