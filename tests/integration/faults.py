@@ -2,7 +2,8 @@
 
 :class:`FaultRun` starts the whole chain (lockstep sim, K encoders, K controllers, trajectory,
 planner with one move) under :class:`services.tools.launcher.Supervisor`, exactly like ``clarkeflow up
---lockstep``; :class:`StatusLog` keeps every Status with its arrival time, so detection and
+--lockstep`` (its watchdog armed through a ``launcher`` node whose Status carries the supervisor's
+detail); :class:`StatusLog` keeps every Status with its arrival time, so detection and
 recovery times are measured on the survivors' own Status messages.
 """
 
@@ -19,12 +20,12 @@ import msgpack
 import numpy as np
 import zenoh
 
-from common.runtime.node import alive_services
+from common.runtime.node import Node, alive_services
 from common.runtime.session import zenoh_config
 from common.wire.config import BusSettings
 from common.wire.keys import Keys
 from common.wire.config import load_config
-from services.tools.launcher import ProcessSpec, Supervisor
+from services.tools.launcher import WATCHDOG_S, ProcessSpec, Supervisor
 from services.tools.recorder import Recorder
 from tests.integration.harness import DEMO_CONFIG, ROOT, planner_done, wait_until
 
@@ -77,8 +78,9 @@ def peers_field(status: dict, field_name: str) -> list[str]:
 
 
 def system_specs(endpoint: str, backoff_s: float = 0.2, sim_args: tuple[str, ...] = (),
-                 moves: int = 1, lockstep: bool = True) -> list[ProcessSpec]:
-    common = dict(connect=(endpoint,), restart="on-failure", max_restarts=3, backoff_s=backoff_s)
+                 moves: int = 1, lockstep: bool = True, watchdog_s: float = WATCHDOG_S) -> list[ProcessSpec]:
+    common = dict(connect=(endpoint,), restart="on-failure", max_restarts=3, backoff_s=backoff_s,
+                  watchdog_s=watchdog_s)
     specs = [ProcessSpec("sim", None, args=(*(("--lockstep",) if lockstep else ()), *sim_args), **common)]
     for k in range(K):
         specs.append(ProcessSpec("encoder", k, **common))
@@ -106,11 +108,11 @@ class FaultRun:
 
     def __init__(self, endpoint: str, tmp_path: Path, backoff_s: float = 0.2,
                  sim_args: tuple[str, ...] = (), moves: int = 1, rrd: Path | None = None,
-                 lockstep: bool = True) -> None:
+                 lockstep: bool = True, watchdog_s: float = WATCHDOG_S) -> None:
         self.endpoint = endpoint
         self.log_path = tmp_path / "supervised.log"
         self._log = open(self.log_path, "w")
-        specs = system_specs(endpoint, backoff_s, sim_args, moves, lockstep)
+        specs = system_specs(endpoint, backoff_s, sim_args, moves, lockstep, watchdog_s)
         if rrd is not None:  # a logger, started (and alive) before the rest, like `clarkeflow demo`
             specs.insert(0, ProcessSpec("logger", None, args=("--rrd", str(rrd)), connect=(endpoint,),
                                         restart="never"))
@@ -119,12 +121,16 @@ class FaultRun:
                               stdout=self._log, env={"PYTHONPATH": str(ROOT)})
         self.rec = Recorder(endpoint)
         self.status = StatusLog(endpoint)
+        self.node = Node("launcher", BusSettings(mode="client", connect=(endpoint,)), handle_signals=False,
+                         watch_peers=False)
+        self.sup.watch(self.node)
         self._stop = threading.Event()
         self._poller = threading.Thread(target=self._poll, daemon=True)
 
     def _poll(self) -> None:
         while not self._stop.wait(0.02):
             self.sup.poll()
+            self.node.detail.update(self.sup.status_detail())
 
     def __enter__(self) -> "FaultRun":
         cwd = os.getcwd()
@@ -155,6 +161,7 @@ class FaultRun:
             if p.popen is not None and p.popen.poll() is None:
                 os.kill(p.popen.pid, signal.SIGCONT)
         self.sup.stop_all(grace_s=10.0, order=("sim", "planner", "trajectory"))
+        self.node.close()
         self.status.close()
         self.rec.close()
         self._log.close()
