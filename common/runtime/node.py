@@ -122,6 +122,7 @@ class Node:
         self._pubs: list[Publisher] = []
         self._latches: list[Latch] = []
         self._threads: list[threading.Thread] = []
+        self._fetch_threads: list[threading.Thread] = []
         self._fetches: list[threading.Event] = []
         if handle_signals and threading.current_thread() is threading.main_thread():
             for sig in (signal.SIGINT, signal.SIGTERM):
@@ -196,12 +197,16 @@ class Node:
         return not self.stop_event.is_set()
 
     def close(self) -> None:
-        """Publish a final Status, undeclare everything and close the session (idempotent)."""
+        """Publish a final Status, undeclare everything and close the session (idempotent).
+
+        A latched fetch still waiting for replies is not waited for: closing the session ends its
+        query at once (a stop never waits out the query timeout)."""
         if self.session.is_closed():
             return
         self.stop()
         for t in self._threads:
-            t.join(timeout=2.0)
+            if t not in self._fetch_threads:
+                t.join(timeout=2.0)
         if self.health is not None:
             self.health.close()
         try:
@@ -220,11 +225,14 @@ class Node:
             pass
         finally:
             self.session.close()
+            for t in self._fetch_threads:
+                t.join(timeout=1.0)
 
-    def _start_thread(self, target: Callable[[], None], name: str) -> None:
+    def _start_thread(self, target: Callable[[], None], name: str) -> threading.Thread:
         t = threading.Thread(target=target, name=f"{self.name}:{name}", daemon=True)
         self._threads.append(t)
         t.start()
+        return t
 
     # ---- logging, status, errors
     def log(self, text: str) -> None:
@@ -350,7 +358,7 @@ class Node:
         if latched:
             done = threading.Event()
             self._fetches.append(done)
-            self._start_thread(lambda: self._fetch_latched(inp, done), f"fetch:{key}")
+            self._fetch_threads.append(self._start_thread(lambda: self._fetch_latched(inp, done), f"fetch:{key}"))
         return inp
 
     def apply(self, outcome: Outcome, key: str, outputs: dict[str, Publisher]) -> None:
@@ -419,9 +427,10 @@ class Node:
         """Wait until every latched subscription has fetched what its publishers hold.
 
         The default covers a whole fetch (link wait, query, retry, query): a service that went on
-        before its fetch ended would act without the state it is meant to catch up on."""
-        deadline = time.monotonic() + timeout
-        return all(e.wait(max(0.0, deadline - time.monotonic())) for e in self._fetches)
+        before its fetch ended would act without the state it is meant to catch up on. Returns
+        (False) as soon as the node is stopped, so SIGINT/SIGTERM never waits for a query."""
+        wait_for(lambda: not self.running or all(e.is_set() for e in self._fetches), timeout)
+        return all(e.is_set() for e in self._fetches)
 
 
 def _peek_seq(payload: bytes) -> int:
