@@ -1,8 +1,20 @@
-"""``clarkeflow <command> ...``: one entry point, one module per command (imported on demand)."""
+"""``clarkeflow <command> ...``: one entry point, one module per command (imported on demand).
+
+Clean stop at any moment: for the services and ``up`` (:data:`CLEAN_STOP`), SIGINT/SIGTERM
+exits 0 whatever the process is doing. Before the command has opened anything (while Python
+imports the service: numpy, zenoh, rerun take a second or more on a loaded machine) there is
+nothing to close, so the first handler exits at once with status 0; the service's
+:class:`common.runtime.node.Node` then installs its own handler, which stops the loop and closes
+the session. ``clarkeflow up`` starts its children with SIGINT/SIGTERM blocked (pending, not lost)
+and :func:`main` unblocks them once that first handler is in, so even a signal that arrives while
+the interpreter itself starts ends in exit 0. Once the command has returned, further signals are
+ignored: the process is already on its way out with its status.
+"""
 
 from __future__ import annotations
 
 import importlib
+import signal
 import sys
 
 COMMANDS = {
@@ -18,6 +30,15 @@ COMMANDS = {
     "inject": ("services.tools.inject", "example external client: joint streams of another robot design"),
     "bench": ("services.tools.bench.report", "benchmarks, JSON report"),
 }
+CLEAN_STOP = frozenset({"router", "sim", "encoder", "controller", "trajectory", "planner", "logger", "up"})
+"""Commands that exit 0 on SIGINT/SIGTERM at any moment (``demo`` and the tools report an
+interrupted run as a failure instead)."""
+STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM)
+
+
+def _exit_before_start(signum: int, frame) -> None:
+    """SIGINT/SIGTERM while the command is still importing: nothing is open yet, exit 0 now."""
+    raise SystemExit(0)
 
 
 def usage() -> str:
@@ -35,6 +56,19 @@ def main(argv: list[str] | None = None) -> int:
     if name not in COMMANDS:
         print(f"clarkeflow: unknown command {name!r}\n\n{usage()}", file=sys.stderr)
         return 2
+    if name not in CLEAN_STOP:
+        return _run(name, rest)
+    for sig in STOP_SIGNALS:
+        signal.signal(sig, _exit_before_start)
+    signal.pthread_sigmask(signal.SIG_UNBLOCK, STOP_SIGNALS)  # a signal held back by `up` arrives here
+    try:
+        return _run(name, rest)
+    finally:
+        for sig in STOP_SIGNALS:  # stopped: a second stop request during interpreter shutdown changes nothing
+            signal.signal(sig, signal.SIG_IGN)
+
+
+def _run(name: str, rest: list[str]) -> int:
     module = importlib.import_module(COMMANDS[name][0])
     return int(module.main(rest, prog=f"clarkeflow {name}") or 0)
 

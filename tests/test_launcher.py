@@ -176,7 +176,9 @@ def test_check_reports_services_that_are_not_installed(tmp_path, monkeypatch, ca
 # ---------------------------------------------------------------- supervisor on stand-in processes
 
 class FakeSpec(ProcessSpec):
-    """Runs a tiny Python script instead of a service."""
+    """Runs a tiny Python script instead of a service (it leaves SIGINT/SIGTERM as they are)."""
+
+    unblocks_signals = False
 
     def command(self, config_path, robot):  # noqa: D401 - same signature as ProcessSpec.command
         return [sys.executable, "-c", self.args[0]]

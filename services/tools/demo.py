@@ -34,10 +34,10 @@ def free_port() -> int:
 
 
 def start_router(config_path: str, endpoint: str, log_file) -> subprocess.Popen:
-    from services.tools.launcher import _die_with_parent
+    from services.tools.launcher import _start_service
     return subprocess.Popen([sys.executable, "-m", "services.cli", "router", "--config", config_path,
                              "--listen", endpoint], stdin=subprocess.DEVNULL, stdout=log_file, stderr=log_file,
-                            preexec_fn=_die_with_parent)
+                            preexec_fn=_start_service)
 
 
 def wait_port(endpoint: str, timeout: float = 15.0) -> bool:

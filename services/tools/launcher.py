@@ -25,7 +25,7 @@ import time
 import tomllib
 from dataclasses import dataclass, field, replace
 from pathlib import Path
-from typing import Callable, Sequence
+from typing import Callable, ClassVar, Sequence
 
 from common.wire import messages as msg
 from common.runtime.node import Node, alive_services
@@ -70,6 +70,10 @@ class ProcessSpec:
     backoff_s: float = 0.5
     watchdog_s: float = WATCHDOG_S
     """Heartbeat silence after which the supervisor SIGKILLs the still existing process, s (0 = off)."""
+
+    unblocks_signals: ClassVar[bool] = True
+    """Its :meth:`command` (``services.cli``) unblocks SIGINT/SIGTERM once it handles them: the
+    supervisor starts it with both blocked (see :func:`_start_service`)."""
 
     @property
     def name(self) -> str:
@@ -181,6 +185,18 @@ def _die_with_parent() -> None:
         pass
 
 
+STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM)
+
+
+def _start_service() -> None:
+    """preexec of a ``clarkeflow`` child: :func:`_die_with_parent`, and SIGINT/SIGTERM blocked
+    (the mask survives exec). ``services.cli.main`` unblocks them once its handler is installed, so
+    a stop sent while the interpreter starts stays pending and ends in exit 0 instead of killing
+    the process before it has run a line."""
+    _die_with_parent()
+    signal.pthread_sigmask(signal.SIG_BLOCK, STOP_SIGNALS)
+
+
 @dataclass
 class Proc:
     """A supervised process and its history."""
@@ -290,7 +306,8 @@ class Supervisor:
         """Start ``proc``; its environment says how often it was restarted (``CLARKEFLOW_RESTART``)."""
         cmd = proc.spec.command(self.config_path, self.robot)
         env = {**self.env, RESTART_ENV: str(proc.restarts)}
-        proc.popen = subprocess.Popen(cmd, env=env, preexec_fn=_die_with_parent, stdin=subprocess.DEVNULL,
+        preexec = _start_service if proc.spec.unblocks_signals else _die_with_parent
+        proc.popen = subprocess.Popen(cmd, env=env, preexec_fn=preexec, stdin=subprocess.DEVNULL,
                                       stdout=self.stdout, stderr=self.stdout)
         proc.pids.append(proc.popen.pid)
         proc.started_at.append(time.monotonic())
@@ -338,11 +355,12 @@ class Supervisor:
         return True
 
     def wait_alive(self, node: Node, timeout: float) -> set[str]:
-        """Wait until every process's liveliness token is up; the names still missing."""
+        """Wait until every process's liveliness token is up (or ``node`` is stopped); the names
+        still missing."""
         wanted = {p.spec.alive_name for p in self.procs}
         deadline = time.monotonic() + timeout
         missing = wanted
-        while time.monotonic() < deadline and not self.stopping:
+        while time.monotonic() < deadline and not self.stopping and node.running:
             missing = wanted - alive_services(node.session, node.keys, timeout=0.5)
             if not missing:
                 break
