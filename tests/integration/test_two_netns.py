@@ -37,13 +37,22 @@ import pytest
 from services.tools.recorder import Recorder
 from tests.integration.faults import DT, K, V_MAX
 from tests.integration.harness import DEMO_CONFIG, ROOT, planner_done, wait_until
+from tests.integration.test_faults_realtime import A, CATCH_M
 
 pytestmark = pytest.mark.slow
 
 RECIPE = ROOT / "deploy" / "two-hosts-netns.sh"
 PORT = 7447
 CUT_S = 1.0
+FINAL_N = 20
+"""Measurements averaged for the final error (0.2 s of ticks)."""
+NOISE_M = 1e-4
+"""The measurement noise amplitude of deploy/demo.toml, m: the final error stays below it."""
 CLONE_NEWNET = 0x40000000
+STATE_BOUND_M = 2 * V_MAX * DT + (1 - A) * CATCH_M
+"""Largest actuator-state step of a realtime run with a hold (m): the bound of
+``test_faults_realtime`` with its fault-free figure replaced by the ceiling that test puts on it
+(2 v_max dt: K_P x noise jitter passed by the PT1), plus the limiter's hand-over ``(1 - a) catch_m``."""
 FIGURES: dict[str, dict] = {}
 
 
@@ -192,14 +201,29 @@ class TwoHosts:
         wait_until(lambda: planner_done(self.rec), timeout,
                    what=f"planner done\n{self.log('up', 'robot')}\n{self.log('up', 'control')}")
 
-    def check_goal_reached(self) -> None:
+    def final_errors(self) -> list[float]:
+        """Per segment |goal - mean measured| over the newest :data:`FINAL_N` measurements, m (the
+        mean averages out the zero-mean measurement noise)."""
+        plan = self.rec.get("plan")[-1]
+        errors = []
+        for k in range(K):
+            me = self.rec.get("measured", k)[-FINAL_N:]
+            errors.append(float(np.hypot(*np.subtract(plan.segments[k].goal, np.mean([m.rho for m in me], axis=0)))))
+        return errors
+
+    def check_goal_reached(self, timeout: float = 60.0) -> float:
+        """The setpoints end at the goals and the robot gets there (within the noise amplitude);
+        returns how long after the call it took, s: at once in lockstep, after a catch-up in
+        realtime, where the sim's clock ran on while it held."""
         plan = self.rec.get("plan")[-1]
         for k in range(K):
             np.testing.assert_allclose(self.rec.get("setpoint", k)[-1].rho, plan.segments[k].goal, atol=1e-12)
-            me = self.rec.get("measured", k)[-1]
-            assert np.hypot(*np.subtract(plan.segments[k].goal, me.rho)) < 2e-4, (k, me.rho)
             assert self.rec.get("joints/measured", k), "robot-side data reached the control side"
+        t0 = time.monotonic()
+        wait_until(lambda: max(self.final_errors()) < NOISE_M, timeout, poll=0.1,
+                   what=f"the robot at the goals: errors {self.final_errors()} m")
         assert not self.rec.invalid
+        return time.monotonic() - t0
 
     def sim_detail(self) -> dict:
         st = wait_until(lambda: self.rec.latest_status("sim"), 10, what="a sim Status")
@@ -236,17 +260,19 @@ def test_realtime_link_cut_for_1_s_mid_move_holds_and_completes(netns, tmp_path)
                           what="the sim resuming after the cut")
         resumed_s = time.monotonic() - healed_at
         hosts.wait_done()
-        hosts.check_goal_reached()
+        catch_up_s = hosts.check_goal_reached()
         detail = hosts.sim_detail()
         sim = hosts.rec.latest_status("sim")
         assert sim.state == "running", sim
         # the hold and the rate-limited resume added no jump to the actuators
-        assert detail["max_state_step_m"] < 2 * V_MAX * DT, detail
+        assert detail["max_state_step_m"] <= STATE_BOUND_M, (detail["max_state_step_m"], STATE_BOUND_M)
         FIGURES["realtime cut"] = {"link": hosts.info["DELAY"], "cut_s": round(healed_at - cut_at, 3),
                                    "resumes": detail["resumes"] - before.get("resumes", 0),
                                    "resume_seen_s_after_heal": round(resumed_s, 3), "missed": sim.missed,
-                                   "ticks": detail["ticks"], "max_state_step_m": detail["max_state_step_m"],
-                                   "max_applied_step_m": detail["max_applied_step_m"]}
+                                   "ticks": detail["ticks"], "at_goal_s_after_done": round(catch_up_s, 3),
+                                   "final_error_m": max(hosts.final_errors()),
+                                   "max_state_step_m": detail["max_state_step_m"],
+                                   "state_bound_m": STATE_BOUND_M, "max_applied_step_m": detail["max_applied_step_m"]}
         assert item.detail["resumes"] >= 1
 
 
