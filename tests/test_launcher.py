@@ -52,13 +52,13 @@ def test_defaults_and_entry_overrides():
     assert (planner.restart, planner.host, planner.args, planner.backoff_s) == ("always", "ctl", ("--moves", "3"), 0.25)
 
 
-def test_watchdog_s_defaults_to_four_heartbeat_timeouts_and_0_turns_it_off():
+def test_watchdog_s_defaults_to_ten_heartbeat_timeouts_and_0_turns_it_off():
     sim, planner, logger = parse_launch(entries({"name": "sim"}, {"name": "planner", "watchdog_s": 0},
-                                                {"name": "logger", "watchdog_s": 5}), 4)
-    assert sim.watchdog_s == launcher.WATCHDOG_S == 4 * launcher.HEARTBEAT_TIMEOUT_S
-    assert (planner.watchdog_s, logger.watchdog_s) == (0.0, 5.0)
-    assert {s.watchdog_s for s in parse_launch(entries({"name": "sim"}), 4, "x") if True} == {launcher.WATCHDOG_S}
+                                                {"name": "logger", "watchdog_s": 7}), 4)
+    assert sim.watchdog_s == launcher.WATCHDOG_S == 10 * launcher.HEARTBEAT_TIMEOUT_S
+    assert (planner.watchdog_s, logger.watchdog_s) == (0.0, 7.0)
     assert parse_launch(entries({"name": "sim"}, watchdog_s=1.5), 4)[0].watchdog_s == 1.5
+    assert {s.watchdog_s for s in load_launch(LAUNCH, 4)} == {launcher.WATCHDOG_S}
 
 
 def test_external_encoder_is_its_own_instance():
@@ -375,6 +375,30 @@ class SilentHealth:
         return self.silent.get(name)
 
 
+class Info:
+    def __init__(self, routers):
+        self.routers = routers
+
+    def routers_zid(self):
+        return self.routers
+
+    def peers_zid(self):
+        return []
+
+
+class LinkedSession:
+    """Stands in for the watching session: linked to a router (``routers``) or not."""
+
+    def __init__(self, linked=True):
+        self.info = Info(["router"] if linked else [])
+
+
+def armed(sup, silent, linked=True, linked_for=60.0):
+    """Give ``sup`` a stand-in watch: these silences, a session linked for ``linked_for`` s."""
+    sup.health, sup._session = SilentHealth(silent), LinkedSession(linked)
+    sup._linked_since = time.monotonic() - linked_for if linked else None
+
+
 def test_watchdog_sigkills_a_silent_process_and_restarts_it_under_its_policy():
     lines = []
     sup = Supervisor([fake("frozen", SLEEP_TERM_0, watchdog_s=1.0, backoff_s=0.0),
@@ -386,7 +410,7 @@ def test_watchdog_sigkills_a_silent_process_and_restarts_it_under_its_policy():
     try:
         for proc in sup.procs:  # pretend every process started long ago
             proc.started_at[-1] -= 10.0
-        sup.health = SilentHealth({"frozen": 3.0, "beating": 0.5, "unwatched": 30.0, "never": 3.0})
+        armed(sup, {"frozen": 3.0, "beating": 0.5, "unwatched": 30.0, "never": 3.0})
         sup.poll()
         assert frozen.exits == [-9] and frozen.watchdog_kills == 1 and frozen.restarts == 0
         assert never.exits == [-9] and never.given_up
@@ -407,18 +431,25 @@ def test_watchdog_sigkills_a_silent_process_and_restarts_it_under_its_policy():
                    for ln in lines), lines
     finally:
         sup.stop_all(grace_s=2.0)
-    assert sup.health is None or isinstance(sup.health, SilentHealth)
+    assert sup.health is None
 
 
-def test_watchdog_leaves_processes_alone_without_a_token_and_while_stopping():
+def test_watchdog_leaves_processes_alone_without_a_token_unlinked_and_while_stopping():
     sup = Supervisor([fake("starting", SLEEP_TERM_0, watchdog_s=0.5)], "unused.toml", log=lambda text: None)
     sup.start_all()
     try:
         sup.procs[0].started_at[-1] -= 10.0
-        sup.health = SilentHealth({})  # no token yet (still importing) or dead: silent_s is None
+        armed(sup, {})  # no token yet (still importing) or dead: silent_s is None
         sup.poll()
         assert sup.procs[0].exits == []
-        sup.health, sup.stopping = SilentHealth({"starting": 30.0}), True
+        armed(sup, {"starting": 30.0}, linked=False)  # our router is down: nobody can be heard
+        sup.poll()
+        assert sup.procs[0].exits == [] and sup._linked_since is None
+        armed(sup, {"starting": 30.0}, linked_for=0.2)  # linked again just now: silence counts from then
+        sup.poll()
+        assert sup.procs[0].exits == []
+        armed(sup, {"starting": 30.0})
+        sup.stopping = True
         sup.poll()
         assert sup.procs[0].exits == [] and sup.procs[0].popen.poll() is None
     finally:

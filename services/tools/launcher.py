@@ -41,9 +41,11 @@ STOP_GRACE_S = 5.0
 RESTART_ENV = "CLARKEFLOW_RESTART"
 """Environment variable every started process gets: its restart count (0 = first start)."""
 MAX_BACKOFF_S = 8.0
-WATCHDOG_S = 4 * HEARTBEAT_TIMEOUT_S
-"""Default ``watchdog_s``: a process whose Status heartbeat has been silent this long (four heartbeat
-timeouts, 2 s) while it still exists is SIGKILLed and restarted under its restart policy, s."""
+WATCHDOG_S = 10 * HEARTBEAT_TIMEOUT_S
+"""Default ``watchdog_s``: a process whose Status heartbeat has been silent this long (ten heartbeat
+timeouts, 5 s) while it still exists is SIGKILLed and restarted under its restart policy, s. Short
+enough to replace a frozen service in seconds, long enough that a process starved of CPU on a
+loaded 2-core machine (heartbeats 2.6 s apart were seen at a load average of 30) is left alone."""
 DEFAULTS = {"host": "local", "restart": "on-failure", "max_restarts": 5, "backoff_s": 0.5, "connect": [],
             "watchdog_s": WATCHDOG_S}
 ENTRY_KEYS = {"name", "segments", "args", "external", *DEFAULTS}
@@ -286,6 +288,8 @@ class Supervisor:
         self.stopping = False
         self.health: PeerHealth | None = None
         self._own_health = False
+        self._session = None
+        self._linked_since: float | None = None
         self.watchdog_kills = 0
         self.watchdog_events: list[dict] = []
         """One map per watchdog kill: ``name``, ``pid``, ``silent_s`` (heartbeat silence at the kill, s),
@@ -294,7 +298,10 @@ class Supervisor:
     def watch(self, node: Node) -> None:
         """Arm the watchdog with heartbeats seen through ``node``: its own :class:`PeerHealth` if it
         watches peers, else a new one on its session for the supervised services (closed by
-        :meth:`stop_all`)."""
+        :meth:`stop_all`). Silence only counts while ``node``'s session is linked to a router or a
+        peer: a client whose router is down (restarting, or its machine's link cut) hears nobody,
+        and that says nothing about the processes."""
+        self._session = node.session
         if node.health is not None:
             self.health = node.health
         else:
@@ -372,8 +379,9 @@ class Supervisor:
         """Watchdog, reap exits, schedule and perform restarts; returns event lines."""
         events = []
         now = time.monotonic()
+        linked_since = self._link_check(now)
         for proc in self.procs:
-            self._watchdog(proc, now, events)
+            self._watchdog(proc, now, linked_since, events)
             p = proc.popen
             if p is not None and p.poll() is not None:
                 code = p.returncode
@@ -399,15 +407,34 @@ class Supervisor:
             self.log(e)
         return events
 
-    def _watchdog(self, proc: Proc, now: float, events: list[str]) -> None:
-        """SIGKILL ``proc`` (and reap it) if it exists but its heartbeat is older than ``watchdog_s``."""
+    def _link_check(self, now: float) -> float | None:
+        """Since when (monotonic s) the watching session has been linked without a break; None if
+        it is not linked now (or nothing is watched)."""
+        if self._session is None:
+            return None
+        try:
+            info = self._session.info
+            linked = bool(list(info.routers_zid()) or list(info.peers_zid()))
+        except Exception:  # noqa: BLE001 - a closed session is simply not linked
+            linked = False
+        if not linked:
+            self._linked_since = None
+        elif self._linked_since is None:
+            self._linked_since = now
+        return self._linked_since
+
+    def _watchdog(self, proc: Proc, now: float, linked_since: float | None, events: list[str]) -> None:
+        """SIGKILL ``proc`` (and reap it) if it exists but its heartbeat is older than ``watchdog_s``,
+        counting silence only since its start and since the watching session is linked."""
         p, limit = proc.popen, proc.spec.watchdog_s
-        if self.health is None or limit <= 0 or self.stopping or p is None or p.poll() is not None:
+        if self.health is None or limit <= 0 or self.stopping or p is None or p.poll() is not None \
+                or linked_since is None:
             return
         silent = self.health.silent_s(proc.spec.alive_name, now)
         if silent is None:
             return
-        silent = min(silent, now - proc.started_at[-1])  # a token left by a previous process does not count
+        # a token left by a previous process, or a silence while nobody could be heard, does not count
+        silent = min(silent, now - proc.started_at[-1], now - linked_since)
         if silent <= limit:
             return
         p.kill()
