@@ -124,6 +124,7 @@ class Node:
         self._threads: list[threading.Thread] = []
         self._fetch_threads: list[threading.Thread] = []
         self._fetches: list[threading.Event] = []
+        self._status_now = threading.Event()  # before the handlers: a signal during zenoh.open calls stop()
         if handle_signals and threading.current_thread() is threading.main_thread():
             for sig in (signal.SIGINT, signal.SIGTERM):
                 signal.signal(sig, self._on_signal)
@@ -139,7 +140,6 @@ class Node:
         self._alive = self.session.liveliness().declare_token(self.keys.alive(service, segment))
         self._heartbeat_period = 1.0 / status_hz
         self.rejected = 0
-        self._status_now = threading.Event()
         self.health: PeerHealth | None = None
         if watch_peers is not False:
             self.health = PeerHealth(self.session, self.keys.root, self.name,
