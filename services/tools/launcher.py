@@ -538,8 +538,9 @@ def main(argv: list[str], prog: str = "clarkeflow up") -> int:
             started, failed = False, True
         if started:
             missing = sup.wait_alive(node, timeout=30.0)
-            sup.log(f"not alive after 30 s: {sorted(missing)}" if missing else "all services alive")
-            node.set_state("running")
+            if node.running:
+                sup.log(f"not alive after 30 s: {sorted(missing)}" if missing else "all services alive")
+                node.set_state("running")
             while node.running:
                 sup.poll()
                 node.detail.update(sup.status_detail())
