@@ -52,13 +52,15 @@ def test_defaults_and_entry_overrides():
     assert (planner.restart, planner.host, planner.args, planner.backoff_s) == ("always", "ctl", ("--moves", "3"), 0.25)
 
 
-def test_watchdog_s_defaults_to_ten_heartbeat_timeouts_and_0_turns_it_off():
+def test_watchdog_s_defaults_to_ten_heartbeat_timeouts_except_for_the_sim_and_0_turns_it_off():
     sim, planner, logger = parse_launch(entries({"name": "sim"}, {"name": "planner", "watchdog_s": 0},
                                                 {"name": "logger", "watchdog_s": 7}), 4)
-    assert sim.watchdog_s == launcher.WATCHDOG_S == 10 * launcher.HEARTBEAT_TIMEOUT_S
+    assert sim.watchdog_s == 0.0  # a restarted sim halts: only its own entry arms the watchdog
     assert (planner.watchdog_s, logger.watchdog_s) == (0.0, 7.0)
-    assert parse_launch(entries({"name": "sim"}, watchdog_s=1.5), 4)[0].watchdog_s == 1.5
-    assert {s.watchdog_s for s in load_launch(LAUNCH, 4)} == {launcher.WATCHDOG_S}
+    assert parse_launch(entries({"name": "sim", "watchdog_s": 3}), 4)[0].watchdog_s == 3.0
+    assert parse_launch(entries({"name": "sim"}, {"name": "logger"}, watchdog_s=1.5), 4)[1].watchdog_s == 1.5
+    assert {s.name: s.watchdog_s for s in load_launch(LAUNCH, 4)}["trajectory"] == launcher.WATCHDOG_S \
+        == 10 * launcher.HEARTBEAT_TIMEOUT_S
 
 
 def test_external_encoder_is_its_own_instance():
@@ -402,7 +404,7 @@ def armed(sup, silent, linked=True, linked_for=60.0):
 def test_watchdog_sigkills_a_silent_process_and_restarts_it_under_its_policy():
     lines = []
     sup = Supervisor([fake("frozen", SLEEP_TERM_0, watchdog_s=1.0, backoff_s=0.0),
-                      fake("beating", SLEEP_TERM_0, watchdog_s=1.0),
+                      fake("beating", SLEEP_TERM_0, watchdog_s=1.0),  # heard: the supervisor hears
                       fake("unwatched", SLEEP_TERM_0, watchdog_s=0.0),
                       fake("never", SLEEP_TERM_0, watchdog_s=1.0, restart="never")], "unused.toml", log=lines.append)
     sup.start_all()
@@ -445,10 +447,9 @@ def test_watchdog_leaves_processes_alone_without_a_token_unlinked_and_while_stop
         armed(sup, {"starting": 30.0}, linked=False)  # our router is down: nobody can be heard
         sup.poll()
         assert sup.procs[0].exits == [] and sup._linked_since is None
-        armed(sup, {"starting": 30.0}, linked_for=0.2)  # linked again just now: silence counts from then
+        armed(sup, {"starting": 30.0})  # linked, but it hears none of its processes (starved itself)
         sup.poll()
-        assert sup.procs[0].exits == []
-        armed(sup, {"starting": 30.0})
+        assert sup.procs[0].exits == [] and sup._linked_since is None
         sup.stopping = True
         sup.poll()
         assert sup.procs[0].exits == [] and sup.procs[0].popen.poll() is None

@@ -45,7 +45,13 @@ WATCHDOG_S = 10 * HEARTBEAT_TIMEOUT_S
 """Default ``watchdog_s``: a process whose Status heartbeat has been silent this long (ten heartbeat
 timeouts, 5 s) while it still exists is SIGKILLed and restarted under its restart policy, s. Short
 enough to replace a frozen service in seconds, long enough that a process starved of CPU on a
-loaded 2-core machine (heartbeats 2.6 s apart were seen at a load average of 30) is left alone."""
+loaded 2-core machine (heartbeats 2.6 s apart were seen at a load average of 30) is left alone.
+Not for the sim unless its own entry sets it: a restarted sim halts (its actuator state died with
+it), so replacing a frozen sim would end the run, while a frozen one resumes on SIGCONT."""
+HEARING_S = 2 * HEARTBEAT_TIMEOUT_S
+"""The watchdog counts silence only while the supervisor heard at least one of its processes within
+this (1 s): when it hears nobody (its router down, its own process starved of CPU) the silence says
+nothing about any one process."""
 DEFAULTS = {"host": "local", "restart": "on-failure", "max_restarts": 5, "backoff_s": 0.5, "connect": [],
             "watchdog_s": WATCHDOG_S}
 ENTRY_KEYS = {"name", "segments", "args", "external", *DEFAULTS}
@@ -125,6 +131,8 @@ def parse_launch(raw: dict, K: int, path: str = "<launch>") -> list[ProcessSpec]
         if name not in SERVICES:
             raise ConfigError(f"{where} name: {name!r} is not one of {list(SERVICES)}")
         e = {**defaults, **entry}
+        if name == "sim" and "watchdog_s" not in entry:
+            e["watchdog_s"] = 0.0  # only its own entry arms it: see WATCHDOG_S
         if e["restart"] not in RESTART_POLICIES:
             raise ConfigError(f"{where} restart: {e['restart']!r} is not one of {list(RESTART_POLICIES)}")
         if isinstance(e["max_restarts"], bool) or not isinstance(e["max_restarts"], int) or e["max_restarts"] < 0:
@@ -408,15 +416,18 @@ class Supervisor:
         return events
 
     def _link_check(self, now: float) -> float | None:
-        """Since when (monotonic s) the watching session has been linked without a break; None if
-        it is not linked now (or nothing is watched)."""
-        if self._session is None:
+        """Since when (monotonic s) the supervisor has heard without a break: its watching session
+        linked and at least one supervised process heard within :data:`HEARING_S`; None if not now
+        (or nothing is watched)."""
+        if self._session is None or self.health is None:
             return None
         try:
             info = self._session.info
             linked = bool(list(info.routers_zid()) or list(info.peers_zid()))
         except Exception:  # noqa: BLE001 - a closed session is simply not linked
             linked = False
+        silences = [self.health.silent_s(p.spec.alive_name, now) for p in self.procs if p.popen is not None]
+        linked = linked and any(s is not None and s < HEARING_S for s in silences)
         if not linked:
             self._linked_since = None
         elif self._linked_since is None:

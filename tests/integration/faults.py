@@ -81,7 +81,8 @@ def system_specs(endpoint: str, backoff_s: float = 0.2, sim_args: tuple[str, ...
                  moves: int = 1, lockstep: bool = True, watchdog_s: float = WATCHDOG_S) -> list[ProcessSpec]:
     common = dict(connect=(endpoint,), restart="on-failure", max_restarts=3, backoff_s=backoff_s,
                   watchdog_s=watchdog_s)
-    specs = [ProcessSpec("sim", None, args=(*(("--lockstep",) if lockstep else ()), *sim_args), **common)]
+    specs = [ProcessSpec("sim", None, args=(*(("--lockstep",) if lockstep else ()), *sim_args),
+                         **{**common, "watchdog_s": 0.0})]  # as parse_launch: the sim only by its own entry
     for k in range(K):
         specs.append(ProcessSpec("encoder", k, **common))
         specs.append(ProcessSpec("controller", k, **common))
