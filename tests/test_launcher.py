@@ -52,6 +52,17 @@ def test_defaults_and_entry_overrides():
     assert (planner.restart, planner.host, planner.args, planner.backoff_s) == ("always", "ctl", ("--moves", "3"), 0.25)
 
 
+def test_watchdog_s_defaults_to_ten_heartbeat_timeouts_except_for_the_sim_and_0_turns_it_off():
+    sim, planner, logger = parse_launch(entries({"name": "sim"}, {"name": "planner", "watchdog_s": 0},
+                                                {"name": "logger", "watchdog_s": 7}), 4)
+    assert sim.watchdog_s == 0.0  # a restarted sim halts: only its own entry arms the watchdog
+    assert (planner.watchdog_s, logger.watchdog_s) == (0.0, 7.0)
+    assert parse_launch(entries({"name": "sim", "watchdog_s": 3}), 4)[0].watchdog_s == 3.0
+    assert parse_launch(entries({"name": "sim"}, {"name": "logger"}, watchdog_s=1.5), 4)[1].watchdog_s == 1.5
+    assert {s.name: s.watchdog_s for s in load_launch(LAUNCH, 4)}["trajectory"] == launcher.WATCHDOG_S \
+        == 10 * launcher.HEARTBEAT_TIMEOUT_S
+
+
 def test_external_encoder_is_its_own_instance():
     raw = entries({"name": "encoder"}, {"name": "encoder", "external": True, "segments": [1]})
     specs = parse_launch(raw, 2)
@@ -73,6 +84,9 @@ def test_external_encoder_is_its_own_instance():
     (entries({"name": "sim", "max_restarts": True}), "max_restarts: expected an int >= 0"),
     (entries({"name": "sim", "backoff_s": -0.5}), "backoff_s: expected a number >= 0"),
     (entries({"name": "sim", "backoff_s": "1"}), "backoff_s: expected a number >= 0"),
+    (entries({"name": "sim", "watchdog_s": -1}), r"watchdog_s: expected a number >= 0 \(0 = off\)"),
+    (entries({"name": "sim", "watchdog_s": "2"}), "watchdog_s: expected a number >= 0"),
+    (entries({"name": "sim", "watchdog_s": float("inf")}), "watchdog_s: expected a number >= 0"),
     (entries({"name": "sim", "args": "--lockstep"}), "args: expected a list of strings"),
     (entries({"name": "sim", "args": [1]}), "args: expected a list of strings"),
     (entries({"name": "sim", "connect": "tcp/127.0.0.1:7447"}), "connect: expected a list of strings"),
@@ -164,7 +178,9 @@ def test_check_reports_services_that_are_not_installed(tmp_path, monkeypatch, ca
 # ---------------------------------------------------------------- supervisor on stand-in processes
 
 class FakeSpec(ProcessSpec):
-    """Runs a tiny Python script instead of a service."""
+    """Runs a tiny Python script instead of a service (it leaves SIGINT/SIGTERM as they are)."""
+
+    unblocks_signals = False
 
     def command(self, config_path, robot):  # noqa: D401 - same signature as ProcessSpec.command
         return [sys.executable, "-c", self.args[0]]
@@ -347,3 +363,96 @@ def test_up_passes_seed_and_moves_on_to_the_planner(tmp_path):
     assert r.returncode == 0, r.stderr
     assert r.stdout.splitlines() == [f"clarkeflow sim --config {DEMO}",
                                      f"clarkeflow planner --config {DEMO} --moves 2 --seed 7 --moves 1"]
+
+
+# ---------------------------------------------------------------- watchdog (heartbeats stood in for)
+
+class SilentHealth:
+    """Stands in for PeerHealth: every named peer has been silent for ``silent`` s."""
+
+    def __init__(self, silent):
+        self.silent = silent
+
+    def silent_s(self, name, now=None):
+        return self.silent.get(name)
+
+
+class Info:
+    def __init__(self, routers):
+        self.routers = routers
+
+    def routers_zid(self):
+        return self.routers
+
+    def peers_zid(self):
+        return []
+
+
+class LinkedSession:
+    """Stands in for the watching session: linked to a router (``routers``) or not."""
+
+    def __init__(self, linked=True):
+        self.info = Info(["router"] if linked else [])
+
+
+def armed(sup, silent, linked=True, linked_for=60.0):
+    """Give ``sup`` a stand-in watch: these silences, a session linked for ``linked_for`` s."""
+    sup.health, sup._session = SilentHealth(silent), LinkedSession(linked)
+    sup._linked_since = time.monotonic() - linked_for if linked else None
+
+
+def test_watchdog_sigkills_a_silent_process_and_restarts_it_under_its_policy():
+    lines = []
+    sup = Supervisor([fake("frozen", SLEEP_TERM_0, watchdog_s=1.0, backoff_s=0.0),
+                      fake("beating", SLEEP_TERM_0, watchdog_s=1.0),  # heard: the supervisor hears
+                      fake("unwatched", SLEEP_TERM_0, watchdog_s=0.0),
+                      fake("never", SLEEP_TERM_0, watchdog_s=1.0, restart="never")], "unused.toml", log=lines.append)
+    sup.start_all()
+    frozen, beating, unwatched, never = sup.procs
+    try:
+        for proc in sup.procs:  # pretend every process started long ago
+            proc.started_at[-1] -= 10.0
+        armed(sup, {"frozen": 3.0, "beating": 0.5, "unwatched": 30.0, "never": 3.0})
+        sup.poll()
+        assert frozen.exits == [-9] and frozen.watchdog_kills == 1 and frozen.restarts == 0
+        assert never.exits == [-9] and never.given_up
+        assert beating.exits == [] and unwatched.exits == [] and beating.popen.poll() is None
+        wait(lambda: (sup.poll() or True) and frozen.restarts == 1)
+        first_pid = frozen.pids[0]
+        # the restarted process inherits the stale silence, but its own age bounds it: not killed again
+        sup.poll()
+        assert frozen.watchdog_kills == 1 and frozen.popen.poll() is None and frozen.pids[1] != first_pid
+        detail = sup.status_detail()
+        assert detail["watchdog_kills"] == 2
+        assert [e["name"] for e in detail["watchdog"]] == ["frozen", "never"]
+        assert detail["watchdog"][0]["pid"] == first_pid and detail["watchdog"][0]["silent_s"] == 3.0
+        rows = {r["name"]: r for r in detail["processes"]}
+        assert rows["frozen"]["watchdog_kills"] == 1 and rows["frozen"]["restarts"] == 1
+        assert rows["never"]["pid"] is None and rows["beating"]["watchdog_kills"] == 0
+        assert any(f"watchdog: frozen (pid {first_pid}) sent no Status for 3.00 s (watchdog_s 1): SIGKILL" in ln
+                   for ln in lines), lines
+    finally:
+        sup.stop_all(grace_s=2.0)
+    assert sup.health is None
+
+
+def test_watchdog_leaves_processes_alone_without_a_token_unlinked_and_while_stopping():
+    sup = Supervisor([fake("starting", SLEEP_TERM_0, watchdog_s=0.5)], "unused.toml", log=lambda text: None)
+    sup.start_all()
+    try:
+        sup.procs[0].started_at[-1] -= 10.0
+        armed(sup, {})  # no token yet (still importing) or dead: silent_s is None
+        sup.poll()
+        assert sup.procs[0].exits == []
+        armed(sup, {"starting": 30.0}, linked=False)  # our router is down: nobody can be heard
+        sup.poll()
+        assert sup.procs[0].exits == [] and sup._linked_since is None
+        armed(sup, {"starting": 30.0})  # linked, but it hears none of its processes (starved itself)
+        sup.poll()
+        assert sup.procs[0].exits == [] and sup._linked_since is None
+        sup.stopping = True
+        sup.poll()
+        assert sup.procs[0].exits == [] and sup.procs[0].popen.poll() is None
+    finally:
+        sup.stop_all(grace_s=2.0)
+    assert sup.watchdog_kills == 0 and sup.procs[0].exits != [-9]

@@ -35,10 +35,10 @@ def free_port() -> int:
 
 
 def start_router(config_path: str, endpoint: str, log_file) -> subprocess.Popen:
-    from services.tools.launcher import _die_with_parent
+    from services.tools.launcher import _start_service
     return subprocess.Popen([sys.executable, "-m", "services.cli", "router", "--config", config_path,
                              "--listen", endpoint], stdin=subprocess.DEVNULL, stdout=log_file, stderr=log_file,
-                            preexec_fn=_die_with_parent)
+                            preexec_fn=_start_service)
 
 
 def wait_port(endpoint: str, timeout: float = 15.0) -> bool:
@@ -105,6 +105,7 @@ def run_demo(config_path: str, out: Path, lockstep: bool, seed: int | None, move
         with Recorder(endpoint, config.robot.name) as rec, \
                 Node("demo", BusSettings(mode="client", connect=(endpoint,), robot=config.robot.name),
                      handle_signals=True, watch_peers=False) as node:
+            sup.watch(node)  # the watchdog replaces a frozen service (launch key watchdog_s)
             try:  # the logger first (recording from tick 0), the planner until its first goals are out, the rest
                 started = sup.start_ordered(node)
             except RuntimeError as e:
@@ -122,6 +123,7 @@ def run_demo(config_path: str, out: Path, lockstep: bool, seed: int | None, move
             live = sys.stderr.isatty()  # one updating line on a terminal, a line every 2 s in a log
             while node.running:
                 sup.poll()
+                node.detail.update(sup.status_detail())
                 status = rec.latest_status("planner")
                 if status is not None and status.state == State.DONE:
                     break

@@ -5,7 +5,8 @@ controllers, which endpoints they connect to, restart policy), starts the entrie
 ``--host`` in stages (:data:`START_STAGES`: the logger first, so its recording starts at tick 0;
 then the planner, until its first goal set is out, so a lockstep run plans its first move at the
 tick the goals name; then the rest), waits until each one's liveliness token is up, restarts
-crashed processes with exponential back-off, and on SIGINT/SIGTERM stops them all (SIGTERM, then
+crashed processes with exponential back-off, SIGKILLs and restarts frozen ones (a watchdog on
+their Status heartbeat, ``watchdog_s``), and on SIGINT/SIGTERM stops them all (SIGTERM, then
 SIGKILL after a grace period). Children also get SIGTERM from the kernel if the launcher itself
 dies, so no orphans.
 """
@@ -23,12 +24,13 @@ import threading
 import time
 from dataclasses import dataclass, field, replace
 from pathlib import Path
-from typing import Callable, Sequence
+from typing import Callable, ClassVar, Sequence
 
 from common.wire import messages as msg
 from common.runtime.node import Node, alive_services
 from common.wire.keys import service_id
-from common.wire.config import ConfigError, read_toml
+from common.wire.config import HEARTBEAT_TIMEOUT_S, ConfigError, read_toml
+from common.runtime.health import PeerHealth
 from common.runtime.cli import RESTART_ENV, load, service_parser
 
 SERVICES = ("sim", "encoder", "controller", "trajectory", "planner", "logger")
@@ -36,7 +38,19 @@ PER_SEGMENT = ("encoder", "controller")
 RESTART_POLICIES = ("never", "on-failure", "always")
 STOP_GRACE_S = 5.0
 MAX_BACKOFF_S = 8.0
-DEFAULTS = {"host": "local", "restart": "on-failure", "max_restarts": 5, "backoff_s": 0.5, "connect": []}
+WATCHDOG_S = 10 * HEARTBEAT_TIMEOUT_S
+"""Default ``watchdog_s``: a process whose Status heartbeat has been silent this long (ten heartbeat
+timeouts, 5 s) while it still exists is SIGKILLed and restarted under its restart policy, s. Short
+enough to replace a frozen service in seconds, long enough that a process starved of CPU on a
+loaded 2-core machine (heartbeats 2.6 s apart were seen at a load average of 30) is left alone.
+Not for the sim unless its own entry sets it: a restarted sim halts (its actuator state died with
+it), so replacing a frozen sim would end the run, while a frozen one resumes on SIGCONT."""
+HEARING_S = 2 * HEARTBEAT_TIMEOUT_S
+"""The watchdog counts silence only while the supervisor heard at least one of its processes within
+this (1 s): when it hears nobody (its router down, its own process starved of CPU) the silence says
+nothing about any one process."""
+DEFAULTS = {"host": "local", "restart": "on-failure", "max_restarts": 5, "backoff_s": 0.5, "connect": [],
+            "watchdog_s": WATCHDOG_S}
 ENTRY_KEYS = {"name", "segments", "args", "external", *DEFAULTS}
 START_STAGES = ("logger", "planner")
 """Services started one stage after the other, each waited for (see :class:`StartGates`), before the rest."""
@@ -59,6 +73,12 @@ class ProcessSpec:
     restart: str = "on-failure"
     max_restarts: int = 5
     backoff_s: float = 0.5
+    watchdog_s: float = WATCHDOG_S
+    """Heartbeat silence after which the supervisor SIGKILLs the still existing process, s (0 = off)."""
+
+    unblocks_signals: ClassVar[bool] = True
+    """Its :meth:`command` (``services.cli``) unblocks SIGINT/SIGTERM once it handles them: the
+    supervisor starts it with both blocked (see :func:`_start_service`)."""
 
     @property
     def name(self) -> str:
@@ -108,6 +128,8 @@ def parse_launch(raw: dict, K: int, path: str = "<launch>") -> list[ProcessSpec]
         if name not in SERVICES:
             raise ConfigError(f"{where} name: {name!r} is not one of {list(SERVICES)}")
         e = {**defaults, **entry}
+        if name == "sim" and "watchdog_s" not in entry:
+            e["watchdog_s"] = 0.0  # only its own entry arms it: see WATCHDOG_S
         if e["restart"] not in RESTART_POLICIES:
             raise ConfigError(f"{where} restart: {e['restart']!r} is not one of {list(RESTART_POLICIES)}")
         if isinstance(e["max_restarts"], bool) or not isinstance(e["max_restarts"], int) or e["max_restarts"] < 0:
@@ -115,6 +137,9 @@ def parse_launch(raw: dict, K: int, path: str = "<launch>") -> list[ProcessSpec]
         if isinstance(e["backoff_s"], bool) or not isinstance(e["backoff_s"], (int, float)) \
                 or not 0 <= e["backoff_s"] < float("inf"):
             raise ConfigError(f"{where} backoff_s: expected a number >= 0, got {e['backoff_s']!r}")
+        if isinstance(e["watchdog_s"], bool) or not isinstance(e["watchdog_s"], (int, float)) \
+                or not 0 <= e["watchdog_s"] < float("inf"):
+            raise ConfigError(f"{where} watchdog_s: expected a number >= 0 (0 = off), got {e['watchdog_s']!r}")
         if not isinstance(e["host"], str) or not e["host"]:
             raise ConfigError(f"{where} host: expected a non-empty string, got {e['host']!r}")
         for key in ("args", "connect"):
@@ -140,7 +165,7 @@ def parse_launch(raw: dict, K: int, path: str = "<launch>") -> list[ProcessSpec]
         for k in (segs if segs is not None else [None]):
             specs.append(ProcessSpec(service=name, segment=k, args=tuple(args), connect=tuple(e["connect"]),
                                      host=e["host"], restart=e["restart"], max_restarts=e["max_restarts"],
-                                     backoff_s=float(e["backoff_s"])))
+                                     backoff_s=float(e["backoff_s"]), watchdog_s=float(e["watchdog_s"])))
     names = [s.alive_name for s in specs]
     dup = {n for n in names if names.count(n) > 1}
     if dup:
@@ -161,6 +186,18 @@ def _die_with_parent() -> None:
         pass
 
 
+STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM)
+
+
+def _start_service() -> None:
+    """preexec of a ``clarkeflow`` child: :func:`_die_with_parent`, and SIGINT/SIGTERM blocked
+    (the mask survives exec). ``services.cli.main`` unblocks them once its handler is installed, so
+    a stop sent while the interpreter starts stays pending and ends in exit 0 instead of killing
+    the process before it has run a line."""
+    _die_with_parent()
+    signal.pthread_sigmask(signal.SIG_BLOCK, STOP_SIGNALS)
+
+
 @dataclass
 class Proc:
     """A supervised process and its history."""
@@ -171,7 +208,10 @@ class Proc:
     next_start: float = 0.0
     exits: list[int] = field(default_factory=list)
     pids: list[int] = field(default_factory=list)
+    started_at: list[float] = field(default_factory=list)
+    """time.monotonic() of each start, one per pid."""
     given_up: bool = False
+    watchdog_kills: int = 0
 
 
 def start_stages(procs: Sequence[Proc]) -> list[tuple[str | None, list[Proc]]]:
@@ -227,7 +267,14 @@ STAGE_READY = {"logger": "the liveliness token is up", "planner": "the first goa
 
 
 class Supervisor:
-    """Starts, watches, restarts and stops a set of service processes."""
+    """Starts, watches, restarts and stops a set of service processes.
+
+    Restarts follow each process's policy (``restart``, ``max_restarts``, ``backoff_s``). Once
+    :meth:`watch` gave it a session, a watchdog also replaces *frozen* processes: one whose Status
+    heartbeat has been silent for more than its ``watchdog_s`` (counted from its newest Status, at
+    most from its own start) while the process still exists is SIGKILLed in :meth:`poll` and then
+    restarted like any crashed process (exit -9, so ``on-failure`` and ``always`` restart it).
+    """
 
     def __init__(self, specs: Sequence[ProcessSpec], config_path: str, robot: str | None = None,
                  log=None, env: dict[str, str] | None = None, stdout=None) -> None:
@@ -238,14 +285,38 @@ class Supervisor:
         self.env = {"OPENBLAS_NUM_THREADS": "1", "OMP_NUM_THREADS": "1", **os.environ, **(env or {})}
         self.stdout = stdout
         self.stopping = False
+        self.health: PeerHealth | None = None
+        self._own_health = False
+        self._session = None
+        self._linked_since: float | None = None
+        self.watchdog_kills = 0
+        self.watchdog_events: list[dict] = []
+        """One map per watchdog kill: ``name``, ``pid``, ``silent_s`` (heartbeat silence at the kill, s),
+        ``stamp_ns`` (wall clock of the kill)."""
+
+    def watch(self, node: Node) -> None:
+        """Arm the watchdog with heartbeats seen through ``node``: its own :class:`PeerHealth` if it
+        watches peers, else a new one on its session for the supervised services (closed by
+        :meth:`stop_all`). Silence only counts while ``node``'s session is linked to a router or a
+        peer: a client whose router is down (restarting, or its machine's link cut) hears nobody,
+        and that says nothing about the processes."""
+        self._session = node.session
+        if node.health is not None:
+            self.health = node.health
+        else:
+            self.health = PeerHealth(node.session, node.keys.root, node.name,
+                                     peers=sorted({p.spec.alive_name for p in self.procs}))
+            self._own_health = True
 
     def start(self, proc: Proc) -> None:
         """Start ``proc``; its environment says how often it was restarted (``CLARKEFLOW_RESTART``)."""
         cmd = proc.spec.command(self.config_path, self.robot)
         env = {**self.env, RESTART_ENV: str(proc.restarts)}
-        proc.popen = subprocess.Popen(cmd, env=env, preexec_fn=_die_with_parent, stdin=subprocess.DEVNULL,
+        preexec = _start_service if proc.spec.unblocks_signals else _die_with_parent
+        proc.popen = subprocess.Popen(cmd, env=env, preexec_fn=preexec, stdin=subprocess.DEVNULL,
                                       stdout=self.stdout, stderr=self.stdout)
         proc.pids.append(proc.popen.pid)
+        proc.started_at.append(time.monotonic())
 
     def start_all(self) -> None:
         """Start every process at once (no order: see :meth:`start_ordered`)."""
@@ -290,11 +361,12 @@ class Supervisor:
         return True
 
     def wait_alive(self, node: Node, timeout: float) -> set[str]:
-        """Wait until every process's liveliness token is up; the names still missing."""
+        """Wait until every process's liveliness token is up (or ``node`` is stopped); the names
+        still missing."""
         wanted = {p.spec.alive_name for p in self.procs}
         deadline = time.monotonic() + timeout
         missing = wanted
-        while time.monotonic() < deadline and not self.stopping:
+        while time.monotonic() < deadline and not self.stopping and node.running:
             missing = wanted - alive_services(node.session, node.keys, timeout=0.5)
             if not missing:
                 break
@@ -303,10 +375,12 @@ class Supervisor:
         return missing
 
     def poll(self) -> list[str]:
-        """Reap exits, schedule and perform restarts; returns event lines."""
+        """Watchdog, reap exits, schedule and perform restarts; returns event lines."""
         events = []
         now = time.monotonic()
+        linked_since = self._link_check(now)
         for proc in self.procs:
+            self._watchdog(proc, now, linked_since, events)
             p = proc.popen
             if p is not None and p.poll() is not None:
                 code = p.returncode
@@ -332,6 +406,56 @@ class Supervisor:
             self.log(e)
         return events
 
+    def _link_check(self, now: float) -> float | None:
+        """Since when (monotonic s) the supervisor has heard without a break: its watching session
+        linked and at least one supervised process heard within :data:`HEARING_S`; None if not now
+        (or nothing is watched)."""
+        if self._session is None or self.health is None:
+            return None
+        try:
+            info = self._session.info
+            linked = bool(list(info.routers_zid()) or list(info.peers_zid()))
+        except Exception:  # noqa: BLE001 - a closed session is simply not linked
+            linked = False
+        silences = [self.health.silent_s(p.spec.alive_name, now) for p in self.procs if p.popen is not None]
+        linked = linked and any(s is not None and s < HEARING_S for s in silences)
+        if not linked:
+            self._linked_since = None
+        elif self._linked_since is None:
+            self._linked_since = now
+        return self._linked_since
+
+    def _watchdog(self, proc: Proc, now: float, linked_since: float | None, events: list[str]) -> None:
+        """SIGKILL ``proc`` (and reap it) if it exists but its heartbeat is older than ``watchdog_s``,
+        counting silence only since its start and since the watching session is linked."""
+        p, limit = proc.popen, proc.spec.watchdog_s
+        if self.health is None or limit <= 0 or self.stopping or p is None or p.poll() is not None \
+                or linked_since is None:
+            return
+        silent = self.health.silent_s(proc.spec.alive_name, now)
+        if silent is None:
+            return
+        # a token left by a previous process, or a silence while nobody could be heard, does not count
+        silent = min(silent, now - proc.started_at[-1], now - linked_since)
+        if silent <= limit:
+            return
+        p.kill()
+        p.wait()
+        proc.watchdog_kills += 1
+        self.watchdog_kills += 1
+        self.watchdog_events.append({"name": proc.spec.name, "pid": p.pid, "silent_s": round(silent, 3),
+                                     "stamp_ns": time.time_ns()})
+        events.append(f"watchdog: {proc.spec.name} (pid {p.pid}) sent no Status for {silent:.2f} s "
+                      f"(watchdog_s {limit:g}): SIGKILL")
+
+    def status_detail(self) -> dict:
+        """What the supervising node's Status ``detail`` carries: every process (name, pid or None,
+        restarts, watchdog kills), the total of watchdog kills and the newest kills."""
+        return {"processes": [{"name": pr.spec.name, "pid": pr.popen.pid if pr.popen else None,
+                               "restarts": pr.restarts, "watchdog_kills": pr.watchdog_kills}
+                              for pr in self.procs],
+                "watchdog_kills": self.watchdog_kills, "watchdog": self.watchdog_events[-8:]}
+
     def running(self) -> list[Proc]:
         return [p for p in self.procs if p.popen is not None]
 
@@ -353,6 +477,9 @@ class Supervisor:
                 proc.popen.kill()
                 proc.popen.wait()
         self.poll()
+        if self._own_health and self.health is not None:
+            self.health.close()
+        self.health = None
 
     def _wait(self, procs: Sequence[Proc], grace_s: float) -> None:
         deadline = time.monotonic() + grace_s
@@ -404,6 +531,7 @@ def main(argv: list[str], prog: str = "clarkeflow up") -> int:
     sup = Supervisor(specs, args.config, args.robot)
     failed = False
     with Node("launcher", settings) as node:
+        sup.watch(node)
         try:
             started = sup.start_ordered(node)
         except RuntimeError as e:
@@ -412,12 +540,12 @@ def main(argv: list[str], prog: str = "clarkeflow up") -> int:
             started, failed = False, True
         if started:
             missing = sup.wait_alive(node, timeout=30.0)
-            sup.log(f"not alive after 30 s: {sorted(missing)}" if missing else "all services alive")
-            node.set_state(msg.State.RUNNING)
+            if node.running:
+                sup.log(f"not alive after 30 s: {sorted(missing)}" if missing else "all services alive")
+                node.set_state(msg.State.RUNNING)
             while node.running:
                 sup.poll()
-                node.detail["processes"] = [{"name": pr.spec.name, "pid": pr.popen.pid if pr.popen else None,
-                                             "restarts": pr.restarts} for pr in sup.procs]
+                node.detail.update(sup.status_detail())
                 node.stop_event.wait(0.1)
         sup.log("stopping")
         sup.stop_all(order=("planner", "trajectory"))
