@@ -44,6 +44,11 @@ __all__ = [
     "segment_durations",
     "plan",
     "max_joint_rates",
+    "Motion",
+    "motion_state",
+    "Replan",
+    "replan",
+    "stop",
 ]
 
 #: max s'(tau) = s'(1/2) = 35/16 (peak of the velocity profile w.r.t. tau).
@@ -426,3 +431,673 @@ def max_joint_rates(trajectory: PointToPoint, layout: JointLayout | None = None)
     inv_t = trajectory._inv_T
     mag = np.abs(step)
     return mag * (HEPTIC_PEAK_VELOCITY * inv_t), mag * (HEPTIC_PEAK_ACCELERATION * inv_t * inv_t)
+
+
+# ---------------------------------------------------------------------------------------------
+# Online replanning from a moving state (synchronised, on the manifold, within the joint limits)
+# ---------------------------------------------------------------------------------------------
+
+#: Heptic Hermite basis on tau in [0, 1], ascending powers: the polynomial of degree 7 whose value
+#: and first three derivatives are given at tau = 0 and tau = 1 is
+#: ``x0 + (x1 - x0) H + x0' B1 + x0'' B2 + x0''' B3`` when x1', x1'', x1''' are 0 (rest at the end).
+#: ``H`` is the paper's s(tau); ``Bj`` has j-th derivative 1 at tau = 0 and every other boundary
+#: value 0.
+_HERMITE7 = np.array([
+    [0.0, 0.0, 0.0, 0.0, 35.0, -84.0, 70.0, -20.0],            # H  = s(tau)
+    [0.0, 1.0, 0.0, 0.0, -20.0, 45.0, -36.0, 10.0],            # B1
+    [0.0, 0.0, 0.5, 0.0, -5.0, 10.0, -7.5, 2.0],               # B2
+    [0.0, 0.0, 0.0, 1.0 / 6.0, -2.0 / 3.0, 1.0, -2.0 / 3.0, 1.0 / 6.0],  # B3
+])
+#: Quintic Hermite basis of the braking velocity on sigma in [0, 1]: ``V = v0 E0 + v0' E1 + v0'' E2``
+#: with V, V', V'' zero at sigma = 1. Their integrals over [0, 1] are 1/2, 1/10, 1/120.
+_HERMITE5 = np.array([
+    [1.0, 0.0, 0.0, -10.0, 15.0, -6.0],                        # E0
+    [0.0, 1.0, 0.0, -6.0, 8.0, -3.0],                          # E1
+    [0.0, 0.0, 0.5, -1.5, 1.5, -0.5],                          # E2
+])
+#: tau grid (uniform, endpoints included) on which the duration search evaluates the limits.
+SEARCH_POINTS = 65
+#: tau grid on which a candidate trajectory is verified before it is returned (the README's
+#: guarantee: the limits hold on a 2001-point grid; the tests check a finer one too).
+VERIFY_POINTS = 2001
+#: Where the verification on VERIFY_POINTS fails (a peak between two search points), the
+#: duration is stretched by these factors in turn before the next candidate is tried.
+VERIFY_STRETCH = (1.0, 1.0 + 1e-3, 1.0 + 4e-3, 1.0 + 1.6e-2)
+#: Geometric candidate durations per search, spanning [T_hi / SEARCH_SPAN, T_hi].
+SEARCH_CANDIDATES = 32
+SEARCH_SPAN = 64.0
+#: Refinement between the last infeasible and the first feasible candidate: SEARCH_LEVELS grids
+#: of SEARCH_REFINE geometric points each (resolution ``ratio^(1/(SEARCH_REFINE-1)^SEARCH_LEVELS)``,
+#: 0.06 % of T with the defaults).
+SEARCH_REFINE = 16
+SEARCH_LEVELS = 2
+
+
+def _deriv_basis(basis: np.ndarray, order: int) -> np.ndarray:
+    """Ascending-power coefficients of the ``order``-th derivative of each basis row."""
+    out = basis
+    for _ in range(order):
+        out = out[:, 1:] * np.arange(1, out.shape[1])
+    return out
+
+
+def _powers(x: np.ndarray, degree: int) -> np.ndarray:
+    """Vandermonde matrix ``x^p``, p = 0..degree, shape (degree+1, len(x))."""
+    return x[None, :] ** np.arange(degree + 1)[:, None]
+
+
+class _Grids:
+    """Basis values on the search and verification grids, computed once on first use."""
+
+    _cache: dict[int, tuple[np.ndarray, ...]] = {}
+
+    @classmethod
+    def get(cls, points: int) -> tuple[np.ndarray, ...]:
+        g = cls._cache.get(points)
+        if g is None:
+            tau = np.linspace(0.0, 1.0, points)
+            h7 = [_deriv_basis(_HERMITE7, m) @ _powers(tau, 7 - m) for m in (1, 2)]
+            e5 = [_deriv_basis(_HERMITE5, m) @ _powers(tau, 5 - m) for m in (0, 1)]
+            g = cls._cache[points] = (tau, h7[0], h7[1], e5[0], e5[1])
+        return g
+
+
+def _joint_norms(vectors: np.ndarray, decoders: np.ndarray, norms: np.ndarray, mode: str) -> np.ndarray:
+    """Largest joint magnitude a Clarke vector maps to, per mode, over the second-to-last axis.
+
+    ``"exact"``: ``max_j ||M_P^-1 x_j||_inf`` (decoded exactly); ``"paper"``: the paper's bound
+    ``||M_P^-1||_2 max_j ||x_j||_2`` (``sqrt(n/2) ||x||_2`` for symmetric layouts), which for a
+    straight line is eqs. ``eq:kinematic_constraints_relation_vmax``/``_amax``.
+
+    vectors: (..., K, N, 2) m/s or m/s^2; decoders: (K, n_max, 2) (zero-padded rows);
+    norms: (K,) decoder 2-norms. Returns (..., K).
+    """
+    if mode == "exact":  # two broadcast products beat a batched matmul with an inner size of 2
+        joints = vectors[..., 0:1] * decoders[:, None, :, 0] + vectors[..., 1:2] * decoders[:, None, :, 1]
+        return np.abs(joints).max(axis=(-1, -2))
+    return np.hypot(vectors[..., 0], vectors[..., 1]).max(axis=-1) * norms
+
+
+class Motion:
+    """One segment's move from a moving state to rest at a goal: piecewise polynomial in t.
+
+    Two profiles (see :func:`replan`):
+
+    direct (``T_brake == 0``)
+        One heptic polynomial over ``[t0, t0 + T]`` with the eight boundary conditions of the
+        paper's primitive generalised: position, velocity, acceleration and jerk at t0 are the
+        current state, at ``t0 + T`` the goal at rest (velocity, acceleration, jerk zero).
+        In ``tau = (t - t0)/T``::
+
+            x(tau) = x0 + (goal - x0) s(tau) + T v0 B1(tau) + T^2 a0 B2(tau) + T^3 j0 B3(tau)
+
+        with ``s`` the paper's heptic and ``B1..B3`` the Hermite basis of ``_HERMITE7``. For a
+        state at rest it is exactly the paper's ``eq:trajectory_clarke``.
+    brake, then heptic (``T_brake > 0``)
+        Over ``[t0, t0 + T_brake]`` the velocity is the quintic that starts at (v0, a0, j0) and
+        ends at rest (``_HERMITE5``), which stops at
+        ``x_s = x0 + T_b (v0/2 + T_b a0/10 + T_b^2 j0/120)``; then the paper's rest-to-rest heptic
+        from ``x_s`` to the goal over the remaining ``T - T_brake`` (nothing when it is 0: a stop).
+        With ``T_ramp > 0`` the brake has two parts: over ``T_ramp`` a quintic in velocity takes
+        the acceleration and jerk to zero at ``v1 = v0 + T_r (a0/2 + T_r j0/12)`` (from a state at
+        the velocity limit with the acceleration still pointing out, the one-part brake overshoots
+        for every T_b; a short ramp does not), then ``v1 E0`` brings it to rest over
+        ``T_brake - T_ramp``.
+
+    Either way position, velocity, acceleration and jerk are continuous everywhere (C^3). Before
+    t0 it holds ``start``, after ``t_end = t0 + T`` the goal, at rest.
+
+    Parameters
+    ----------
+    start, goal : array_like, shape (dim,)
+        Position at t0 and goal (m).
+    T : float
+        Duration (s), > 0 unless start == goal at rest.
+    t0 : float
+        Start time (s).
+    rho_dot, rho_ddot, rho_dddot : array_like, shape (dim,), optional
+        Velocity (m/s), acceleration (m/s^2), jerk (m/s^3) at t0; zero by default.
+    T_brake : float
+        Duration of the braking phase (s), 0 for the direct profile, <= T.
+    T_ramp : float
+        First part of a two-part brake (s), 0 for a one-part brake, < T_brake.
+
+    Attributes
+    ----------
+    start, goal, rho_dot, rho_ddot, rho_dddot : numpy.ndarray, shape (dim,), read-only
+    T, t0, t_end, T_brake, T_ramp : float
+    stop_point : numpy.ndarray, shape (dim,)
+        Where the braking phase ends (= start for the direct profile).
+
+    Examples
+    --------
+    >>> m = Motion([0.0, 0.0], [0.01, 0.0], T=2.0, rho_dot=[0.002, 0.001])
+    >>> [np.round(x, 12).tolist() for x in m.state(0.0)[:2]], m.sample(2.0)[0].tolist()
+    ([[0.0, 0.0], [0.002, 0.001]], [0.01, 0.0])
+    """
+
+    __slots__ = ("start", "goal", "rho_dot", "rho_ddot", "rho_dddot", "T", "t0", "t_end", "T_brake",
+                 "T_ramp", "stop_point", "_pieces")
+
+    def __init__(self, start, goal, T, t0=0.0, rho_dot=None, rho_ddot=None, rho_dddot=None, T_brake=0.0,
+                 T_ramp=0.0):
+        start = np.array(start, dtype=np.float64)
+        if start.ndim != 1 or start.size == 0:
+            raise _shape_error("start", start, "(dim,) with dim >= 1")
+        vecs = {}
+        for name, x in (("goal", goal), ("rho_dot", rho_dot), ("rho_ddot", rho_ddot), ("rho_dddot", rho_dddot)):
+            x = np.zeros_like(start) if x is None else np.array(x, dtype=np.float64)
+            if x.shape != start.shape:
+                raise _shape_error(name, x, f"{start.shape} (the shape of start)")
+            vecs[name] = x
+        for name, x in (("start", start), *vecs.items()):
+            if not np.isfinite(x).all():
+                _raise_nonfinite(name, x)
+        T = float(validate_scalar("T", T, minimum=0.0))
+        t0 = float(validate_scalar("t0", t0))
+        T_brake = float(validate_scalar("T_brake", T_brake, minimum=0.0))
+        T_ramp = float(validate_scalar("T_ramp", T_ramp, minimum=0.0))
+        if T_brake > T:
+            raise ValueError(f"T_brake = {T_brake!r} exceeds T = {T!r}; bound: T_brake <= T")
+        if T_ramp > 0.0 and T_ramp >= T_brake:
+            raise ValueError(f"T_ramp = {T_ramp!r} with T_brake = {T_brake!r}; bound: T_ramp < T_brake")
+        goal, v0, a0, j0 = vecs["goal"], vecs["rho_dot"], vecs["rho_ddot"], vecs["rho_dddot"]
+        moving = bool(np.any(v0 != 0.0) or np.any(a0 != 0.0) or np.any(j0 != 0.0))
+        if T == 0.0 and (moving or np.any(goal != start)):
+            raise ValueError("T = 0.0 with a move or a moving start; bound: T > 0 unless start == goal at rest")
+        pieces = []  # (t_begin, duration, coefficients in (t - t_begin) seconds, ascending, (deg+1, dim))
+        if T_brake > 0.0:
+            if T_ramp > 0.0:
+                v1 = _ramp_velocity(v0, a0, j0, T_ramp)
+                x1 = _velocity_piece(pieces, t0, T_ramp, start, v0, a0, j0, v1)
+                zero = np.zeros_like(start)
+                _velocity_piece(pieces, t0 + T_ramp, T_brake - T_ramp, x1, v1, zero, zero, zero)
+            else:
+                _velocity_piece(pieces, t0, T_brake, start, v0, a0, j0, np.zeros_like(start))
+            stop = _stop_point(start, v0, a0, j0, T_brake, T_ramp)
+            rest = T - T_brake
+            if rest > 0.0:
+                coef = _HERMITE7[0][:, None] * (goal - stop)[None, :]
+                coef[0] += stop
+                pieces.append((t0 + T_brake, rest, coef / rest ** np.arange(8)[:, None]))
+            else:
+                goal = stop  # a stop: the goal is where the brake ends
+        else:
+            stop = start
+            if T > 0.0:
+                coef = (_HERMITE7[0][:, None] * (goal - start)[None, :]
+                        + _HERMITE7[1][:, None] * (T * v0)[None, :]
+                        + _HERMITE7[2][:, None] * (T * T * a0)[None, :]
+                        + _HERMITE7[3][:, None] * (T ** 3 * j0)[None, :])
+                coef[0] += start
+                pieces.append((t0, T, coef / T ** np.arange(8)[:, None]))
+        derived = []
+        for tb, dur, c in pieces:
+            cs = [c]
+            for _ in range(3):
+                cs.append(cs[-1][1:] * np.arange(1, cs[-1].shape[0])[:, None])
+            derived.append((tb, tb + dur, cs))
+        for x in (start, goal, v0, a0, j0, stop):
+            x.setflags(write=False)
+        self.start, self.goal, self.rho_dot, self.rho_ddot, self.rho_dddot = start, goal, v0, a0, j0
+        self.T, self.t0, self.t_end, self.T_brake, self.stop_point = T, t0, t0 + T, T_brake, stop
+        self.T_ramp = T_ramp
+        self._pieces = derived
+
+    def __repr__(self) -> str:
+        return (f"Motion(start={self.start.tolist()}, goal={self.goal.tolist()}, T={self.T!r}, t0={self.t0!r}, "
+                f"rho_dot={self.rho_dot.tolist()}, rho_ddot={self.rho_ddot.tolist()}, "
+                f"rho_dddot={self.rho_dddot.tolist()}, T_brake={self.T_brake!r}, "
+                f"T_ramp={self.T_ramp!r})")
+
+    def state(self, t):
+        """Position, velocity, acceleration and jerk at time(s) t.
+
+        Parameters
+        ----------
+        t : float or array_like, shape (...)
+            Time(s) in s.
+
+        Returns
+        -------
+        pos, vel, acc, jerk : numpy.ndarray, shape (..., dim)
+            In m, m/s, m/s^2 and m/s^3.
+        """
+        tt = np.asarray(t, dtype=np.float64)
+        if not np.isfinite(tt).all():
+            _raise_nonfinite("t", tt)
+        dim = self.start.shape[0]
+        shape = tt.shape + (dim,)
+        out = [np.broadcast_to(self.start, shape).copy()] + [np.zeros(shape) for _ in range(3)]
+        if tt.ndim == 0:
+            self._fill_scalar(float(tt), out)
+            return tuple(out)
+        after = tt >= self.t_end
+        out[0][after] = self.goal
+        for tb, te, cs in self._pieces:
+            mask = (tt >= tb) & (tt < te)
+            if not mask.any():
+                continue
+            x = tt[mask] - tb
+            for m, c in enumerate(cs):
+                r = np.broadcast_to(c[-1], x.shape + (dim,)).copy()
+                for row in c[-2::-1]:
+                    r = r * x[:, None] + row
+                out[m][mask] = r
+        return tuple(out)
+
+    def _fill_scalar(self, t: float, out: list) -> None:
+        if t >= self.t_end:
+            out[0][...] = self.goal
+            return
+        for tb, te, cs in self._pieces:
+            if tb <= t < te:
+                x = t - tb
+                for m, c in enumerate(cs):
+                    r = c[-1].copy()
+                    for row in c[-2::-1]:
+                        r = r * x + row
+                    out[m][...] = r
+                return
+
+    def sample(self, t):
+        """Position, velocity and acceleration at time(s) t, as :meth:`PointToPoint.sample`."""
+        pos, vel, acc, _ = self.state(t)
+        return pos, vel, acc
+
+
+def _ramp_velocity(v0, a0, j0, Tr):
+    """Velocity at the end of the ramp of a two-part brake: ``v0 + Tr (a0/2 + Tr j0/12)`` (m/s)."""
+    return v0 + Tr * (0.5 * a0 + (Tr / 12.0) * j0)
+
+
+def _velocity_piece(pieces: list, tb: float, dur: float, x0, v0, a0, j0, v1):
+    """Append the piece whose velocity is the quintic from (v0, a0, j0) to (v1, 0, 0) over ``dur``.
+
+    ``V(sigma) = v0 E0 + v1 (1 - E0) + dur a0 E1 + dur^2 j0 E2``; position ``x0 + dur int V``.
+    Returns the position at its end, ``x0 + dur ((v0 + v1)/2 + dur a0/10 + dur^2 j0/120)``.
+    """
+    vel = (v0[None, :] * _HERMITE5[0][:, None] + (dur * a0)[None, :] * _HERMITE5[1][:, None]
+           + (dur * dur * j0)[None, :] * _HERMITE5[2][:, None])
+    vel = vel + v1[None, :] * (np.eye(6)[0] - _HERMITE5[0])[:, None]
+    pos = np.vstack([x0[None, :], dur * vel / np.arange(1, 7)[:, None]])
+    pieces.append((tb, dur, pos / dur ** np.arange(7)[:, None]))
+    return x0 + dur * (0.5 * (v0 + v1) + (dur / 10.0) * a0 + (dur * dur / 120.0) * j0)
+
+
+def _stop_point(p, v, a, j, Tb, Tr=0.0):
+    """Where the brake from (p, v, a, j) stops (see :class:`Motion`); arrays (..., dim), Tb, Tr (...)."""
+    Tb = np.asarray(Tb, dtype=np.float64)[..., None] if np.ndim(Tb) else Tb
+    Tr = np.asarray(Tr, dtype=np.float64)[..., None] if np.ndim(Tr) else Tr
+    first = np.where(Tr > 0.0, Tr, Tb)
+    v1 = np.where(Tr > 0.0, _ramp_velocity(v, a, j, Tr), 0.0)
+    return p + first * (0.5 * (v + v1) + (first / 10.0) * a + (first * first / 120.0) * j) \
+        + (Tb - Tr) * np.where(Tr > 0.0, 0.5 * v1, 0.0)
+
+
+def _heptic_jerk(tau: float) -> float:
+    """s'''(tau) = 840 tau (1 - tau)(1 - 5 tau + 5 tau^2), 0 outside (0, 1)."""
+    if tau <= 0.0 or tau >= 1.0:
+        return 0.0
+    return 840.0 * tau * (1.0 - tau) * (1.0 - 5.0 * tau + 5.0 * tau * tau)
+
+
+def motion_state(trajectory, t: float):
+    """Position, velocity, acceleration and jerk of a :class:`PointToPoint` or :class:`Motion` at t.
+
+    Parameters
+    ----------
+    trajectory : PointToPoint or Motion
+    t : float
+        Time in s.
+
+    Returns
+    -------
+    pos, vel, acc, jerk : numpy.ndarray, shape (dim,)
+        m, m/s, m/s^2, m/s^3.
+    """
+    if isinstance(trajectory, Motion):
+        return trajectory.state(float(t))
+    if not isinstance(trajectory, PointToPoint):
+        raise ValueError(f"trajectory is a {type(trajectory).__name__}; expected a PointToPoint or Motion")
+    pos, vel, acc = trajectory.sample(float(t))
+    inv_t = trajectory._inv_T
+    jerk = trajectory._delta * (_heptic_jerk((float(t) - trajectory.t0) * inv_t) * inv_t ** 3)
+    return pos, vel, acc, jerk
+
+
+class _Segments:
+    """The per-segment data a replanning search needs, as arrays over K segments."""
+
+    def __init__(self, positions, goals, velocities, accelerations, jerks, layouts, v_max, a_max, mode):
+        s, g, layouts = _check_plan_inputs(positions, goals, layouts)
+        if mode not in _MODES:
+            raise ValueError(f"mode = {mode!r}; expected one of {_MODES}")
+        K = s.shape[0]
+        state = []
+        for name, x in (("velocities", velocities), ("accelerations", accelerations), ("jerks", jerks)):
+            x = np.zeros_like(s) if x is None else np.array(x, dtype=np.float64)
+            if x.shape != s.shape:
+                raise _shape_error(name, x, f"{s.shape} (the shape of positions)")
+            if not np.isfinite(x).all():
+                _raise_nonfinite(name, x)
+            state.append(x)
+        self.K, self.mode, self.layouts = K, mode, layouts
+        self.p, self.g = s, g
+        self.v, self.a, self.j = state
+        self.v_max = np.broadcast_to(validate_scalar("v_max", v_max, minimum=0.0, strict=True), (K,)).astype(float)
+        self.a_max = np.broadcast_to(validate_scalar("a_max", a_max, minimum=0.0, strict=True), (K,)).astype(float)
+        n_max = max(layout.n for layout in layouts)
+        self.decoders = np.zeros((K, n_max, 2))
+        for k, layout in enumerate(layouts):
+            self.decoders[k, :layout.n] = layout.decoder
+        self.norms = np.array([layout.decoder_norm for layout in layouts])
+        self.moving = np.any((self.v != 0.0) | (self.a != 0.0) | (self.j != 0.0), axis=-1)
+
+    def ratio(self, vel: np.ndarray, acc: np.ndarray) -> np.ndarray:
+        """Largest of peak joint velocity / v_max and acceleration / a_max; vel, acc (..., K, N, 2)."""
+        rv = _joint_norms(vel, self.decoders, self.norms, self.mode) / self.v_max
+        ra = _joint_norms(acc, self.decoders, self.norms, self.mode) / self.a_max
+        return np.maximum(rv, ra)
+
+    def direct(self, T: np.ndarray, points: int = SEARCH_POINTS) -> np.ndarray:
+        """Limit ratio of the direct heptic for durations T (..., K) (each segment its own)."""
+        _, d1, d2, _, _ = _Grids.get(points)  # (4, N) each: H', B1', B2', B3' and their derivatives
+        T = T[..., None, None]                 # (..., K, 1, 1)
+        delta = (self.g - self.p)[:, None, :]  # (K, 1, 2)
+        v, a, j = self.v[:, None, :], self.a[:, None, :], self.j[:, None, :]
+        col = lambda basis, i: basis[i][:, None]  # (N, 1)
+        vel = delta * col(d1, 0) / T + v * col(d1, 1) + (T * a) * col(d1, 2) + (T * T * j) * col(d1, 3)
+        acc = delta * col(d2, 0) / (T * T) + v * col(d2, 1) / T + a * col(d2, 2) + (T * j) * col(d2, 3)
+        return self.ratio(vel, acc)
+
+    def brake(self, Tb: np.ndarray, points: int = SEARCH_POINTS) -> np.ndarray:
+        """Limit ratio of the braking phase for durations Tb (..., K)."""
+        _, _, _, e0, e1 = _Grids.get(points)   # (3, N): E and E'
+        Tb = Tb[..., None, None]
+        v, a, j = self.v[:, None, :], self.a[:, None, :], self.j[:, None, :]
+        vel = v * e0[0][:, None] + (Tb * a) * e0[1][:, None] + (Tb * Tb * j) * e0[2][:, None]
+        acc = v * e1[0][:, None] / Tb + a * e1[1][:, None] + (Tb * j) * e1[2][:, None]
+        return self.ratio(vel, acc)
+
+    def ramp(self, Tr: np.ndarray, points: int = SEARCH_POINTS):
+        """Limit ratio of the ramp of a two-part brake for durations Tr (..., K), and the time the
+        second part then needs, ``15/8 |v1|_joint / a_max`` (its peak deceleration is a_max).
+
+        Returns (ratio (..., K), T_second (..., K) s); the ratio includes ``|v1|_joint / v_max``.
+        """
+        _, _, _, e0, e1 = _Grids.get(points)
+        Trr = Tr[..., None, None]
+        v, a, j = self.v[:, None, :], self.a[:, None, :], self.j[:, None, :]
+        v1 = _ramp_velocity(v, a, j, Trr)                       # (..., K, 1, 2)
+        vel = v * e0[0][:, None] + v1 * (1.0 - e0[0][:, None]) + (Trr * a) * e0[1][:, None] \
+            + (Trr * Trr * j) * e0[2][:, None]
+        acc = (v - v1) * e1[0][:, None] / Trr + a * e1[1][:, None] + (Trr * j) * e1[2][:, None]
+        v1n = _joint_norms(v1, self.decoders, self.norms, self.mode)
+        ratio = np.maximum(self.ratio(vel, acc), v1n / self.v_max)
+        return ratio, (15.0 / 8.0) * v1n / self.a_max
+
+    def rest_durations(self, starts: np.ndarray, t_user: float = 0.0) -> np.ndarray:
+        """Closed-form rest-to-rest heptic durations from ``starts`` to the goals (eq. ``eq:duration``)."""
+        return segment_durations(starts, self.g, self.layouts, self.v_max, self.a_max, t_user, self.mode)
+
+
+def _first_feasible(candidates: np.ndarray, ok: np.ndarray, check) -> tuple[np.ndarray, np.ndarray]:
+    """Per column: the smallest feasible value, refined on finer grids below the first feasible candidate.
+
+    Between the last infeasible and the first feasible candidate, SEARCH_REFINE geometric points
+    are checked at once, SEARCH_LEVELS times (each level narrows the bracket to one interval).
+
+    candidates: (M,) increasing; ok: (M, K) feasibility; check(T (R, K)) -> (R, K) bool.
+    Returns (T (K,), found (K,) bool); T is inf where no candidate is feasible.
+    """
+    M, K = ok.shape
+    found = ok.any(axis=0)
+    first = np.where(found, ok.argmax(axis=0), M - 1)
+    hi = np.where(found, candidates[first], np.inf)
+    refine = found & (first > 0)
+    if refine.any():
+        lo = np.where(refine, candidates[np.maximum(first - 1, 0)], 1.0)
+        top = np.where(refine, hi, 2.0)
+        steps = np.linspace(0.0, 1.0, SEARCH_REFINE)[:, None]
+        for _ in range(SEARCH_LEVELS):
+            grid = lo * (top / lo) ** steps                  # (R, K), grid[-1] = top is feasible
+            good = check(grid)
+            good[-1] = True
+            idx = good.argmax(axis=0)
+            cols = np.arange(K)
+            top = grid[idx, cols]
+            lo = np.where(idx > 0, grid[np.maximum(idx - 1, 0), cols], lo)
+        hi = np.where(refine, top, hi)
+    return hi, found
+
+
+def _fastest_brakes(seg: _Segments) -> tuple[np.ndarray, np.ndarray]:
+    """Shortest braking time per segment whose brake stays within the limits (verified).
+
+    A one-part brake (the quintic over T_b) where one meets the limits, else a two-part brake
+    (ramp over T_r, then ``v1 E0``) with the shortest total; see :class:`Motion`.
+
+    Returns (T_b (K,) s, 0 for a segment at rest; T_r (K,) s, 0 for a one-part brake; ok (K,)
+    bool, False where no brake of the search range meets the limits: then the least violating one
+    is returned).
+    """
+    Tb = np.zeros(seg.K)
+    Tr = np.zeros(seg.K)
+    ok = np.ones(seg.K, dtype=bool)
+    if not seg.moving.any():
+        return Tb, Tr, ok
+    # scale: time to stop the current velocity at a_max, or to undo the current acceleration
+    speed = _joint_norms(seg.v[:, None, :], seg.decoders, seg.norms, seg.mode) / seg.a_max
+    accel = np.sqrt(_joint_norms(seg.a[:, None, :], seg.decoders, seg.norms, seg.mode) / seg.a_max
+                    * seg.v_max / seg.a_max)
+    scale = np.maximum(np.maximum(speed, accel), 1e-6 * seg.v_max / seg.a_max)
+    candidates = np.geomspace(1.0 / SEARCH_SPAN, 4.0, SEARCH_CANDIDATES)  # x scale
+    ratios = seg.brake(candidates[:, None] * scale[None, :])               # (M, K)
+    feasible = ratios <= 1.0 + LIMIT_REL_TOL
+    best, found = _first_feasible(candidates, feasible, lambda f: seg.brake(f * scale[None, :]) <= 1.0 + LIMIT_REL_TOL)
+    pending = seg.moving & found
+    for stretch in VERIFY_STRETCH:  # verify all segments at once; a failure is stretched a little
+        if not pending.any():
+            break
+        T_try = np.where(pending, best * stretch, 1.0) * scale
+        good = pending & (seg.brake(T_try, VERIFY_POINTS) <= 1.0 + LIMIT_REL_TOL)
+        Tb[good] = T_try[good]
+        pending &= ~good
+    ramp_candidates = np.geomspace(1e-6, 1.0, SEARCH_CANDIDATES)          # x scale
+    for k in np.flatnonzero(seg.moving & (Tb == 0.0)):
+        for nxt in candidates[found[k] & (candidates > best[k] * VERIFY_STRETCH[-1])]:
+            T_try = np.full(seg.K, nxt * scale[k])
+            if seg.brake(T_try, VERIFY_POINTS)[k] <= 1.0 + LIMIT_REL_TOL:
+                Tb[k] = nxt * scale[k]
+                break
+        if Tb[k] > 0.0:
+            continue
+        ramps = ramp_candidates[:, None] * scale[None, :]
+        r_ratio, second = seg.ramp(ramps)
+        total = ramps[:, k] + second[:, k] * (1.0 + 1e-12)
+        order = np.argsort(np.where(r_ratio[:, k] <= 1.0 + LIMIT_REL_TOL, total, np.inf))
+        for m in order:
+            if not r_ratio[m, k] <= 1.0 + LIMIT_REL_TOL:
+                break
+            verify, _ = seg.ramp(np.full(seg.K, ramps[m, k]), VERIFY_POINTS)
+            if verify[k] <= 1.0 + LIMIT_REL_TOL:
+                Tr[k], Tb[k] = ramps[m, k], total[m]
+                break
+        if Tb[k] == 0.0:  # nothing meets the limits: the least violating one-part brake
+            Tb[k], ok[k] = candidates[int(np.argmin(ratios[:, k]))] * scale[k], False
+    return Tb, Tr, ok
+
+
+
+
+class Replan(tuple):
+    """Result of :func:`replan` / :func:`stop`: ``(T, motions, T_own, T_brake, T_ramp, within_limits)``.
+
+    Attributes
+    ----------
+    T : float
+        Common duration (s): every segment is at rest at its goal at ``t0 + T``.
+    motions : list of K Motion
+    T_own : numpy.ndarray, shape (K,)
+        Each segment's own shortest duration under the profile (s), unsynchronised.
+    T_brake : numpy.ndarray, shape (K,)
+        Braking phase of each segment's motion (s), 0 where the direct heptic is used.
+    T_ramp : numpy.ndarray, shape (K,)
+        Ramp of a two-part brake (s), else 0.
+    within_limits : bool
+        True unless some segment's state admits no brake of the search range within the limits
+        (then the least violating one is used); the tests search for such states and find none
+        among the states the system reaches.
+    """
+
+    __slots__ = ()
+
+    def __new__(cls, T, motions, T_own, T_brake, T_ramp, within_limits):
+        return super().__new__(cls, (T, motions, T_own, T_brake, T_ramp, within_limits))
+
+    T = property(lambda self: self[0])
+    motions = property(lambda self: self[1])
+    T_own = property(lambda self: self[2])
+    T_brake = property(lambda self: self[3])
+    T_ramp = property(lambda self: self[4])
+    within_limits = property(lambda self: self[5])
+
+
+def replan(positions, goals, layouts, v_max, a_max, velocities=None, accelerations=None, jerks=None,
+           t_user=0.0, mode="paper", t0=0.0) -> Replan:
+    """Synchronised moves of K segments from their current (moving) state to rest at new goals.
+
+    Each segment k starts at its current position, velocity, acceleration and jerk (so position,
+    velocity, acceleration and jerk are continuous at t0) and ends at rest at its goal at
+    ``t0 + T``, the same T for all segments; the decoded joint velocity and acceleration of every
+    segment stay within v_max and a_max for the segment's real layout, in both modes (``"exact"``:
+    ``||M_P^-1 x'||_inf <= v_max``; ``"paper"``: the paper's conservative mapping generalised
+    to curved paths, ``||M_P^-1||_2 ||x'||_2 <= v_max``, which is eqs.
+    ``eq:kinematic_constraints_relation_vmax``/``_amax`` for a straight line; likewise for x'').
+    Clarke coordinates decode to joint values on the manifold whatever the path, so leaving the
+    straight line keeps every setpoint valid.
+
+    The profile of each segment (:class:`Motion`) is the paper's heptic with its boundary
+    conditions generalised to a non-zero initial state (direct), or, where that cannot meet the
+    limits at the common T (a polynomial from a fast state must first undo its velocity and
+    overshoots), a braking quintic in velocity (the fastest brake that meets the limits) followed
+    by the paper's rest-to-rest heptic to the goal.
+
+    The search over T: the direct heptic's peaks are no longer the closed form of eq.
+    ``eq:duration`` (its velocity mixes the step ``Delta/T`` with ``v0``, ``a0 T``, ``j0 T^2``),
+    and its feasible durations need not be an interval: too short overshoots with the step, too
+    long with the initial acceleration. The fallback (brake, then heptic) is feasible for every
+    ``T >= T2_k = T_brake,k + T_heptic(stop point -> goal)``, so every segment is feasible at
+    ``T_hi = max(T2_k, t_user)``. The search evaluates the limits of all segments at
+    SEARCH_CANDIDATES geometric durations in ``[T_hi/SEARCH_SPAN, T_hi]`` at once (vectorised over
+    SEARCH_POINTS values of tau), takes the first duration at
+    which every segment has a feasible profile, refines below it (SEARCH_LEVELS finer grids), and
+    verifies the result on VERIFY_POINTS (stretched by VERIFY_STRETCH, then the next candidate,
+    if that fails; ``T_hi`` always passes). The fastest brake is found the same way. For K segments all at rest this is exactly
+    :func:`plan` (the closed form).
+
+    Parameters
+    ----------
+    positions, goals : array_like, shape (K, 2)
+        Current Clarke coordinates and goals ``[re, im]`` in m.
+    layouts : sequence of K JointLayout
+    v_max, a_max : float or array_like, shape (K,)
+        Joint limits in m/s and m/s^2, > 0.
+    velocities, accelerations, jerks : array_like, shape (K, 2), optional
+        Current Clarke velocity (m/s), acceleration (m/s^2) and jerk (m/s^3); zero by default.
+        Within the limits (a state the system can reach).
+    t_user : float
+        Minimum duration in s, >= 0.
+    mode : {"paper", "exact"}
+    t0 : float
+        Start time in s (the switch).
+
+    Returns
+    -------
+    Replan
+        ``(T, motions, T_own, T_brake, T_ramp, within_limits)``.
+
+    Examples
+    --------
+    >>> layouts = [JointLayout.symmetric(5, 0.01)] * 2
+    >>> r = replan([[0.002, 0.0], [0.0, 0.0]], [[0.0, 0.01], [0.005, 0.0]], layouts, 0.01, 0.01,
+    ...            velocities=[[0.004, 0.0], [0.0, 0.0]])
+    >>> [m.t_end == r.T for m in r.motions], r.within_limits
+    ([True, True], True)
+    """
+    seg = _Segments(positions, goals, velocities, accelerations, jerks, layouts, v_max, a_max, mode)
+    t_user = float(validate_scalar("t_user", t_user, minimum=0.0))
+    t0 = float(validate_scalar("t0", t0))
+    Tb, Tr, brake_ok = _fastest_brakes(seg)
+    stops = _stop_point(seg.p, seg.v, seg.a, seg.j, Tb, Tr)
+    T2 = Tb + seg.rest_durations(stops)                 # the fallback is feasible for T >= T2
+    if not seg.moving.any():
+        T2 = seg.rest_durations(seg.p)
+    T_hi = float(max(np.max(T2), t_user))
+    if T_hi == 0.0:                                     # every segment holds where it is
+        motions = [Motion(seg.p[k], seg.g[k], 0.0, t0) for k in range(seg.K)]
+        return Replan(0.0, motions, np.zeros(seg.K), Tb, Tr, True)
+    candidates = np.geomspace(T_hi / SEARCH_SPAN, T_hi, SEARCH_CANDIDATES)
+
+    def feasible(T):  # T (..., K) -> (..., K) bool: some profile of segment k meets the limits at T
+        direct = seg.moving & (seg.direct(T) <= 1.0 + LIMIT_REL_TOL)
+        return direct | (T >= T2)
+
+    own_ok = feasible(np.broadcast_to(candidates[:, None], (SEARCH_CANDIDATES, seg.K)))
+    own, _ = _first_feasible(candidates, own_ok, feasible)
+    own = np.maximum(np.minimum(own, T2), t_user)
+    all_ok = own_ok.all(axis=1, keepdims=True) & (candidates[:, None] >= t_user)
+    sync, _ = _first_feasible(candidates, all_ok, lambda T: feasible(np.broadcast_to(T, (T.shape[0], seg.K)))
+                              .all(axis=1, keepdims=True) & (T >= t_user))
+    T_first = max(float(sync[0]), t_user)
+    for T in (*(T_first * x for x in VERIFY_STRETCH), *candidates[candidates > T_first * VERIFY_STRETCH[-1]]):
+        T_vec = np.full(seg.K, T)
+        direct = seg.moving & (seg.direct(T_vec) <= 1.0 + LIMIT_REL_TOL)
+        direct &= seg.direct(T_vec, VERIFY_POINTS) <= 1.0 + LIMIT_REL_TOL
+        if np.all(direct | (T >= T2)):
+            break
+    else:
+        T, direct = T_hi, np.zeros(seg.K, dtype=bool)
+    brakes = np.where(direct | ~seg.moving, 0.0, Tb)
+    ramps = np.where(brakes > 0.0, Tr, 0.0)
+    motions = [Motion(seg.p[k], seg.g[k], T, t0, seg.v[k], seg.a[k], seg.j[k], T_brake=brakes[k],
+                      T_ramp=ramps[k]) for k in range(seg.K)]
+    within = bool(np.all(brake_ok | (brakes == 0.0)))
+    return Replan(float(T), motions, own, brakes, ramps, within)
+
+
+def stop(positions, layouts, v_max, a_max, velocities=None, accelerations=None, jerks=None,
+         mode="paper", t0=0.0) -> Replan:
+    """Bring every segment to rest as fast as the limits allow (each with its fastest brake).
+
+    Each moving segment brakes with the shortest braking quintic (:class:`Motion`, ``T_brake``)
+    that keeps its joints within v_max / a_max (mode as in :func:`replan`) and stays at its stop
+    point; ``T`` is the longest brake, so the plan ends when the last segment is at rest.
+
+    Parameters
+    ----------
+    positions : array_like, shape (K, 2)
+        Current Clarke coordinates in m.
+    layouts, v_max, a_max, velocities, accelerations, jerks, mode, t0
+        As in :func:`replan`.
+
+    Returns
+    -------
+    Replan
+        Goals are the stop points (``motion.goal``); ``T_own == T_brake``.
+
+    Examples
+    --------
+    >>> r = stop([[0.0, 0.0]], [JointLayout.symmetric(5, 0.01)], 0.01, 0.01, velocities=[[0.002, 0.0]])
+    >>> bool(r.T == r.T_brake[0] > 0), float(r.motions[0].sample(r.T)[1][0])
+    (True, 0.0)
+    """
+    seg = _Segments(positions, positions, velocities, accelerations, jerks, layouts, v_max, a_max, mode)
+    t0 = float(validate_scalar("t0", t0))
+    Tb, Tr, ok = _fastest_brakes(seg)
+    T = float(np.max(Tb))
+    stops = _stop_point(seg.p, seg.v, seg.a, seg.j, Tb, Tr)
+    motions = [Motion(seg.p[k], stops[k], T, t0, seg.v[k], seg.a[k], seg.j[k], T_brake=Tb[k], T_ramp=Tr[k])
+               if seg.moving[k] else Motion(seg.p[k], seg.p[k], T, t0) for k in range(seg.K)]
+    return Replan(T, motions, Tb.copy(), Tb, Tr, bool(ok.all()))
