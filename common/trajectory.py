@@ -1029,22 +1029,24 @@ def replan(positions, goals, layouts, v_max, a_max, velocities=None, acceleratio
     seg = _Segments(positions, goals, velocities, accelerations, jerks, layouts, v_max, a_max, mode)
     t_user = float(validate_scalar("t_user", t_user, minimum=0.0))
     t0 = float(validate_scalar("t0", t0))
+    if not seg.moving.any():                            # from rest: the closed form, as plan()
+        own = seg.rest_durations(seg.p, t_user)
+        T = float(np.max(own))
+        motions = [Motion(seg.p[k], seg.g[k], T, t0) for k in range(seg.K)]
+        return Replan(T, motions, own, np.zeros(seg.K), np.zeros(seg.K), True)
     Tb, Tr, brake_ok = _fastest_brakes(seg)
     stops = _stop_point(seg.p, seg.v, seg.a, seg.j, Tb, Tr)
     T2 = Tb + seg.rest_durations(stops)                 # the fallback is feasible for T >= T2
-    if not seg.moving.any():
-        T2 = seg.rest_durations(seg.p)
     T_hi = float(max(np.max(T2), t_user))
-    if T_hi == 0.0:                                     # every segment holds where it is
-        motions = [Motion(seg.p[k], seg.g[k], 0.0, t0) for k in range(seg.K)]
-        return Replan(0.0, motions, np.zeros(seg.K), Tb, Tr, True)
-    candidates = np.geomspace(T_hi / SEARCH_SPAN, T_hi, SEARCH_CANDIDATES)
+    # the closed-form bounds are candidates too, so a bound that binds is met exactly
+    candidates = np.unique(np.concatenate([np.geomspace(T_hi / SEARCH_SPAN, T_hi, SEARCH_CANDIDATES),
+                                           T2[T2 >= T_hi / SEARCH_SPAN], [max(t_user, T_hi / SEARCH_SPAN)]]))
 
     def feasible(T):  # T (..., K) -> (..., K) bool: some profile of segment k meets the limits at T
         direct = seg.moving & (seg.direct(T) <= 1.0 + LIMIT_REL_TOL)
         return direct | (T >= T2)
 
-    own_ok = feasible(np.broadcast_to(candidates[:, None], (SEARCH_CANDIDATES, seg.K)))
+    own_ok = feasible(np.broadcast_to(candidates[:, None], (candidates.size, seg.K)))
     own, _ = _first_feasible(candidates, own_ok, feasible)
     own = np.maximum(np.minimum(own, T2), t_user)
     all_ok = own_ok.all(axis=1, keepdims=True) & (candidates[:, None] >= t_user)

@@ -7,11 +7,16 @@ manifold limits by default) synchronised to the longest duration, publishes the 
 k + 1: one tick ahead, so the controllers never wait for it (the path planner -> trajectory ->
 controller is off the chain's critical path sim -> encoder -> controller -> sim).
 
-Moves are rest-to-rest: a goal set is planned from where the setpoints are at the first tick
-at or after its goals' ``t`` (the start time the planner asks for) at which the current move has
-ended; a goal set arriving mid-move waits for that. A
-restarted trajectory generator adopts the latched plan and continues it, so the setpoints do
-not jump and the move still ends at its goal.
+A goal set is planned at the first tick at or after its goals' ``t`` (the start time the planner
+asks for). From rest it is the paper's rest-to-rest plan. A newer goal set that arrives while a
+move runs replaces it at that tick (``[trajectory] on_new_goal = "replan"``, the default): every
+segment is replanned from its current setpoint state with ``common.trajectory.replan``
+(continuous in position, velocity, acceleration and jerk, synchronised, within the joint
+limits); with ``"queue"`` it waits until the move has ended. A goal set whose goals carry
+``stop = true`` brings every segment to rest as fast as the limits allow
+(``common.trajectory.stop``). A restarted trajectory generator adopts the latched plan and
+continues it (a replanned one too: the Plan carries the state it started from), so the setpoints
+do not jump and the move still ends at its goal.
 """
 
 from __future__ import annotations
@@ -24,7 +29,7 @@ from common.wire import messages as msg
 from common.runtime.node import Node
 from common.runtime.scheduling import Scheduling
 from common.wire.config import Config
-from common.trajectory import PointToPoint, plan, segment_durations
+from common.trajectory import Motion, PointToPoint, motion_state, plan, replan, segment_durations, stop
 from common.runtime.cli import load, service_parser
 
 GOAL_TOL = 1e-9
@@ -46,6 +51,17 @@ def goal_error(rho: tuple[float, float], d_ref: float, phi_max: float, theta_max
     return None
 
 
+def trajectory_of(p: msg.Plan, s: msg.PlanSegment) -> PointToPoint | Motion:
+    """The trajectory of one segment of a Plan: a PointToPoint from rest, else the Motion it names."""
+    moving = any(s.start_rho_dot) or any(s.start_rho_ddot) or any(s.start_rho_dddot)
+    if not moving and s.T_brake == 0.0:
+        if p.T > 0.0:
+            return PointToPoint(np.asarray(s.start), np.asarray(s.goal), p.T, t0=p.t0)
+        return PointToPoint(np.asarray(s.goal), np.asarray(s.goal), 0.0, t0=p.t0)
+    return Motion(s.start, s.goal, p.T, p.t0, s.start_rho_dot, s.start_rho_ddot, s.start_rho_dddot,
+                  T_brake=s.T_brake, T_ramp=s.T_ramp)
+
+
 class TrajectoryCore:
     """Goal collection, planning and sampling, without Zenoh."""
 
@@ -54,9 +70,12 @@ class TrajectoryCore:
         self.layouts = config.layouts()
         self.v_max, self.a_max = config.limits.v_max, config.limits.a_max
         self.mode, self.t_user = config.trajectory.mode, config.trajectory.t_user
+        self.on_new_goal = config.trajectory.on_new_goal
         self.phi_max, self.theta_max = config.planner.phi_max, config.planner.theta_max
-        self.trajs = [PointToPoint(np.asarray(s.start), np.asarray(s.start), 0.0) for s in config.segments]
+        self.trajs: list[PointToPoint | Motion] = [
+            PointToPoint(np.asarray(s.start), np.asarray(s.start), 0.0) for s in config.segments]
         self.goals: dict[int, dict[int, tuple[float, float]]] = {}
+        self.stops: set[int] = set()  # goal sets that ask for a stop
         self.starts: dict[int, float] = {}  # goal set -> sim time (s) it asks to start at
         self.goal_seq = 0
         self.plan_seq = 0
@@ -76,18 +95,25 @@ class TrajectoryCore:
                 return f"seq: {MAX_PENDING_GOAL_SETS} goal sets are pending already; {goal.seq} dropped"
             dropped = max(self.goals)  # keep the sets that come next
             del self.goals[dropped], self.starts[dropped]
+            self.stops.discard(dropped)
         self.goals.setdefault(goal.seq, {})[k] = goal.rho
         self.starts[goal.seq] = max(self.starts.get(goal.seq, goal.t), goal.t)
+        if goal.stop:
+            self.stops.add(goal.seq)
         return None
+
+    def _forget_goals_up_to(self, g: int) -> None:
+        self.goals = {s: v for s, v in self.goals.items() if s > g}
+        self.starts = {s: v for s, v in self.starts.items() if s in self.goals}
+        self.stops = {s for s in self.stops if s in self.goals}
 
     def adopt(self, p: msg.Plan) -> bool:
         """Continue a plan published before (restart); False if it is not newer than ours."""
         if len(p.segments) != self.K or p.goal_seq < self.goal_seq or p.seq <= self.plan_seq:
             return False
-        self.trajs = [PointToPoint(np.asarray(s.start), np.asarray(s.goal), p.T, t0=p.t0) for s in p.segments]
+        self.trajs = [trajectory_of(p, s) for s in p.segments]
         self.goal_seq, self.plan_seq, self.plan_msg = p.goal_seq, p.seq, p
-        self.goals = {g: v for g, v in self.goals.items() if g > p.goal_seq}
-        self.starts = {g: v for g, v in self.starts.items() if g in self.goals}
+        self._forget_goals_up_to(p.goal_seq)
         return True
 
     @property
@@ -96,36 +122,71 @@ class TrajectoryCore:
         return max(traj.t_end for traj in self.trajs)
 
     def setpoints_at(self, t: float) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
+        """Position (m), velocity (m/s), acceleration (m/s^2) of every segment at sim time t (s)."""
         return [traj.sample(t) for traj in self.trajs]
+
+    def states_at(self, t: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """Setpoint state of every segment at t: position, velocity, acceleration, jerk, (K, 2) each."""
+        rows = [motion_state(traj, t) for traj in self.trajs]
+        return tuple(np.array([r[i] for r in rows]) for i in range(4))
 
     def maybe_plan(self, t: float) -> msg.Plan | None:
         """Plan the newest complete goal set from the setpoints at ``t``; the Plan message or None.
 
         A goal set starts at the first tick at or after its goals' ``t`` (the planner issues them
-        ahead of time; that keeps lockstep runs deterministic), and never before the current move
-        has ended (moves are rest-to-rest: planning from a moving setpoint would make its velocity
-        jump).
+        ahead of time; that keeps lockstep runs deterministic). While a move runs, a newer goal
+        set replaces it at once (``on_new_goal = "replan"``: every segment replanned from its
+        setpoint state, :func:`common.trajectory.replan`) or waits for its end (``"queue"``).
+        From rest it is the paper's plan (:func:`common.trajectory.plan`).
         """
         complete = [g for g, v in self.goals.items() if len(v) == self.K and g > self.goal_seq]
         if not complete:
             return None
         g = max(complete)
-        if t < max(self.t_end, self.starts[g]) - START_TOL_S:
+        if t < self.starts[g] - START_TOL_S:
             return None
-        starts = np.array([pos for pos, _, _ in self.setpoints_at(t)])
+        moving = t < self.t_end - START_TOL_S
+        if moving and self.on_new_goal == "queue":
+            return None
+        replaced = self.plan_seq if moving else 0
+        if g in self.stops:
+            return self._publish(g, t, self._stop(t), replaced)
         goals = np.array([self.goals[g][k] for k in range(self.K)])
+        if moving:
+            pos, vel, acc, jerk = self.states_at(t)
+            r = replan(pos, goals, self.layouts, self.v_max, self.a_max, vel, acc, jerk, t_user=self.t_user,
+                       mode=self.mode, t0=t)
+            self.trajs = r.motions
+            return self._publish(g, t, (r.T, r.motions, r.T_own), replaced)
+        starts = np.array([pos for pos, _, _ in self.setpoints_at(t)])
         T, self.trajs = plan(starts, goals, self.layouts, self.v_max, self.a_max, t_user=self.t_user,
                              mode=self.mode, t0=t)
         own = segment_durations(starts, goals, self.layouts, self.v_max, self.a_max, t_user=self.t_user,
                                 mode=self.mode)
+        return self._publish(g, t, (T, self.trajs, own), 0)
+
+    def _stop(self, t: float) -> tuple[float, list, np.ndarray]:
+        pos, vel, acc, jerk = self.states_at(t)
+        r = stop(pos, self.layouts, self.v_max, self.a_max, vel, acc, jerk, mode=self.mode, t0=t)
+        self.trajs = r.motions
+        return r.T, r.motions, r.T_own
+
+    def _publish(self, g: int, t: float, planned: tuple, replaced: int) -> msg.Plan:
+        T, trajs, own = planned
         self.goal_seq = g
         self.plan_seq += 1
-        self.goals = {s: v for s, v in self.goals.items() if s > g}
-        self.starts = {s: v for s, v in self.starts.items() if s in self.goals}
-        self.plan_msg = msg.Plan(
-            seq=self.plan_seq, t=t, stamp_ns=msg.now_ns(), t0=t, T=float(T), mode=self.mode, goal_seq=g,
-            segments=tuple(msg.PlanSegment(start=msg.vec2(s), goal=msg.vec2(e), T_own=float(T_own))
-                           for s, e, T_own in zip(starts, goals, own)))
+        self._forget_goals_up_to(g)
+        segments = []
+        for traj, T_own in zip(trajs, own):
+            seg = msg.PlanSegment(start=msg.vec2(traj.start), goal=msg.vec2(traj.goal), T_own=float(T_own))
+            if isinstance(traj, Motion):
+                seg = msg.PlanSegment(
+                    start=seg.start, goal=seg.goal, T_own=seg.T_own, start_rho_dot=msg.vec2(traj.rho_dot),
+                    start_rho_ddot=msg.vec2(traj.rho_ddot), start_rho_dddot=msg.vec2(traj.rho_dddot),
+                    T_brake=traj.T_brake, T_ramp=traj.T_ramp)
+            segments.append(seg)
+        self.plan_msg = msg.Plan(seq=self.plan_seq, t=t, stamp_ns=msg.now_ns(), t0=t, T=float(T), mode=self.mode,
+                                 goal_seq=g, replaces=replaced, segments=tuple(segments))
         return self.plan_msg
 
 

@@ -135,8 +135,11 @@ def test_setpoint_message_fields_match_the_core():
     assert back == p
 
 
+QUEUE = CONFIG.with_values(trajectory={"on_new_goal": "queue"})
+
+
 def test_next_goal_set_waits_for_the_move_to_end_and_starts_at_rest():
-    core = TrajectoryCore(CONFIG)
+    core = TrajectoryCore(QUEUE)
     goal_set(core, 1, GOALS)
     p1 = core.maybe_plan(0.0)
     goal_set(core, 2, -GOALS)
@@ -257,3 +260,83 @@ def test_pending_goal_sets_are_bounded():
     assert len(core.goals) == MAX_PENDING_GOAL_SETS and 1 in core.goals
     goal_set(core, 1, GOALS)
     assert core.maybe_plan(0.0).goal_seq == 1
+
+
+# ---------------------------------------------------------------- replanning from the moving state
+
+def joint_peaks(core, traj, k, t0, t1, points=4001):
+    """Largest decoded joint velocity and acceleration of segment k over [t0, t1] (m/s, m/s^2)."""
+    _, vel, acc = traj.sample(np.linspace(t0, t1, points))
+    lay = core.layouts[k]
+    return np.abs(lay.decode(vel)).max(), np.abs(lay.decode(acc)).max()
+
+
+@pytest.mark.parametrize("mode", ["paper", "exact"])
+def test_a_newer_goal_set_replaces_the_move_continuously(mode):
+    core = TrajectoryCore(CONFIG.with_values(trajectory={"mode": mode}))
+    goal_set(core, 1, GOALS)
+    p1 = core.maybe_plan(0.0)
+    t_switch = round(p1.T * 0.4, 2)
+    before = core.states_at(t_switch)
+    goal_set(core, 2, -GOALS)
+    p2 = core.maybe_plan(t_switch)
+    assert p2 is not None and p2.replaces == p1.seq and p2.goal_seq == 2 and p2.t0 == t_switch
+    after = core.states_at(t_switch)
+    for b, a in zip(before, after):  # position, velocity, acceleration, jerk: no step
+        np.testing.assert_allclose(a, b, rtol=0, atol=1e-15)
+    for s, (pos, vel, acc, jerk) in zip(p2.segments, zip(*before)):
+        np.testing.assert_array_equal(s.start, pos)
+        np.testing.assert_array_equal(s.start_rho_dot, vel)
+        np.testing.assert_array_equal(s.start_rho_ddot, acc)
+        np.testing.assert_array_equal(s.start_rho_dddot, jerk)
+    for k, traj in enumerate(core.trajs):
+        assert traj.t_end == p2.t_end
+        v_peak, a_peak = joint_peaks(core, traj, k, t_switch, p2.t_end)
+        assert v_peak <= CONFIG.limits.v_max * (1 + 1e-9) and a_peak <= CONFIG.limits.a_max * (1 + 1e-9)
+    for (pos, vel, acc), g in zip(core.setpoints_at(p2.t_end), -GOALS):
+        np.testing.assert_allclose(pos, g, atol=1e-15)
+        assert not vel.any() and not acc.any()
+    assert msg.decode(msg.Plan, msg.encode(p2)) == p2
+
+
+def test_a_restarted_core_continues_a_replanned_plan_exactly():
+    first = TrajectoryCore(CONFIG)
+    goal_set(first, 1, GOALS)
+    first.maybe_plan(0.0)
+    goal_set(first, 2, -GOALS / 2)
+    p = msg.decode(msg.Plan, msg.encode(first.maybe_plan(1.5)))
+    restarted = TrajectoryCore(CONFIG)
+    assert restarted.adopt(p)
+    for t in np.linspace(1.5, p.t_end + 1.0, 97):
+        for a, b in zip(first.states_at(float(t)), restarted.states_at(float(t))):
+            np.testing.assert_array_equal(a, b)
+
+
+def test_queue_mode_keeps_the_move_and_plans_from_rest():
+    core = TrajectoryCore(QUEUE)
+    goal_set(core, 1, GOALS)
+    p1 = core.maybe_plan(0.0)
+    goal_set(core, 2, -GOALS)
+    assert core.maybe_plan(1.0) is None
+    p2 = core.maybe_plan(p1.t_end)
+    assert p2.replaces == 0 and all(not any(s.start_rho_dot) for s in p2.segments)
+
+
+def test_a_stop_goal_set_brings_every_segment_to_rest():
+    core = TrajectoryCore(CONFIG)
+    goal_set(core, 1, GOALS)
+    p1 = core.maybe_plan(0.0)
+    t_stop = round(p1.T / 2, 2)
+    _, vel, _, _ = core.states_at(t_stop)
+    assert np.abs(vel).max() > 1e-3
+    for k in range(CONFIG.K):
+        assert core.add_goal(k, msg.Clarke(seq=2, t=0.0, rho=(0.0, 0.0), stop=True)) is None
+    p2 = core.maybe_plan(t_stop)
+    assert p2.replaces == 1 and p2.T < p1.t_end - t_stop, "a stop is faster than finishing the move"
+    for k, (traj, s) in enumerate(zip(core.trajs, p2.segments)):
+        assert s.T_brake == s.T_own <= p2.T
+        v_peak, a_peak = joint_peaks(core, traj, k, t_stop, p2.t_end)
+        assert v_peak <= CONFIG.limits.v_max * (1 + 1e-9) and a_peak <= CONFIG.limits.a_max * (1 + 1e-9)
+        pos, vel, acc = traj.sample(t_stop + s.T_brake)
+        assert not vel.any() and not acc.any()
+        np.testing.assert_array_equal(pos, s.goal)

@@ -112,6 +112,8 @@ SCHEMA: dict[str, dict[str, tuple[type, Any, Check, str]]] = {
     "trajectory": {
         "mode": (str, "paper", lambda m: m in ("paper", "exact"), "manifold limits: paper or exact"),
         "t_user": (float, 0.0, _non_negative, "minimum duration of a move, s"),
+        "on_new_goal": (str, "replan", lambda m: m in ("replan", "queue"),
+                        "a newer goal set mid-move: replan from the moving state at once, or queue it until the move ends"),
     },
     "planner": {
         "phi_max": (float, 2 * math.pi / 3, _positive, "largest bending angle sampled, rad"),

@@ -184,14 +184,30 @@ class Tick(Message):
 
 @dataclass(frozen=True, slots=True)
 class Clarke(Message):
-    """Clarke coordinates ``rho = [re, im]`` (m)."""
+    """Clarke coordinates ``rho = [re, im]`` (m).
+
+    On a goal key, optional ``stop = true`` asks for a stop instead of a move: the goal set brings
+    every segment to rest as fast as the limits allow (``rho`` is then not used). Left off the
+    wire when false.
+    """
 
     rho: tuple[float, float] = (0.0, 0.0)
+    stop: bool = _opt(False)
     TYPE: ClassVar[str] = "Clarke"
+
+    def to_wire(self) -> dict[str, Any]:
+        wire = {"v": SCHEMA_VERSION, "seq": self.seq, "t": self.t, "stamp_ns": self.stamp_ns,
+                "rho": _plain(self.rho)}
+        if self.stop:
+            wire["stop"] = True
+        return wire
 
     @classmethod
     def _body(cls, m):
-        return {"rho": _vector("rho", m["rho"], 2)}
+        stop = m.get("stop", False)
+        if not isinstance(stop, bool):
+            raise MessageError(f"stop: expected a bool, got {type(stop).__name__} {stop!r:.40}")
+        return {"rho": _vector("rho", m["rho"], 2), "stop": stop}
 
 
 @dataclass(frozen=True, slots=True)
@@ -255,32 +271,59 @@ class Joints(Message):
         return {"q": q, "layout": layout, "q_dot": q_dot}
 
 
+_ZERO2 = (0.0, 0.0)
+_REPLAN_FIELDS = ("start_rho_dot", "start_rho_ddot", "start_rho_dddot", "T_brake", "T_ramp")
+
+
 @dataclass(frozen=True, slots=True)
 class PlanSegment:
-    """One segment of a Plan: Clarke start and goal (m) and the segment's own duration (s)."""
+    """One segment of a Plan: Clarke start and goal (m) and the segment's own duration (s).
+
+    A plan made from a moving state (replanning) also carries the state at ``t0``:
+    ``start_rho_dot`` (m/s), ``start_rho_ddot`` (m/s^2), ``start_rho_dddot`` (m/s^3), and its
+    profile, ``T_brake`` (s, 0 = the direct heptic) and ``T_ramp`` (s, 0 = a one-part brake); see
+    :class:`common.trajectory.Motion`. All zero (and left off the wire) for a plan from rest.
+    """
 
     start: tuple[float, float]
     goal: tuple[float, float]
     T_own: float
+    start_rho_dot: tuple[float, float] = _ZERO2
+    start_rho_ddot: tuple[float, float] = _ZERO2
+    start_rho_dddot: tuple[float, float] = _ZERO2
+    T_brake: float = 0.0
+    T_ramp: float = 0.0
+
+    def to_wire(self) -> dict[str, Any]:
+        wire: dict[str, Any] = {"start": list(self.start), "goal": list(self.goal), "T_own": self.T_own}
+        if any(getattr(self, name) not in (_ZERO2, 0.0) for name in _REPLAN_FIELDS):
+            for name in _REPLAN_FIELDS:
+                value = getattr(self, name)
+                wire[name] = list(value) if isinstance(value, tuple) else value
+        return wire
 
 
 @dataclass(frozen=True, slots=True)
 class Plan(Message):
-    """A synchronised move: starts at sim time ``t0`` (s), lasts ``T`` (s) for every segment."""
+    """A synchronised move: starts at sim time ``t0`` (s), lasts ``T`` (s) for every segment.
+
+    ``replaces`` is the seq of the plan this one replaced mid-move (0: none, it started at rest).
+    """
 
     t0: float = 0.0
     T: float = 0.0
     mode: str = "paper"
     segments: tuple[PlanSegment, ...] = ()
     goal_seq: int = _opt(0)
+    replaces: int = _opt(0)
     TYPE: ClassVar[str] = "Plan"
 
     def to_wire(self) -> dict[str, Any]:
         wire = {"v": SCHEMA_VERSION, "seq": self.seq, "t": self.t, "stamp_ns": self.stamp_ns,
                 "t0": self.t0, "T": self.T, "mode": self.mode, "goal_seq": self.goal_seq}
-        wire["segments"] = [
-            {"start": list(s.start), "goal": list(s.goal), "T_own": s.T_own} for s in self.segments
-        ]
+        if self.replaces:
+            wire["replaces"] = self.replaces
+        wire["segments"] = [s.to_wire() for s in self.segments]
         return _plain(wire)
 
     @property
@@ -299,16 +342,27 @@ class Plan(Message):
             for name in ("start", "goal", "T_own"):
                 if name not in s:
                     raise MessageError(f"segments[{k}]: missing field {name!r}")
+            state = {name: _vector(f"segments[{k}].{name}", s.get(name, _ZERO2), 2)
+                     for name in _REPLAN_FIELDS[:3]}
+            for name in _REPLAN_FIELDS[3:]:
+                state[name] = _finite(f"segments[{k}].{name}", s.get(name, 0.0))
+                if state[name] < 0:
+                    raise MessageError(f"segments[{k}].{name}: {state[name]} must be >= 0")
             out.append(PlanSegment(
                 start=_vector(f"segments[{k}].start", s["start"], 2),
                 goal=_vector(f"segments[{k}].goal", s["goal"], 2),
-                T_own=_finite(f"segments[{k}].T_own", s["T_own"]),
+                T_own=_finite(f"segments[{k}].T_own", s["T_own"]), **state,
             ))
         T_ = _finite("T", m["T"])
         if T_ < 0:
             raise MessageError(f"T: {T_} must be >= 0")
+        for k, seg in enumerate(out):
+            if seg.T_brake > T_ or (seg.T_ramp > 0 and seg.T_ramp >= seg.T_brake):
+                raise MessageError(f"segments[{k}]: T_ramp = {seg.T_ramp}, T_brake = {seg.T_brake}; "
+                                   f"bound: 0 <= T_ramp < T_brake <= T = {T_} (T_ramp = 0 allowed)")
         return {"t0": _finite("t0", m["t0"]), "T": T_, "mode": _str("mode", m["mode"], PLAN_MODES),
-                "segments": tuple(out), "goal_seq": _int("goal_seq", m.get("goal_seq", 0), 0)}
+                "segments": tuple(out), "goal_seq": _int("goal_seq", m.get("goal_seq", 0), 0),
+                "replaces": _int("replaces", m.get("replaces", 0), 0)}
 
 
 @dataclass(frozen=True, slots=True)
