@@ -16,6 +16,7 @@ COMMANDS = {
     "up": ("services.tools.launcher", "start every service as its own process, supervised"),
     "demo": ("services.tools.demo", "the paper's four-segment demonstration on an embedded router"),
     "inject": ("services.tools.inject", "example external client: joint streams of another robot design"),
+    "goto": ("services.tools.goto", "send the robot to a bending angle and plane now (replanning), or stop it"),
     "bench": ("services.tools.bench.report", "benchmarks, JSON report"),
 }
 

@@ -9,6 +9,10 @@ time, so in lockstep the whole run is a function of the config and the seed, whe
 planner's messages happen to arrive (as long as they arrive in time). A restarted planner learns the moves already issued
 from the latched goals and plan, and does not issue a finished move again.
 
+``--retarget-every S`` (S > 0 s of sim time) starts goal set m+1 S after goal set m started
+instead, whether move m has ended or not, so the trajectory generator replans mid-move from the
+moving state (``[trajectory] on_new_goal = "replan"``) again and again.
+
 The planner also serves the newest Plan it saw to late joiners (a second latch next to the
 trajectory generator's own), so a restarted trajectory generator finds the plan it was running
 and continues it instead of planning again from its start pose.
@@ -30,9 +34,10 @@ from services.trajectory import goal_error
 class PlannerCore:
     """Goal sampling and move sequencing, without Zenoh."""
 
-    def __init__(self, config: Config, seed: int, moves: int) -> None:
+    def __init__(self, config: Config, seed: int, moves: int, retarget_every: float = 0.0) -> None:
         p = config.planner
         self.K, self.moves, self.seed = config.K, moves, seed
+        self.retarget_every = retarget_every  # s of sim time between goal sets (0: after each move)
         self.d_ref = np.array([layout.d_ref for layout in config.layouts()])
         self.phi_max, self.theta_max, self.uniform_area = p.phi_max, p.theta_max, p.uniform_area
         self.settle_s = p.settle_s
@@ -74,9 +79,12 @@ class PlannerCore:
         return self.issued + 1
 
     def start_time(self, move: int) -> float:
-        """Sim time (s) at which goal set ``move`` starts: 0 for the first, else settle_s after the last plan ends."""
+        """Sim time (s) at which goal set ``move`` starts: 0 for the first, else settle_s after the
+        last plan ends (or ``retarget_every`` after the last plan started, mid-move)."""
         if move <= 1 or self.plan is None:
             return 0.0
+        if self.retarget_every > 0:
+            return self.plan.t0 + self.retarget_every
         return self.plan.t_end + self.settle_s
 
     def done(self, t: float | None) -> bool:
@@ -85,10 +93,11 @@ class PlannerCore:
             and t is not None and t >= self.plan.t_end + self.settle_s
 
 
-def run(node: Node, config: Config, seed: int, moves: int) -> None:
-    """Issue goal sets one move after the other; wakes on every plan (and every ``IDLE_S``)."""
+def run(node: Node, config: Config, seed: int, moves: int, retarget_every: float = 0.0) -> None:
+    """Issue goal sets one move after the other (or every ``retarget_every`` s of sim time);
+    wakes on every plan (and every ``IDLE_S``)."""
     keys = node.keys
-    core = PlannerCore(config, seed, moves)
+    core = PlannerCore(config, seed, moves, retarget_every)
     goal_pubs = [node.publisher(keys.goal(k), msg.Clarke, realtime=False, latched=True) for k in range(core.K)]
     plan_latch = node.latch(keys.plan, msg.Plan)  # serves the newest plan, also while the trajectory restarts
     clock: list[float] = []
@@ -137,12 +146,16 @@ def main(argv: list[str], prog: str = "clarkeflow planner") -> int:
     p = service_parser(prog, __doc__.splitlines()[0])
     p.add_argument("--seed", type=int, help="seed of the goal sampler (default [planner] seed)")
     p.add_argument("--moves", type=int, help="point-to-point moves, 0 = forever (default [planner] moves)")
+    p.add_argument("--retarget-every", type=float, default=0.0, metavar="S",
+                   help="start a new goal set every S s of sim time, mid-move (default 0: after each move)")
     args, config, settings = load(p, argv)
     seed = config.planner.seed if args.seed is None else args.seed
     moves = config.planner.moves if args.moves is None else args.moves
     if moves < 0:
         p.exit(2, f"{prog}: --moves {moves} must be >= 0\n")
+    if not (args.retarget_every >= 0 and args.retarget_every < float("inf")):
+        p.exit(2, f"{prog}: --retarget-every {args.retarget_every} must be a finite number >= 0\n")
     with Node("planner", settings, watch_peers=("trajectory",),
               scheduling=Scheduling.from_config(config, "observer")) as node:
-        run(node, config, seed, moves)
+        run(node, config, seed, moves, args.retarget_every)
     return 0
