@@ -502,7 +502,24 @@ class _Grids:
         return g
 
 
-def _joint_norms(vectors: np.ndarray, decoders: np.ndarray, norms: np.ndarray, mode: str) -> np.ndarray:
+def _refined_max(y: np.ndarray) -> np.ndarray:
+    """Max over axis -2 of samples ``y (..., N, c)`` of smooth curves on a uniform grid, then over c.
+
+    At an interior grid maximum the parabola through it and its two neighbours gives the peak
+    between the samples (error O(h^3), about 1e-12 relative on VERIFY_POINTS), so a peak that falls
+    between two grid points is not missed.
+    """
+    N = y.shape[-2]
+    i = np.clip(y.argmax(axis=-2), 1, N - 2)[..., None, :]
+    y0, y1, y2 = (np.take_along_axis(y, i + o, axis=-2)[..., 0, :] for o in (-1, 0, 1))
+    curv = y0 - 2.0 * y1 + y2
+    safe = np.where(curv < 0.0, curv, -1.0)
+    vertex = np.where(curv < 0.0, y1 - (y0 - y2) ** 2 / (8.0 * safe), y1)
+    return np.maximum(y.max(axis=-2), vertex).max(axis=-1)
+
+
+def _joint_norms(vectors: np.ndarray, decoders: np.ndarray, norms: np.ndarray, mode: str,
+                 refine: bool = False) -> np.ndarray:
     """Largest joint magnitude a Clarke vector maps to, per mode, over the second-to-last axis.
 
     ``"exact"``: ``max_j ||M_P^-1 x_j||_inf`` (decoded exactly); ``"paper"``: the paper's bound
@@ -510,12 +527,14 @@ def _joint_norms(vectors: np.ndarray, decoders: np.ndarray, norms: np.ndarray, m
     straight line is eqs. ``eq:kinematic_constraints_relation_vmax``/``_amax``.
 
     vectors: (..., K, N, 2) m/s or m/s^2; decoders: (K, n_max, 2) (zero-padded rows);
-    norms: (K,) decoder 2-norms. Returns (..., K).
+    norms: (K,) decoder 2-norms. ``refine``: the peaks between samples too (:func:`_refined_max`).
+    Returns (..., K).
     """
     if mode == "exact":  # two broadcast products beat a batched matmul with an inner size of 2
-        joints = vectors[..., 0:1] * decoders[:, None, :, 0] + vectors[..., 1:2] * decoders[:, None, :, 1]
-        return np.abs(joints).max(axis=(-1, -2))
-    return np.hypot(vectors[..., 0], vectors[..., 1]).max(axis=-1) * norms
+        joints = np.abs(vectors[..., 0:1] * decoders[:, None, :, 0] + vectors[..., 1:2] * decoders[:, None, :, 1])
+        return _refined_max(joints) if refine else joints.max(axis=(-1, -2))
+    speed = np.hypot(vectors[..., 0], vectors[..., 1])
+    return (_refined_max(speed[..., None]) if refine else speed.max(axis=-1)) * norms
 
 
 class Motion:
@@ -795,9 +814,13 @@ class _Segments:
         self.moving = np.any((self.v != 0.0) | (self.a != 0.0) | (self.j != 0.0), axis=-1)
 
     def ratio(self, vel: np.ndarray, acc: np.ndarray) -> np.ndarray:
-        """Largest of peak joint velocity / v_max and acceleration / a_max; vel, acc (..., K, N, 2)."""
-        rv = _joint_norms(vel, self.decoders, self.norms, self.mode) / self.v_max
-        ra = _joint_norms(acc, self.decoders, self.norms, self.mode) / self.a_max
+        """Largest of peak joint velocity / v_max and acceleration / a_max; vel, acc (..., K, N, 2).
+
+        On the verification grid (N = VERIFY_POINTS) the peaks between samples count too.
+        """
+        refine = vel.shape[-2] == VERIFY_POINTS
+        rv = _joint_norms(vel, self.decoders, self.norms, self.mode, refine) / self.v_max
+        ra = _joint_norms(acc, self.decoders, self.norms, self.mode, refine) / self.a_max
         return np.maximum(rv, ra)
 
     def direct(self, T: np.ndarray, points: int = SEARCH_POINTS) -> np.ndarray:

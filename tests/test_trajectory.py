@@ -412,3 +412,217 @@ def test_table_one_four_segments_exact_is_faster():
     t_exact, _ = plan(starts, goals, layouts, V_MAX, A_MAX, mode="exact")
     assert t_exact < t_paper
     assert t_paper / t_exact <= math.sqrt(5 / 2) / math.cos(math.pi / 10) * (1 + 1e-12)
+
+
+# ---------------------------------------------------------------- replanning from a moving state
+
+from common.trajectory import Motion, motion_state, replan, stop  # noqa: E402
+
+#: Finer than the planner's own verification grid (VERIFY_POINTS per phase): the limits also hold
+#: between its points.
+REPLAN_GRID = 8001
+
+
+def _layouts(rng, K, n, arbitrary):
+    out = []
+    for _ in range(K):
+        if not arbitrary:
+            out.append(JointLayout.symmetric(n, 0.01))
+            continue
+        while True:
+            try:
+                layout = JointLayout(rng.uniform(-np.pi, np.pi, n), rng.uniform(0.005, 0.015, n))
+            except ValueError:
+                continue
+            if layout.condition_number < 1e2:
+                out.append(layout)
+                break
+    return out
+
+
+def _goals(rng, layouts):
+    return np.array([sample_clarke(1, lay.d_ref, PHI_MAX, np.pi, rng=rng)[0] for lay in layouts])
+
+
+def _state(trajs, t):
+    rows = [motion_state(tr, t) for tr in trajs]
+    return tuple(np.array([r[i] for r in rows]) for i in range(4))
+
+
+@st.composite
+def moving_states(draw):
+    """A state the system reaches: a move from rest, then 0-2 replans, each cut at a random time."""
+    seed = draw(st.integers(0, 2**31 - 1))
+    rng = np.random.default_rng(seed)
+    K = draw(st.integers(1, 4))
+    n = draw(st.integers(3, 16))
+    layouts = _layouts(rng, K, n, draw(st.booleans()))
+    mode = draw(st.sampled_from(["paper", "exact"]))
+    v_max = draw(st.sampled_from([0.01, 0.005, 0.02]))
+    a_max = draw(st.sampled_from([0.01, 0.02, 0.004]))
+    start = _goals(rng, layouts)
+    T, trajs = plan(start, _goals(rng, layouts), layouts, v_max, a_max, mode=mode)
+    t = 0.0
+    for _ in range(draw(st.integers(0, 2))):
+        t += draw(st.floats(0.0, 1.0)) * T
+        pos, vel, acc, jerk = _state(trajs, t)
+        r = replan(pos, _goals(rng, layouts), layouts, v_max, a_max, vel, acc, jerk, mode=mode, t0=t)
+        T, trajs = r.T, r.motions
+    t += draw(st.floats(0.0, 1.0)) * T
+    goals = _goals(rng, layouts)
+    if draw(st.booleans()):
+        goals[0] = _state(trajs, t)[0][0]  # a segment asked to stay where it is, while moving
+    return dict(trajs=trajs, t=t, layouts=layouts, mode=mode, v_max=v_max, a_max=a_max, goals=goals, seed=seed)
+
+
+def _replan_peaks(motion, layout, mode):
+    """Peak joint velocity and acceleration over the motion on REPLAN_GRID points, as the mode
+    measures them: decoded (``"exact"``) or the paper's bound ``||M_P^-1||_2 ||x||_2`` (``"paper"``,
+    never below the decoded value)."""
+    _, vel, acc = motion.sample(np.linspace(motion.t0, motion.t_end, REPLAN_GRID))
+    if mode == "paper":
+        return (layout.decoder_norm * np.hypot(vel[:, 0], vel[:, 1]).max(),
+                layout.decoder_norm * np.hypot(acc[:, 0], acc[:, 1]).max())
+    return np.abs(layout.decode(vel)).max(), np.abs(layout.decode(acc)).max()
+
+
+@given(case=moving_states())
+@settings(max_examples=80, deadline=None)
+def test_replan_from_a_moving_state_is_continuous_synchronised_within_limits_and_arrives(case):
+    trajs, t, layouts = case["trajs"], case["t"], case["layouts"]
+    v_max, a_max, mode = case["v_max"], case["a_max"], case["mode"]
+    before = _state(trajs, t)
+    r = replan(before[0], case["goals"], layouts, v_max, a_max, *before[1:], mode=mode, t0=t)
+    assert r.within_limits, case["seed"]
+    after = _state(r.motions, t)
+    for name, b, a in zip(("position", "velocity", "acceleration", "jerk"), before, after):
+        np.testing.assert_allclose(a, b, rtol=0, atol=1e-15 * max(1.0, np.abs(b).max()), err_msg=name)
+    for k, (m, layout) in enumerate(zip(r.motions, layouts)):
+        assert m.t0 == t and m.t_end == t + r.T, "synchronised: every segment ends at t0 + T"
+        v_peak, a_peak = _replan_peaks(m, layout, mode)
+        assert v_peak <= v_max * (1 + LIMIT_REL_TOL), (case["seed"], k, v_peak / v_max)
+        assert a_peak <= a_max * (1 + LIMIT_REL_TOL), (case["seed"], k, a_peak / a_max)
+        pos, vel, acc, jerk = m.state(t + r.T)
+        np.testing.assert_allclose(pos, case["goals"][k], rtol=0, atol=1e-15)
+        assert not vel.any() and not acc.any() and not jerk.any()
+        end = m.state(t + r.T * (1 - 1e-9))  # the polynomial itself arrives at rest
+        np.testing.assert_allclose(end[0], case["goals"][k], rtol=0, atol=1e-12)
+        np.testing.assert_allclose(end[1], 0.0, atol=1e-10)
+        assert r.T_own[k] <= r.T * (1 + 1e-12)
+    if mode == "paper":  # the exact mapping is never slower from the same state
+        exact = replan(before[0], case["goals"], layouts, v_max, a_max, *before[1:], mode="exact", t0=t)
+        assert exact.T <= r.T * (1 + 2e-2)  # up to the search's resolution between the two families
+
+
+def test_replan_from_rest_is_the_papers_plan():
+    rng = np.random.default_rng(1301)
+    layouts = _layouts(rng, 4, 5, False)
+    starts, goals = _goals(rng, layouts), _goals(rng, layouts)
+    for mode in ("paper", "exact"):
+        T, trajs = plan(starts, goals, layouts, 0.01, 0.01, mode=mode, t0=2.0)
+        r = replan(starts, goals, layouts, 0.01, 0.01, mode=mode, t0=2.0)
+        assert r.T == T and not r.T_brake.any()
+        np.testing.assert_array_equal(r.T_own, segment_durations(starts, goals, layouts, 0.01, 0.01, 0.0, mode))
+        t = np.linspace(2.0, 2.0 + T, 101)
+        for m, tr in zip(r.motions, trajs):
+            for x, y in zip(m.sample(t), tr.sample(t)):
+                np.testing.assert_allclose(x, y, rtol=0, atol=1e-12 * np.abs(y).max())
+
+
+def test_one_heptic_from_a_fast_state_overshoots_and_the_brake_profile_does_not():
+    """At full acceleration toward +re, a goal behind: no single heptic meets the limits for any T
+    (short: the step; long: the initial acceleration, ``a0 T B2'``, builds up speed)."""
+    layout = [JointLayout.symmetric(5, 0.01)]
+    T, (traj,) = plan([[0.0, 0.0]], [[0.02, 0.0]], layout, 0.01, 0.01, mode="exact")
+    t = T * HEPTIC_TAU_PEAK_ACCELERATION  # the joint at psi = 0 accelerates at a_max
+    state = _state([traj], t)
+    goal = [[-0.02, 0.0]]
+    for T_try in np.geomspace(0.05, 100.0, 400):
+        m = Motion(state[0][0], goal[0], T_try, t, state[1][0], state[2][0], state[3][0])
+        v_peak, a_peak = _replan_peaks(m, layout[0], "exact")
+        assert max(v_peak, a_peak) > 0.01 * 1.2, T_try
+    r = replan(state[0], goal, layout, 0.01, 0.01, *state[1:], mode="exact", t0=t)
+    assert r.within_limits and r.T_brake[0] > 0
+    v_peak, a_peak = _replan_peaks(r.motions[0], layout[0], "exact")
+    assert v_peak <= 0.01 * (1 + LIMIT_REL_TOL) and a_peak <= 0.01 * (1 + LIMIT_REL_TOL)
+
+
+def test_worst_case_over_reachable_states_by_search():
+    """Random search over states the system reaches (moves from rest cut anywhere, three replans
+    deep, n = 3..16, both modes): the largest peak / limit ratio of any replanned move is <= 1.
+
+    The search also drives states toward the hardest ones: the velocity peak of a velocity-bound
+    move (joint at v_max, acceleration turning), where a one-part brake overshoots.
+    """
+    rng = np.random.default_rng(1302)
+    worst = (0.0, None)
+    for trial in range(60):
+        K, n = int(rng.integers(1, 5)), int(rng.integers(3, 17))
+        layouts = _layouts(rng, K, n, bool(trial % 2))
+        mode = ("paper", "exact")[trial % 2]
+        T, trajs = plan(_goals(rng, layouts), _goals(rng, layouts), layouts, 0.01, 0.01, mode=mode)
+        t = 0.0
+        for hop in range(3):
+            frac = 0.5 + rng.uniform(-0.02, 0.02) if hop == 0 else rng.uniform(0.0, 1.0)
+            t += frac * T
+            state = _state(trajs, t)
+            r = replan(state[0], _goals(rng, layouts), layouts, 0.01, 0.01, *state[1:], mode=mode, t0=t)
+            assert r.within_limits, (trial, hop)
+            for m, layout in zip(r.motions, layouts):
+                ratio = max(_replan_peaks(m, layout, mode)) / 0.01
+                if ratio > worst[0]:
+                    worst = (ratio, (trial, hop, mode, m))
+            T, trajs = r.T, r.motions
+    assert worst[0] <= 1 + LIMIT_REL_TOL, worst
+    assert worst[0] > 0.999, "the search reaches the limits (it is not too timid)"
+
+
+@pytest.mark.parametrize("mode", ["paper", "exact"])
+def test_stop_brings_every_segment_to_rest_within_the_limits(mode):
+    rng = np.random.default_rng(1303)
+    layouts = _layouts(rng, 4, 7, True)
+    T, trajs = plan(_goals(rng, layouts), _goals(rng, layouts), layouts, 0.01, 0.01, mode=mode)
+    t = 0.37 * T
+    state = _state(trajs, t)
+    r = stop(state[0], layouts, 0.01, 0.01, *state[1:], mode=mode, t0=t)
+    assert r.within_limits and r.T == r.T_brake.max()
+    for k, (m, layout) in enumerate(zip(r.motions, layouts)):
+        v_peak, a_peak = _replan_peaks(m, layout, mode)
+        assert v_peak <= 0.01 * (1 + LIMIT_REL_TOL) and a_peak <= 0.01 * (1 + LIMIT_REL_TOL)
+        pos, vel, acc, _ = m.state(t + r.T_brake[k])
+        assert not vel.any() and not acc.any()
+        np.testing.assert_array_equal(pos, m.goal)
+        for x, y in zip(m.state(t), (s[k] for s in state)):
+            np.testing.assert_allclose(x, y, rtol=0, atol=1e-15)
+    # as fast as the limits allow, within the search's resolution: a 2 % shorter brake overshoots
+    seg = int(np.argmax(r.T_brake))
+    shorter = Motion(state[0][seg], state[0][seg], r.T_brake[seg] * 0.98, t, state[1][seg], state[2][seg],
+                     state[3][seg], T_brake=r.T_brake[seg] * 0.98, T_ramp=r.T_ramp[seg] * 0.98)
+    assert max(_replan_peaks(shorter, layouts[seg], mode)) > 0.01 * (1 + 1e-6)
+
+
+def test_motion_rejects_invalid_input():
+    with pytest.raises(ValueError, match="T_brake"):
+        Motion([0.0, 0.0], [0.01, 0.0], 1.0, T_brake=2.0)
+    with pytest.raises(ValueError, match="T_ramp"):
+        Motion([0.0, 0.0], [0.01, 0.0], 1.0, rho_dot=[0.001, 0.0], T_brake=0.5, T_ramp=0.5)
+    with pytest.raises(ValueError, match="T = 0.0"):
+        Motion([0.0, 0.0], [0.0, 0.0], 0.0, rho_dot=[0.001, 0.0])
+    with pytest.raises(ValueError, match="rho_dot"):
+        Motion([0.0, 0.0], [0.01, 0.0], 1.0, rho_dot=[0.001])
+    with pytest.raises(ValueError, match="finite"):
+        Motion([0.0, 0.0], [0.01, 0.0], 1.0, rho_ddot=[np.nan, 0.0])
+
+
+def test_motion_scalar_and_array_sampling_agree_and_derivatives_are_consistent():
+    m = Motion([0.001, -0.002], [0.01, 0.004], 3.0, t0=1.0, rho_dot=[0.004, -0.003], rho_ddot=[-0.002, 0.001],
+               rho_dddot=[0.01, 0.0], T_brake=1.2, T_ramp=0.1)
+    t = np.linspace(0.5, 4.5, 801)
+    arrays = m.state(t)
+    for i in (0, 100, 250, 400, 700, 800):
+        for x, y in zip(m.state(float(t[i])), arrays):
+            np.testing.assert_array_equal(x, y[i])
+    h = t[1] - t[0]
+    for lower, upper in zip(arrays, arrays[1:]):  # d/dt by central differences
+        np.testing.assert_allclose((lower[2:] - lower[:-2]) / (2 * h), upper[1:-1], rtol=0,
+                                   atol=2e-3 * np.abs(upper).max() + 1e-12)
