@@ -617,9 +617,9 @@ def test_motion_rejects_invalid_input():
 def test_motion_scalar_and_array_sampling_agree_and_derivatives_are_consistent():
     m = Motion([0.001, -0.002], [0.01, 0.004], 3.0, t0=1.0, rho_dot=[0.004, -0.003], rho_ddot=[-0.002, 0.001],
                rho_dddot=[0.01, 0.0], T_brake=1.2, T_ramp=0.1)
-    t = np.linspace(0.5, 4.5, 801)
+    t = np.linspace(1.0, 4.5, 14001)  # (before t0 it holds start, at rest)
     arrays = m.state(t)
-    for i in (0, 100, 250, 400, 700, 800):
+    for i in (0, 400, 1600, 1700, 4000, 8000, 12000, 14000):
         for x, y in zip(m.state(float(t[i])), arrays):
             np.testing.assert_array_equal(x, y[i])
     h = t[1] - t[0]
