@@ -321,5 +321,42 @@ def test_keys_of_unknown_segments_and_huge_plans_are_harmless():
                     segments=tuple(msg.PlanSegment(start=(0.0, 0.0), goal=(0.001, 0.0), T_own=1e7)
                                    for _ in range(CONFIG.K)))
     assert model.add(KEYS.plan, huge)
-    (c,) = [c for c in model.take() if c.entity == "plan/seg/0"]
+    (c,) = [c for c in model.take(final=True) if c.entity == "plan/seg/0"]
     assert len(c) <= 20_000 and c.ticks[-1] == round(1e7 / CONFIG.sim.dt)
+
+
+def test_a_replaced_plan_is_drawn_up_to_the_switch_and_the_new_one_from_there():
+    from common.trajectory import plan, replan, motion_state
+    from services.trajectory import trajectory_of
+    model = LogModel(CONFIG)
+    dt, K = CONFIG.sim.dt, CONFIG.K
+    layouts = CONFIG.layouts()
+    goals = np.array([[0.006 * math.cos(k), 0.006 * math.sin(k)] for k in range(K)])
+    T, trajs = plan(np.zeros((K, 2)), goals, layouts, 0.01, 0.01)
+    first = msg.Plan(seq=1, t=0.0, t0=0.0, T=T, mode="paper", goal_seq=1,
+                     segments=tuple(msg.PlanSegment(start=(0.0, 0.0), goal=tuple(g), T_own=T) for g in goals))
+    model.add(KEYS.plan, first)
+    for i in range(21):
+        model.add(KEYS.clock, msg.Tick(seq=i, t=i * dt, dt=dt))
+    early = model.take()  # up to the newest tick (20): what ran so far
+    assert max(c.ticks.max() for c in early if c.entity == "plan/seg/0") == 20
+    t_switch = 20 * dt
+    rows = [motion_state(tr, t_switch) for tr in trajs]
+    state = [np.array([r[i] for r in rows]) for i in range(4)]
+    r = replan(state[0], -goals, layouts, 0.01, 0.01, *state[1:], t0=t_switch)
+    second = msg.Plan(seq=2, t=t_switch, t0=t_switch, T=r.T, mode="paper", goal_seq=2, replaces=1, segments=tuple(
+        msg.PlanSegment(start=tuple(m.start), goal=tuple(m.goal), T_own=float(own), start_rho_dot=tuple(m.rho_dot),
+                        start_rho_ddot=tuple(m.rho_ddot), start_rho_dddot=tuple(m.rho_dddot), T_brake=m.T_brake,
+                        T_ramp=m.T_ramp) for m, own in zip(r.motions, r.T_own)))
+    model.add(KEYS.plan, second)
+    cols = {}
+    for c in early + model.take(final=True):
+        cols.setdefault((c.entity, c.kind), []).append(c)
+    ticks, times, planned = rows_of(cols[("plan/seg/0", "scalars")])
+    assert np.all(np.diff(ticks) == 1) and ticks[0] == 0, "one sample per tick, no tick twice"
+    assert ticks[-1] == int(math.ceil(second.t_end / dt - 1e-9))
+    np.testing.assert_allclose(planned[ticks < 20], trajs[0].sample(times[ticks < 20])[0], rtol=0, atol=1e-15)
+    np.testing.assert_allclose(planned[ticks >= 20], trajectory_of(second, second.segments[0]).sample(
+        times[ticks >= 20])[0], rtol=0, atol=1e-15)
+    _, _, text = rows_of(cols[("plan", "text")])
+    assert "replaces plan 1 mid-move" in text[-1]

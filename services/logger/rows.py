@@ -27,13 +27,17 @@ import numpy as np
 from common.wire import messages as msg
 from common.wire.keys import key_kind
 from common.wire.config import Config
-from common.trajectory import PointToPoint
+from services.trajectory import trajectory_of
 
 TICK_INDEXED = ("clock", "setpoint", "measured", "command", "joints/command", "joints/measured")
 SEGMENT_KINDS = ("setpoint", "measured", "command", "joints/command", "joints/measured", "joints/external",
                  "external/setpoint", "goal", "source")
 MAX_PLAN_SAMPLES = 20_000
-"""A plan is sampled at every tick of its move, at most this many samples (then evenly spaced)."""
+"""A plan is sampled at every tick of its move, at most this many samples (then evenly spaced).
+
+Plans are drawn as they ran: a plan's samples are emitted up to the newest clock tick (all of them
+at the final take), and a newer plan that replaces it mid-move (``Plan.replaces``) cuts off the
+samples from its own first tick on, so the plot never holds two plans at one tick."""
 THETA_NOISE_FACTOR = 3.0
 """theta is logged as NaN while phi < THETA_NOISE_FACTOR * [sim] noise / d_ref (straight: undefined)."""
 PENDING_TICKS = 400
@@ -162,6 +166,8 @@ class LogModel:
         self._open_loop_tick: list[int] = [-1] * self.K
         self._open_loop_u: list[np.ndarray | None] = [None] * self.K
         self._last_seq: dict[str, int] = {}
+        self._plan_rows: tuple[np.ndarray, np.ndarray, list] | None = None  # samples not emitted yet
+        self._plan_emitted = -1  # newest tick of plan samples emitted
         self._state: dict[str, str] = {}
         self._clock0: tuple[float, int] | None = None
         self.measured = _Poses(starts, robot_every)
@@ -268,23 +274,38 @@ class LogModel:
 
     def _plan(self, p: msg.Plan, tick: int, t: float) -> None:
         goals = ", ".join(f"seg {k}: [{s.goal[0]:.5f}, {s.goal[1]:.5f}]" for k, s in enumerate(p.segments))
+        how = ""
+        if p.replaces:
+            brakes = [k for k, s in enumerate(p.segments) if s.T_brake > 0]
+            how = f", replaces plan {p.replaces} mid-move" + (f", braking first: seg {brakes}" if brakes else "")
         self._buf("plan", "text").add(
-            tick, t, f"plan {p.seq} (goal set {p.goal_seq}, {p.mode}): T = {p.T:.3f} s from t0 = {p.t0:.3f} s; "
-                     f"goals {goals}", "INFO")
+            tick, t, f"plan {p.seq} (goal set {p.goal_seq}, {p.mode}{how}): T = {p.T:.3f} s from "
+                     f"t0 = {p.t0:.3f} s; goals {goals}", "INFO")
         i0 = int(round(p.t0 / self.dt))
         i1 = int(math.ceil(p.t_end / self.dt - 1e-9))
         ticks = np.arange(i0, max(i1, i0) + 1) if i1 - i0 < MAX_PLAN_SAMPLES else \
             np.unique(np.linspace(i0, i1, MAX_PLAN_SAMPLES).round().astype(np.int64))
         times = ticks * self.dt
-        for k, s in enumerate(p.segments[: self.K]):
-            traj = PointToPoint(s.start, s.goal, p.T, t0=p.t0) if p.T > 0 else \
-                PointToPoint(s.goal, s.goal, 0.0, t0=p.t0)
-            pos, vel, acc = traj.sample(times)
+        if self._plan_rows is not None:  # the plan it replaces ran up to this plan's first tick
+            self._emit_plan_rows(i0 - 1)
+        keep = ticks > self._plan_emitted  # a switch tick already drawn (the replaced plan's state there
+        ticks, times = ticks[keep], times[keep]  # is the new plan's start: continuous) is not drawn twice
+        self._plan_rows = (ticks, times, [trajectory_of(p, s).sample(times) for s in p.segments[: self.K]])
+
+    def _emit_plan_rows(self, upto: int | None) -> None:
+        """Move the pending plan samples with tick <= ``upto`` (all: None) to the buffers; drop the
+        rest when ``upto`` is below the pending plan's last tick and a newer plan took over."""
+        ticks, times, samples = self._plan_rows
+        n = len(ticks) if upto is None else int(np.searchsorted(ticks, upto, side="right"))
+        if n:
+            self._plan_emitted = max(self._plan_emitted, int(ticks[n - 1]))
+        for k, (pos, vel, acc) in enumerate(samples):
             for leaf, arr in (("", pos), ("/rho_dot", vel), ("/rho_ddot", acc)):
                 b = self._buf(f"plan/seg/{k}{leaf}")
-                b.ticks.extend(ticks.tolist())
-                b.times.extend(times.tolist())
-                b.values.extend(arr)
+                b.ticks.extend(ticks[:n].tolist())
+                b.times.extend(times[:n].tolist())
+                b.values.extend(arr[:n])
+        self._plan_rows = (ticks[n:], times[n:], [tuple(a[n:] for a in s) for s in samples])
 
     def _status(self, key: str, m: msg.Status, tick: int, t: float) -> None:
         name = self.service_path(key)
@@ -304,6 +325,8 @@ class LogModel:
         later take: they arrive at <= 10 Hz, and sending them less often means fewer, fuller chunks.
         """
         out: list[Columns] = []
+        if self._plan_rows is not None and (slow or final):
+            self._emit_plan_rows(None if final else self.last_tick)
         for k in range(self.K):
             out += self._take_setpoints(k)
             out += self._take_measured(k)
@@ -437,7 +460,7 @@ def entity_tree(config: Config, robot: str | None = None) -> dict[str, str]:
             f"{s}/error": "Scalars [Re, Im, |e|] tracking error rho_d - rho_m of the same tick, m",
             f"{s}/goal": "Scalars [Re, Im] goal of each move (points), m",
             f"{root}/robot/measured/tip/{k}": "Transform3D + TransformAxes3D: segment-end frame",
-            f"{root}/plan/seg/{k}": "Scalars [Re, Im] planned trajectory, sampled at every tick of the plan, m",
+            f"{root}/plan/seg/{k}": "Scalars [Re, Im] planned trajectory, sampled at every tick each plan ran, m",
             f"{root}/plan/seg/{k}/rho_dot": "Scalars [Re, Im] planned velocity, m/s",
             f"{root}/plan/seg/{k}/rho_ddot": "Scalars [Re, Im] planned acceleration, m/s^2",
         })
