@@ -460,9 +460,9 @@ SEARCH_POINTS = 65
 #: tau grid on which a candidate trajectory is verified before it is returned (the README's
 #: guarantee: the limits hold on a 2001-point grid; the tests check a finer one too).
 VERIFY_POINTS = 2001
-#: Where the verification on VERIFY_POINTS fails (a peak between two search points), the
-#: duration is stretched by these factors in turn before the next candidate is tried.
-VERIFY_STRETCH = (1.0, 1.0 + 1e-3, 1.0 + 4e-3, 1.0 + 1.6e-2)
+#: The duration the search finds is verified stretched by these factors in turn (a peak between two
+#: of the SEARCH_POINTS is up to ~1e-4 higher than the grid shows), then the next candidate.
+VERIFY_STRETCH = (1.0 + 3e-4, 1.0 + 3e-3, 1.0 + 2e-2)
 #: Geometric candidate durations per search, spanning [T_hi / SEARCH_SPAN, T_hi].
 SEARCH_CANDIDATES = 32
 SEARCH_SPAN = 64.0
@@ -503,38 +503,19 @@ class _Grids:
 
 
 def _refined_max(y: np.ndarray) -> np.ndarray:
-    """Max over axis -2 of samples ``y (..., N, c)`` of smooth curves on a uniform grid, then over c.
+    """Max over the last axis of samples ``y (..., N)`` of smooth curves on a uniform grid.
 
     At an interior grid maximum the parabola through it and its two neighbours gives the peak
     between the samples (error O(h^3), about 1e-12 relative on VERIFY_POINTS), so a peak that falls
     between two grid points is not missed.
     """
-    N = y.shape[-2]
-    i = np.clip(y.argmax(axis=-2), 1, N - 2)[..., None, :]
-    y0, y1, y2 = (np.take_along_axis(y, i + o, axis=-2)[..., 0, :] for o in (-1, 0, 1))
+    N = y.shape[-1]
+    i = np.clip(y.argmax(axis=-1), 1, N - 2)[..., None]
+    y0, y1, y2 = (np.take_along_axis(y, i + o, axis=-1)[..., 0] for o in (-1, 0, 1))
     curv = y0 - 2.0 * y1 + y2
     safe = np.where(curv < 0.0, curv, -1.0)
     vertex = np.where(curv < 0.0, y1 - (y0 - y2) ** 2 / (8.0 * safe), y1)
-    return np.maximum(y.max(axis=-2), vertex).max(axis=-1)
-
-
-def _joint_norms(vectors: np.ndarray, decoders: np.ndarray, norms: np.ndarray, mode: str,
-                 refine: bool = False) -> np.ndarray:
-    """Largest joint magnitude a Clarke vector maps to, per mode, over the second-to-last axis.
-
-    ``"exact"``: ``max_j ||M_P^-1 x_j||_inf`` (decoded exactly); ``"paper"``: the paper's bound
-    ``||M_P^-1||_2 max_j ||x_j||_2`` (``sqrt(n/2) ||x||_2`` for symmetric layouts), which for a
-    straight line is eqs. ``eq:kinematic_constraints_relation_vmax``/``_amax``.
-
-    vectors: (..., K, N, 2) m/s or m/s^2; decoders: (K, n_max, 2) (zero-padded rows);
-    norms: (K,) decoder 2-norms. ``refine``: the peaks between samples too (:func:`_refined_max`).
-    Returns (..., K).
-    """
-    if mode == "exact":  # two broadcast products beat a batched matmul with an inner size of 2
-        joints = np.abs(vectors[..., 0:1] * decoders[:, None, :, 0] + vectors[..., 1:2] * decoders[:, None, :, 1])
-        return _refined_max(joints) if refine else joints.max(axis=(-1, -2))
-    speed = np.hypot(vectors[..., 0], vectors[..., 1])
-    return (_refined_max(speed[..., None]) if refine else speed.max(axis=-1)) * norms
+    return np.maximum(y.max(axis=-1), vertex)
 
 
 class Motion:
@@ -786,7 +767,17 @@ def motion_state(trajectory, t: float):
 
 
 class _Segments:
-    """The per-segment data a replanning search needs, as arrays over K segments."""
+    """The per-segment data a replanning search needs, as arrays over K segments.
+
+    The limits are measured in joint space per mode: ``"exact"`` decodes, ``||M_P^-1 x||_inf``;
+    ``"paper"`` uses the paper's bound ``||M_P^-1||_2 ||x||_2`` (``sqrt(n/2) ||x||_2`` for a
+    symmetric layout), which for a straight line is eqs.
+    ``eq:kinematic_constraints_relation_vmax``/``_amax`` and never below the decoded value. Every
+    profile's velocity and acceleration are sums ``sum_i c_i(T) b_i(tau)`` of fixed basis
+    polynomials, so the state is mapped to joint space once (``"exact"``: the decoded rows, zero
+    padded to the largest n; ``"paper"``: the two Clarke components) and a whole batch of candidate
+    durations costs one matrix product with the basis values on the tau grid.
+    """
 
     def __init__(self, positions, goals, velocities, accelerations, jerks, layouts, v_max, a_max, mode):
         s, g, layouts = _check_plan_inputs(positions, goals, layouts)
@@ -806,42 +797,56 @@ class _Segments:
         self.v, self.a, self.j = state
         self.v_max = np.broadcast_to(validate_scalar("v_max", v_max, minimum=0.0, strict=True), (K,)).astype(float)
         self.a_max = np.broadcast_to(validate_scalar("a_max", a_max, minimum=0.0, strict=True), (K,)).astype(float)
-        n_max = max(layout.n for layout in layouts)
-        self.decoders = np.zeros((K, n_max, 2))
-        for k, layout in enumerate(layouts):
-            self.decoders[k, :layout.n] = layout.decoder
-        self.norms = np.array([layout.decoder_norm for layout in layouts])
         self.moving = np.any((self.v != 0.0) | (self.a != 0.0) | (self.j != 0.0), axis=-1)
+        if mode == "exact":
+            n_max = max(layout.n for layout in layouts)
+            decoders = np.zeros((K, n_max, 2))
+            for k, layout in enumerate(layouts):
+                decoders[k, :layout.n] = layout.decoder
+            self._map = lambda x: np.einsum("kjc,kc->kj", decoders, x)   # (K, 2) -> (K, n_max)
+        else:
+            self._map = lambda x: x
+        self.norms = np.array([layout.decoder_norm for layout in layouts])
+        self.step, self.jv, self.ja, self.jj = (self._map(x) for x in (g - s, self.v, self.a, self.j))
 
-    def ratio(self, vel: np.ndarray, acc: np.ndarray) -> np.ndarray:
-        """Largest of peak joint velocity / v_max and acceleration / a_max; vel, acc (..., K, N, 2).
+    def joint_norm(self, x: np.ndarray) -> np.ndarray:
+        """Joint magnitude of one Clarke vector per segment, (K, 2) -> (K,) (per mode)."""
+        y = self._map(x)
+        return np.abs(y).max(axis=-1) if self.mode == "exact" else np.hypot(y[:, 0], y[:, 1]) * self.norms
 
-        On the verification grid (N = VERIFY_POINTS) the peaks between samples count too.
-        """
-        refine = vel.shape[-2] == VERIFY_POINTS
-        rv = _joint_norms(vel, self.decoders, self.norms, self.mode, refine) / self.v_max
-        ra = _joint_norms(acc, self.decoders, self.norms, self.mode, refine) / self.a_max
-        return np.maximum(rv, ra)
+    def _peak(self, coef: np.ndarray, basis: np.ndarray, refine: bool) -> np.ndarray:
+        """Peak joint magnitude of ``sum_i coef[..., i] basis[i]``: coef (..., K, c, B), basis (B, N)."""
+        y = coef @ basis                                        # (..., K, c, N)
+        if self.mode == "exact":
+            y = np.abs(y)
+            return (_refined_max(y) if refine else y.max(axis=-1)).max(axis=-1)
+        y = np.hypot(y[..., 0, :], y[..., 1, :])
+        return (_refined_max(y) if refine else y.max(axis=-1)) * self.norms
+
+    def _ratio(self, cv, bv, ca, ba, points: int) -> np.ndarray:
+        refine = points == VERIFY_POINTS  # the peaks between samples count on the verification grid
+        return np.maximum(self._peak(cv, bv, refine) / self.v_max, self._peak(ca, ba, refine) / self.a_max)
 
     def direct(self, T: np.ndarray, points: int = SEARCH_POINTS) -> np.ndarray:
-        """Limit ratio of the direct heptic for durations T (..., K) (each segment its own)."""
-        _, d1, d2, _, _ = _Grids.get(points)  # (4, N) each: H', B1', B2', B3' and their derivatives
-        T = T[..., None, None]                 # (..., K, 1, 1)
-        delta = (self.g - self.p)[:, None, :]  # (K, 1, 2)
-        v, a, j = self.v[:, None, :], self.a[:, None, :], self.j[:, None, :]
-        col = lambda basis, i: basis[i][:, None]  # (N, 1)
-        vel = delta * col(d1, 0) / T + v * col(d1, 1) + (T * a) * col(d1, 2) + (T * T * j) * col(d1, 3)
-        acc = delta * col(d2, 0) / (T * T) + v * col(d2, 1) / T + a * col(d2, 2) + (T * j) * col(d2, 3)
-        return self.ratio(vel, acc)
+        """Limit ratio (peak / limit, worst of velocity and acceleration) of the direct heptic for
+        durations T (..., K) s, each segment its own; returns (..., K)."""
+        _, d1, d2, _, _ = _Grids.get(points)  # basis rows H, B1, B2, B3: first and second derivative
+        T = T[..., None, None]                # (..., K, 1, 1)
+        terms = (self.step[..., None], self.jv[..., None], self.ja[..., None], self.jj[..., None])
+        cv = np.concatenate(np.broadcast_arrays(terms[0] / T, terms[1] + 0 * T, terms[2] * T, terms[3] * T * T),
+                            axis=-1)
+        ca = np.concatenate(np.broadcast_arrays(terms[0] / (T * T), terms[1] / T, terms[2] + 0 * T, terms[3] * T),
+                            axis=-1)
+        return self._ratio(cv, d1, ca, d2, points)
 
     def brake(self, Tb: np.ndarray, points: int = SEARCH_POINTS) -> np.ndarray:
-        """Limit ratio of the braking phase for durations Tb (..., K)."""
-        _, _, _, e0, e1 = _Grids.get(points)   # (3, N): E and E'
+        """Limit ratio of the one-part braking quintic for durations Tb (..., K) s."""
+        _, _, _, e0, e1 = _Grids.get(points)   # rows E0, E1, E2 and their derivatives
         Tb = Tb[..., None, None]
-        v, a, j = self.v[:, None, :], self.a[:, None, :], self.j[:, None, :]
-        vel = v * e0[0][:, None] + (Tb * a) * e0[1][:, None] + (Tb * Tb * j) * e0[2][:, None]
-        acc = v * e1[0][:, None] / Tb + a * e1[1][:, None] + (Tb * j) * e1[2][:, None]
-        return self.ratio(vel, acc)
+        v, a, j = self.jv[..., None], self.ja[..., None], self.jj[..., None]
+        cv = np.concatenate(np.broadcast_arrays(v + 0 * Tb, a * Tb, j * Tb * Tb), axis=-1)
+        ca = np.concatenate(np.broadcast_arrays(v / Tb, a + 0 * Tb, j * Tb), axis=-1)
+        return self._ratio(cv, e0, ca, e1, points)
 
     def ramp(self, Tr: np.ndarray, points: int = SEARCH_POINTS):
         """Limit ratio of the ramp of a two-part brake for durations Tr (..., K), and the time the
@@ -851,21 +856,23 @@ class _Segments:
         """
         _, _, _, e0, e1 = _Grids.get(points)
         Trr = Tr[..., None, None]
-        v, a, j = self.v[:, None, :], self.a[:, None, :], self.j[:, None, :]
-        v1 = _ramp_velocity(v, a, j, Trr)                       # (..., K, 1, 2)
-        vel = v * e0[0][:, None] + v1 * (1.0 - e0[0][:, None]) + (Trr * a) * e0[1][:, None] \
-            + (Trr * Trr * j) * e0[2][:, None]
-        acc = (v - v1) * e1[0][:, None] / Trr + a * e1[1][:, None] + (Trr * j) * e1[2][:, None]
-        v1n = _joint_norms(v1, self.decoders, self.norms, self.mode)
-        ratio = np.maximum(self.ratio(vel, acc), v1n / self.v_max)
-        return ratio, (15.0 / 8.0) * v1n / self.a_max
+        v, a, j = self.jv[..., None], self.ja[..., None], self.jj[..., None]
+        v1 = _ramp_velocity(v, a, j, Trr)                      # (..., K, c, 1)
+        ones = np.ones((1, e0.shape[1]))
+        cv = np.concatenate(np.broadcast_arrays(v - v1, a * Trr, j * Trr * Trr, v1), axis=-1)
+        ca = np.concatenate(np.broadcast_arrays((v - v1) / Trr, a + 0 * Trr, j * Trr), axis=-1)
+        ratio = self._ratio(cv, np.vstack([e0, ones]), ca, e1, points)
+        v1n = (np.abs(v1[..., 0]).max(axis=-1) if self.mode == "exact"
+               else np.hypot(v1[..., 0, 0], v1[..., 1, 0]) * self.norms)
+        return np.maximum(ratio, v1n / self.v_max), (15.0 / 8.0) * v1n / self.a_max
 
     def rest_durations(self, starts: np.ndarray, t_user: float = 0.0) -> np.ndarray:
         """Closed-form rest-to-rest heptic durations from ``starts`` to the goals (eq. ``eq:duration``)."""
         return segment_durations(starts, self.g, self.layouts, self.v_max, self.a_max, t_user, self.mode)
 
 
-def _first_feasible(candidates: np.ndarray, ok: np.ndarray, check) -> tuple[np.ndarray, np.ndarray]:
+def _first_feasible(candidates: np.ndarray, ok: np.ndarray, check, levels: int = SEARCH_LEVELS
+                    ) -> tuple[np.ndarray, np.ndarray]:
     """Per column: the smallest feasible value, refined on finer grids below the first feasible candidate.
 
     Between the last infeasible and the first feasible candidate, SEARCH_REFINE geometric points
@@ -883,7 +890,7 @@ def _first_feasible(candidates: np.ndarray, ok: np.ndarray, check) -> tuple[np.n
         lo = np.where(refine, candidates[np.maximum(first - 1, 0)], 1.0)
         top = np.where(refine, hi, 2.0)
         steps = np.linspace(0.0, 1.0, SEARCH_REFINE)[:, None]
-        for _ in range(SEARCH_LEVELS):
+        for _ in range(levels):
             grid = lo * (top / lo) ** steps                  # (R, K), grid[-1] = top is feasible
             good = check(grid)
             good[-1] = True
@@ -911,9 +918,8 @@ def _fastest_brakes(seg: _Segments) -> tuple[np.ndarray, np.ndarray]:
     if not seg.moving.any():
         return Tb, Tr, ok
     # scale: time to stop the current velocity at a_max, or to undo the current acceleration
-    speed = _joint_norms(seg.v[:, None, :], seg.decoders, seg.norms, seg.mode) / seg.a_max
-    accel = np.sqrt(_joint_norms(seg.a[:, None, :], seg.decoders, seg.norms, seg.mode) / seg.a_max
-                    * seg.v_max / seg.a_max)
+    speed = seg.joint_norm(seg.v) / seg.a_max
+    accel = np.sqrt(seg.joint_norm(seg.a) / seg.a_max * seg.v_max / seg.a_max)
     scale = np.maximum(np.maximum(speed, accel), 1e-6 * seg.v_max / seg.a_max)
     candidates = np.geomspace(1.0 / SEARCH_SPAN, 4.0, SEARCH_CANDIDATES)  # x scale
     ratios = seg.brake(candidates[:, None] * scale[None, :])               # (M, K)
@@ -963,7 +969,7 @@ class Replan(tuple):
         Common duration (s): every segment is at rest at its goal at ``t0 + T``.
     motions : list of K Motion
     T_own : numpy.ndarray, shape (K,)
-        Each segment's own shortest duration under the profile (s), unsynchronised.
+        Each segment's own shortest duration under the profile (s), unsynchronised (to ~1 %).
     T_brake : numpy.ndarray, shape (K,)
         Braking phase of each segment's motion (s), 0 where the direct heptic is used.
     T_ramp : numpy.ndarray, shape (K,)
@@ -1070,13 +1076,15 @@ def replan(positions, goals, layouts, v_max, a_max, velocities=None, acceleratio
         return direct | (T >= T2)
 
     own_ok = feasible(np.broadcast_to(candidates[:, None], (candidates.size, seg.K)))
-    own, _ = _first_feasible(candidates, own_ok, feasible)
+    own, _ = _first_feasible(candidates, own_ok, feasible, levels=1)  # informational: ~1 % resolution
     own = np.maximum(np.minimum(own, T2), t_user)
     all_ok = own_ok.all(axis=1, keepdims=True) & (candidates[:, None] >= t_user)
     sync, _ = _first_feasible(candidates, all_ok, lambda T: feasible(np.broadcast_to(T, (T.shape[0], seg.K)))
                               .all(axis=1, keepdims=True) & (T >= t_user))
     T_first = max(float(sync[0]), t_user)
-    for T in (*(T_first * x for x in VERIFY_STRETCH), *candidates[candidates > T_first * VERIFY_STRETCH[-1]]):
+    tries = sorted({min(T_first * x, T_hi) for x in VERIFY_STRETCH}
+                   | set(candidates[candidates > T_first * VERIFY_STRETCH[-1]].tolist()))
+    for T in tries:  # T_hi is the last: there every segment has its fallback
         T_vec = np.full(seg.K, T)
         direct = seg.moving & (seg.direct(T_vec) <= 1.0 + LIMIT_REL_TOL)
         direct &= seg.direct(T_vec, VERIFY_POINTS) <= 1.0 + LIMIT_REL_TOL
@@ -1089,7 +1097,7 @@ def replan(positions, goals, layouts, v_max, a_max, velocities=None, acceleratio
     motions = [Motion(seg.p[k], seg.g[k], T, t0, seg.v[k], seg.a[k], seg.j[k], T_brake=brakes[k],
                       T_ramp=ramps[k]) for k in range(seg.K)]
     within = bool(np.all(brake_ok | (brakes == 0.0)))
-    return Replan(float(T), motions, own, brakes, ramps, within)
+    return Replan(float(T), motions, np.minimum(own, T), brakes, ramps, within)
 
 
 def stop(positions, layouts, v_max, a_max, velocities=None, accelerations=None, jerks=None,

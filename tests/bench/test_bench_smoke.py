@@ -19,7 +19,8 @@ ROOT = Path(__file__).resolve().parents[2]
 pytestmark = [pytest.mark.integration, pytest.mark.slow]
 
 MATH_FIELDS = ("sampler_per_s", "sampler_loop_per_s", "rejection_per_s", "rejection_success_rate",
-               "encode_us_batch1", "decode_us_batch1", "controller_us", "plan4_us", "frames_per_s")
+               "encode_us_batch1", "decode_us_batch1", "controller_us", "plan4_us", "replan4_us",
+               "replan4_exact_us", "frames_per_s")
 REALTIME_FIELDS = ("rate_hz", "segments", "seconds", "missed", "latency_ms", "latency_over_rtt", "cpu_percent")
 LOCKSTEP_FIELDS = ("segments", "n", "ticks_per_s", "speedup", "limit_ratio")
 MESSAGE_TYPES = ("Tick", "Clarke", "Setpoint", "Joints", "Plan", "Source", "Status", "Error")

@@ -7,6 +7,9 @@
   is within ``REJECTION_TOL_M`` and phi <= phi_max; vectorised, so the comparison is fair);
 - ``JointLayout.encode``/``decode`` samples/s for n = 3..64 and batch sizes 1..10^6;
 - ``segment_transform`` and ``backbone`` frames/s; ``plan`` for 4 segments; the controller law;
+- ``replan`` of 4 segments from a moving state (mid-move of a plan from rest, to a new goal), per
+  plan, both modes, and its duration against the baseline "stop, then plan from rest"
+  (``stop`` + ``plan`` from the stop points) on the same cases;
 - per-call overhead at batch size 1 (a single vector: what a 100 Hz loop pays), separately.
 
 Timing: ``timeit`` with auto-ranged loop counts, best (minimum) of ``REPEAT`` repeats, which is
@@ -27,7 +30,7 @@ from common.clarke import JointLayout, residual
 from common.control import ClarkeController
 from common.kinematics import backbone, segment_transform
 from common.sampling import sample_clarke
-from common.trajectory import plan
+from common.trajectory import motion_state, plan, replan, stop
 
 D = 0.01                      # m, Table I
 L = 0.07                      # m
@@ -41,9 +44,10 @@ REPEAT = 5
 
 FULL = {"n": (3, 4, 5, 8, 16, 32, 64), "batches": (1, 10, 100, 1_000, 10_000, 100_000, 1_000_000),
         "sampler": 1_000_000, "loop": 200_000, "rejection_draws": 10_000_000, "frames_batch": 100_000,
-        "backbone_batch": 1_000, "min_time": 0.1}
+        "backbone_batch": 1_000, "min_time": 0.1, "replan_cases": 40}
 QUICK = {"n": (3, 5, 64), "batches": (1, 100, 10_000), "sampler": 100_000, "loop": 20_000,
-         "rejection_draws": 1_000_000, "frames_batch": 10_000, "backbone_batch": 100, "min_time": 0.003}
+         "rejection_draws": 1_000_000, "frames_batch": 10_000, "backbone_batch": 100, "min_time": 0.003,
+         "replan_cases": 3}
 
 
 def best_time(fn: Callable[[], object], min_time: float = 0.2, repeat: int = REPEAT) -> float:
@@ -175,6 +179,7 @@ def run(quick: bool = False) -> dict:
     out["plan4_per_s"] = _rate(1, t)
     t = best_time(lambda: plan(starts, goals, layouts, 0.01, 0.01, mode="exact"), mt)
     out["plan4_exact_us"] = _us(t)
+    out.update(_replanning(p["replan_cases"], mt, [layout5] * 4))
 
     # ---- kinematics
     fb = p["frames_batch"]
@@ -187,6 +192,54 @@ def run(quick: bool = False) -> dict:
     t = best_time(lambda: backbone(rbs, D, L, points=20), mt, 3)
     out["backbone_frames_per_s"] = _rate(bb * 4 * 20, t)
     out["backbone_us_batch1"] = _us(best_time(lambda: backbone(rbs[0], D, L, points=20), mt))
+    return out
+
+
+def replan_cases(count: int, layouts: list[JointLayout], seed: int = 13) -> list[tuple]:
+    """Moving states of K segments and new goals: a plan from rest (Table I limits) cut at a uniform
+    random fraction of its duration. Returns [(positions, velocities, accelerations, jerks, goals,
+    t)], (K, 2) arrays, seeded."""
+    rng = np.random.default_rng(seed)
+    K = len(layouts)
+    cases = []
+    for _ in range(count):
+        T, trajs = plan(sample_clarke(K, D, PHI_MAX, THETA_MAX, rng=rng), sample_clarke(K, D, PHI_MAX, THETA_MAX, rng=rng),
+                        layouts, 0.01, 0.01)
+        t = float(rng.uniform(0.05, 0.95)) * T
+        rows = [motion_state(tr, t) for tr in trajs]
+        state = [np.array([r[i] for r in rows]) for i in range(4)]
+        cases.append((*state, sample_clarke(K, D, PHI_MAX, THETA_MAX, rng=rng), t))
+    return cases
+
+
+def _replanning(count: int, min_time: float, layouts: list[JointLayout]) -> dict:
+    """µs per ``replan`` (median and max over the cases, both modes) and the retargeted move's
+    duration against "stop, then plan from rest" (``stop`` T + ``plan`` T from the stop points)."""
+    out: dict = {}
+    cases = replan_cases(count, layouts)
+    for mode in ("paper", "exact"):
+        times, ratios, brakes, baseline_us = [], [], 0, []
+        for pos, vel, acc, jerk, goals, t in cases:
+            times.append(best_time(lambda: replan(pos, goals, layouts, 0.01, 0.01, vel, acc, jerk, mode=mode, t0=t),
+                                   min_time, 3))
+            r = replan(pos, goals, layouts, 0.01, 0.01, vel, acc, jerk, mode=mode, t0=t)
+            brakes += int(np.count_nonzero(r.T_brake))
+
+            def stop_then_plan():
+                s = stop(pos, layouts, 0.01, 0.01, vel, acc, jerk, mode=mode, t0=t)
+                return s.T + plan(np.array([m.goal for m in s.motions]), goals, layouts, 0.01, 0.01, mode=mode)[0]
+
+            baseline_us.append(best_time(stop_then_plan, min_time, 3))
+            ratios.append(r.T / stop_then_plan())
+        suffix = "" if mode == "paper" else "_exact"
+        out[f"replan4{suffix}_us"] = _us(float(np.median(times)))
+        out[f"replan4{suffix}_us_max"] = _us(max(times))
+        out[f"stop_then_plan4{suffix}_us"] = _us(float(np.median(baseline_us)))
+        out[f"replan4{suffix}_T_over_stop_then_plan"] = {
+            "median": round(float(np.median(ratios)), 4), "max": round(max(ratios), 4),
+            "min": round(min(ratios), 4)}
+        out[f"replan4{suffix}_brake_share"] = round(brakes / (len(cases) * len(layouts)), 4)
+    out["replan_cases"] = len(cases)
     return out
 
 

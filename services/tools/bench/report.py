@@ -89,6 +89,7 @@ def targets(report: dict) -> list[dict]:
     add("JointLayout.decode batch 1 [us]", m.get("decode_us_batch1"), "< 10", lambda v: v < 10)
     add("ClarkeController.update [us]", m.get("controller_us"), "< 10", lambda v: v < 10)
     add("plan, 4 segments [us]", m.get("plan4_us"), "< 200", lambda v: v < 200)
+    add("replan from a moving state, 4 segments [us]", m.get("replan4_us"), "< 1000", lambda v: v < 1000)
     add("sample_clarke [samples/s]", m.get("sampler_per_s"), ">= 1e7", lambda v: v >= 1e7)
     add("sample_clarke / Python loop", m.get("sampler_speedup_over_loop"), ">= 100", lambda v: v >= 100)
     add("sample_clarke / per-call loop", m.get("sampler_speedup_over_call_loop"), ">= 100", lambda v: v >= 100)
@@ -125,7 +126,8 @@ def table(report: dict) -> str:
         lines.append("\nmath")
         for k in ("sampler_per_s", "sampler_loop_per_s", "sampler_call_loop_per_s", "rejection_per_s",
                   "rejection_success_rate", "encode_us_batch1", "decode_us_batch1", "controller_us",
-                  "controller_command_us", "plan4_us", "frames_per_s", "backbone_frames_per_s"):
+                  "controller_command_us", "plan4_us", "replan4_us", "replan4_us_max", "stop_then_plan4_us",
+                  "replan4_brake_share", "frames_per_s", "backbone_frames_per_s"):
             lines.append(f"  {k:<28} {_fmt(m.get(k))}")
     msgs = report.get("messages")
     if isinstance(msgs, dict) and "error" not in msgs:
