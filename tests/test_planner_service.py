@@ -125,3 +125,19 @@ def test_theta_max_restricts_the_sampled_planes():
     for m in range(1, 30):
         theta = np.arctan2(core.goals(m)[:, 1], core.goals(m)[:, 0])
         assert np.all(np.abs(theta) <= math.pi / 6 + 1e-12)
+
+
+def test_retarget_every_starts_the_next_goal_set_mid_move():
+    core = PlannerCore(CONFIG, seed=1, moves=3, retarget_every=1.5)
+    assert core.next_move() == 1 and core.start_time(1) == 0.0
+    core.saw_goal(1)
+    core.saw_plan(plan_for(1, 0.0, 6.0))
+    assert core.next_move() == 2 and core.start_time(2) == 1.5, "mid-move: 1.5 s after the move began"
+    core.saw_goal(2)
+    assert core.next_move() is None, "goal set 2 is not planned yet"
+    core.saw_plan(plan_for(2, 1.5, 7.0))
+    assert core.start_time(3) == 3.0
+    core.saw_goal(3)
+    core.saw_plan(plan_for(3, 3.0, 7.0))
+    assert core.next_move() is None and not core.done(10.0 + CONFIG.planner.settle_s - 0.01)
+    assert core.done(10.0 + CONFIG.planner.settle_s)

@@ -63,3 +63,44 @@ def test_three_goal_sets_two_of_them_mid_move(services, recorder):
     figures = check_run(recorder, moves=3)
     assert figures["t0"] == plans[-1].t0
     assert CONFIG.trajectory.on_new_goal == "replan"
+
+
+def test_goto_replans_the_running_move_and_goto_stop_brings_it_to_rest(services, recorder, endpoint):
+    import subprocess
+    import sys
+
+    from common.kinematics import clarke_from_bending
+    from tests.integration.harness import DEMO_CONFIG, ROOT
+
+    start_planner_first(services, recorder, ("--moves", "1"))
+    wait_until(lambda: recorder.get("clock") and recorder.get("clock")[-1].t > 1.0, RUN_TIMEOUT_S, what="t > 1 s")
+    goto = [sys.executable, "-m", "services.cli", "goto", "--config", str(DEMO_CONFIG), "--connect", endpoint,
+            "--wait-s", "60"]
+    done = subprocess.run(goto + ["--phi", "0.6", "--theta", "0.3", "--segment", "1"], cwd=ROOT,
+                          capture_output=True, text=True, timeout=120)
+    assert done.returncode == 0, done.stderr
+    first = recorder.get("plan")[0]
+    wait_until(lambda: any(p.goal_seq == 2 for p in recorder.get("plan")), 30, what="the goto plan")
+    moved = next(p for p in recorder.get("plan") if p.goal_seq == 2)
+    assert moved.replaces == first.seq and moved.t0 < first.t_end, "replanned mid-move"
+    np.testing.assert_allclose(moved.segments[1].goal, clarke_from_bending(0.6, 0.3, CONFIG.layouts()[1].d_ref),
+                               rtol=0, atol=1e-15)
+    for k in (0, 2, 3):
+        assert moved.segments[k].goal == first.segments[k].goal, "the other segments keep their goals"
+    done = subprocess.run(goto + ["--stop"], cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert done.returncode == 0, done.stderr
+    wait_until(lambda: any(p.goal_seq == 3 for p in recorder.get("plan")), 30, what="the stop plan")
+    stopped = next(p for p in recorder.get("plan") if p.goal_seq == 3)
+    assert stopped.replaces == moved.seq and stopped.t0 < moved.t_end
+    assert stopped.T < moved.t_end - stopped.t0, "a stop is faster than finishing the move"
+    wait_until(lambda: planner_done(recorder), RUN_TIMEOUT_S, what="planner done")
+    recorder.wait_quiet(0.3, timeout=5.0)
+    for k in range(K):
+        layout = CONFIG.layouts()[k]
+        sp = [m for m in recorder.get("setpoint", k)]
+        vel = layout.decode(np.array([m.rho_dot for m in sp]))
+        acc = layout.decode(np.array([m.rho_ddot for m in sp]))
+        assert np.abs(vel).max() <= CONFIG.limits.v_max * (1 + 1e-9) and np.abs(acc).max() <= CONFIG.limits.a_max * (1 + 1e-9)
+        last = max(sp, key=lambda m: m.seq)
+        assert last.t >= stopped.t_end and not any(last.rho_dot) and not any(last.rho_ddot)
+        np.testing.assert_allclose(last.rho, stopped.segments[k].goal, rtol=0, atol=1e-15)
