@@ -514,7 +514,9 @@ def _refined_max(y: np.ndarray) -> np.ndarray:
     y0, y1, y2 = (np.take_along_axis(y, i + o, axis=-1)[..., 0] for o in (-1, 0, 1))
     curv = y0 - 2.0 * y1 + y2
     safe = np.where(curv < 0.0, curv, -1.0)
-    vertex = np.where(curv < 0.0, y1 - (y0 - y2) ** 2 / (8.0 * safe), y1)
+    offset = (y0 - y2) / (2.0 * safe)          # vertex position from the middle point, in grid steps
+    inside = (curv < 0.0) & (np.abs(offset) <= 1.0)  # a peak at an end of the grid is a sample itself
+    vertex = np.where(inside, y1 - (y0 - y2) ** 2 / (8.0 * safe), y1)
     return np.maximum(y.max(axis=-1), vertex)
 
 
