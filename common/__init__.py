@@ -24,8 +24,9 @@ from .control import ClarkeController
 from .kinematics import backbone, bending, clarke_from_bending, segment_transform, to_crvis
 from .sampling import FEASIBILITY_TOL_RAD, as_generator, feasibility_error, is_feasible, sample_clarke
 from .trajectory import (HEPTIC_PEAK_ACCELERATION, HEPTIC_PEAK_VELOCITY,
-                         HEPTIC_TAU_PEAK_ACCELERATION, LIMIT_REL_TOL, PlanMode, PointToPoint, duration,
-                         heptic, manifold_limits, max_joint_rates, plan, segment_durations)
+                         HEPTIC_TAU_PEAK_ACCELERATION, LIMIT_REL_TOL, Motion, PlanMode, PointToPoint, Replan,
+                         duration, heptic, manifold_limits, max_joint_rates, motion_state, plan, replan,
+                         segment_durations, stop)
 
 __all__ = [*clarke.__all__, *kinematics.__all__, *sampling.__all__, *trajectory.__all__, *control.__all__,
            *actuator.__all__]

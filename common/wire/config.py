@@ -157,6 +157,9 @@ class TrajectoryConfig:
 
     mode: PlanMode = key(PlanMode.PAPER, "manifold limits: paper or exact")
     t_user: float = key(0.0, "minimum duration of a move, s", NON_NEGATIVE)
+    on_new_goal: str = key("replan", "a newer goal set mid-move: replan from the moving state at once, or queue it "
+                                     "until the move ends", Bound(lambda m: m in ("replan", "queue"),
+                                                                   "one of ['replan', 'queue']"))
 
 
 @dataclass(frozen=True)
