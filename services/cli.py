@@ -28,6 +28,7 @@ COMMANDS = {
     "up": ("services.tools.launcher", "start every service as its own process, supervised"),
     "demo": ("services.tools.demo", "the paper's four-segment demonstration on an embedded router"),
     "inject": ("services.tools.inject", "example external client: joint streams of another robot design"),
+    "secure": ("services.tools.secure", "secure mode keystore: CA, certificates, router access control (init, renew)"),
     "bench": ("services.tools.bench.report", "benchmarks, JSON report"),
 }
 CLEAN_STOP = frozenset({"router", "sim", "encoder", "controller", "trajectory", "planner", "logger", "up"})

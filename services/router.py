@@ -8,6 +8,7 @@ with ``deploy/zenoh-router.json5`` or this command with ``--connect`` to the oth
 from __future__ import annotations
 
 import argparse
+import json
 import signal
 import sys
 import threading
@@ -15,6 +16,7 @@ import threading
 import zenoh
 
 from common.runtime.session import zenoh_config
+from common.runtime.tls import SecureConfigError
 from common.wire.config import BusSettings
 from common.wire.config import ConfigError, default_config_path, load_config
 
@@ -27,6 +29,21 @@ default is 1000). On one machine the services link directly, so the router carri
 loaded core then loses nothing, and nobody's control loop waits on it."""
 
 
+def check_secure_router(conf: zenoh.Config) -> tuple[str, ...]:
+    """A secure router listens on TLS only, requires client certificates and enforces access
+    control; returns its listen endpoints or raises :class:`SecureConfigError` saying what is off."""
+    listen = tuple(json.loads(conf.get_json("listen/endpoints")) or ())
+    plain = [e for e in listen if not e.startswith("tls/")]
+    if plain or not listen:
+        raise SecureConfigError(f"a secure router listens on tls/ endpoints only, got {list(listen)}")
+    if json.loads(conf.get_json("transport/link/tls/enable_mtls")) is not True:
+        raise SecureConfigError("a secure router requires client certificates (transport/link/tls/enable_mtls)")
+    acl = json.loads(conf.get_json("access_control"))
+    if not acl.get("enabled") or acl.get("default_permission") != "deny":
+        raise SecureConfigError("a secure router enforces default-deny access control (access_control)")
+    return listen
+
+
 def main(argv: list[str], prog: str = "clarkeflow router") -> int:
     p = argparse.ArgumentParser(prog=prog, description=__doc__.splitlines()[0])
     p.add_argument("--config", default=str(default_config_path()), help="system configuration TOML")
@@ -35,6 +52,9 @@ def main(argv: list[str], prog: str = "clarkeflow router") -> int:
     p.add_argument("--connect", action="append", metavar="ENDPOINT", help="other routers (repeatable)")
     p.add_argument("--zenoh-config", metavar="JSON5", help="Zenoh config file; flags override it")
     p.add_argument("--robot", help="ignored (accepted like every service)")
+    p.add_argument("--secure", metavar="DIR",
+                   help="secure mode: DIR/router.json5 (mTLS, access control; clarkeflow secure init) with the "
+                        "TLS files of DIR; tcp/ endpoints become tls/")
     args = p.parse_args(argv)
     try:
         config = load_config(args.config)
@@ -43,11 +63,16 @@ def main(argv: list[str], prog: str = "clarkeflow router") -> int:
     listen = tuple(args.listen or config.zenoh.router_listen)
     explicit = {"mode"} | {name for name in ("connect", "listen") if getattr(args, name)}
     settings = BusSettings(mode="router", connect=tuple(args.connect or ()), listen=listen,
-                           config_file=args.zenoh_config, explicit=frozenset(explicit))
+                           config_file=args.zenoh_config, explicit=frozenset(explicit), secure_dir=args.secure)
     stop = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())
-    conf = zenoh_config(settings)
+    try:
+        conf = zenoh_config(settings)
+        if args.secure:
+            listen = check_secure_router(conf)
+    except SecureConfigError as e:
+        p.exit(2, f"{prog}: {e}\n")
     if not args.zenoh_config:
         conf.insert_json5(WAIT_BEFORE_DROP_KEY, str(ROUTER_WAIT_BEFORE_DROP_US))
     try:

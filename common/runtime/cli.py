@@ -4,9 +4,14 @@ from __future__ import annotations
 
 import argparse
 import os
+from dataclasses import replace
+
+from common.runtime.session import secure_settings
+from common.runtime.tls import SecureConfigError, check_identity
 
 from common.wire.config import DEFAULT_ENDPOINT, BusSettings, Config, ConfigError, default_config_path, load_config
 from common.wire.keys import DEFAULT_ROBOT
+from common.wire.permissions import default_identity
 
 RESTART_ENV = "CLARKEFLOW_RESTART"
 """Environment variable the launcher gives every process it starts: its restart count (0 = first start)."""
@@ -24,6 +29,12 @@ def add_bus_arguments(parser: argparse.ArgumentParser) -> None:
     g.add_argument("--robot", help=f"robot name, the <robot> of every key (default {DEFAULT_ROBOT})")
     g.add_argument("--zenoh-config", metavar="JSON5",
                    help="Zenoh config file (default: $ZENOH_CONFIG if set); flags override it")
+    g.add_argument("--secure", metavar="DIR",
+                   help="secure mode: connect as a client over mutual TLS with a certificate of the keystore "
+                        "DIR (clarkeflow secure init); tcp/ endpoints become tls/")
+    g.add_argument("--identity", metavar="NAME",
+                   help="secure mode: the certificate to use (default from the service and --segment, "
+                        "e.g. controller-2)")
 
 
 def bus_settings_from_args(args: argparse.Namespace, defaults: BusSettings | None = None) -> BusSettings:
@@ -38,6 +49,8 @@ def bus_settings_from_args(args: argparse.Namespace, defaults: BusSettings | Non
         heartbeat_timeout_s=d.heartbeat_timeout_s,
         explicit=frozenset(name for name in ("mode", "connect", "listen") if getattr(args, name))
         | d.explicit,
+        secure_dir=getattr(args, "secure", None) or d.secure_dir,
+        identity=getattr(args, "identity", None) or d.identity,
     )
 
 
@@ -65,4 +78,13 @@ def load(parser: argparse.ArgumentParser, argv: list[str]) -> tuple[argparse.Nam
     segment = getattr(args, "segment", None)
     if segment is not None and not 0 <= segment < config.K:
         parser.exit(2, f"{parser.prog}: --segment {segment} is not in 0..{config.K - 1}\n")
+    if settings.secure_dir:
+        if not settings.identity:
+            command = parser.prog.split()[-1]
+            settings = replace(settings, identity=default_identity(command, segment, getattr(args, "external", False)))
+        try:  # every error Zenoh would report late or vaguely, now and by name
+            secure_settings(settings)
+            check_identity(settings.secure_dir, settings.identity)
+        except SecureConfigError as e:
+            parser.exit(2, f"{parser.prog}: {e}\n")
     return args, config, settings

@@ -3,9 +3,13 @@
 from __future__ import annotations
 
 import json
+from dataclasses import replace
+from pathlib import Path
 
 import zenoh
 
+from common.runtime.tls import (ROUTER_CONFIG_FILE, SecureConfigError, client_tls_settings, router_tls_settings,
+                                secure_endpoint)
 from common.wire.config import BusSettings
 
 TRANSPORT_DEFAULTS = {
@@ -27,7 +31,10 @@ def zenoh_config(settings: BusSettings) -> zenoh.Config:
 
     Precedence for mode and endpoints: command-line flags (``settings.explicit``), then the Zenoh
     config file (``--zenoh-config`` or ``$ZENOH_CONFIG``), then the TOML values in ``settings``.
+    In secure mode (``settings.secure_dir``) see :func:`secure_settings` first.
     """
+    if settings.secure_dir:
+        settings = secure_settings(settings)
     file = settings.config_file
     conf = zenoh.Config.from_file(file) if file else zenoh.Config()
     if not file or conf.get_json("scouting/multicast/enabled") in ("null", None):
@@ -50,4 +57,38 @@ def zenoh_config(settings: BusSettings) -> zenoh.Config:
     for key, value in TRANSPORT_DEFAULTS.items():
         if not file or conf.get_json(key) == unset.get_json(key):
             conf.insert_json5(key, value)
+    if settings.secure_dir:
+        tls = (router_tls_settings(settings.secure_dir) if settings.mode == "router"
+               else client_tls_settings(settings.secure_dir, settings.identity or ""))
+        for key, value in tls.items():
+            conf.insert_json5(key, json.dumps(value))
     return conf
+
+
+def secure_settings(settings: BusSettings) -> BusSettings:
+    """The bus settings of secure mode: a client over TLS (or a router on its keystore's config).
+
+    Peer-to-peer links would bypass the router's access control, so a service is always a client
+    (``--mode peer`` is an error) and listens nowhere; every ``tcp/`` endpoint becomes ``tls/`` at
+    the same host and port. A router reads ``DIR/router.json5`` unless ``--zenoh-config`` names
+    another file, and listens on TLS endpoints only. Raises :class:`SecureConfigError`.
+    """
+    d = settings.secure_dir
+    router = settings.mode == "router"
+    if not router and "mode" in settings.explicit and settings.mode != "client":
+        raise SecureConfigError(f"--mode {settings.mode} with --secure: secure mode is client mode through "
+                                f"routers (peer-to-peer links bypass the router's access control)")
+    if not router and settings.listen and "listen" in settings.explicit:
+        raise SecureConfigError("--listen with --secure: a secure client listens nowhere (only routers do)")
+    if not router and not settings.identity:
+        raise SecureConfigError("--secure needs an identity (--identity NAME)")
+    config_file = settings.config_file
+    if router and not config_file:
+        config_file = str(Path(d) / ROUTER_CONFIG_FILE)
+        if not Path(config_file).is_file():
+            raise SecureConfigError(f"--secure {d}: no {ROUTER_CONFIG_FILE} there (create it with "
+                                    f"`clarkeflow secure init {d}`)")
+    return replace(settings, mode="client" if not router else "router",
+                   connect=tuple(secure_endpoint(e) for e in settings.connect),
+                   listen=tuple(secure_endpoint(e) for e in settings.listen) if router else (),
+                   config_file=config_file, explicit=settings.explicit | {"mode"})

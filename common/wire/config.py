@@ -45,6 +45,11 @@ class BusSettings:
     explicit: frozenset[str] = frozenset()
     """Which of ``mode``, ``connect``, ``listen`` were given on the command line: only those
     override a Zenoh config file; the others just fill in what the file leaves unset."""
+    secure_dir: str | None = None
+    """Secure mode: the keystore directory (``clarkeflow secure init``); the session is a client
+    over mutual TLS with the certificate of ``identity`` (README, "Secure mode")."""
+    identity: str | None = None
+    """Secure mode: the certificate (common name) the session connects with."""
 
 
 class ConfigError(ValueError):
