@@ -16,13 +16,15 @@ import socket
 import subprocess
 import sys
 import time
+from dataclasses import replace
 from pathlib import Path
 
 from common.runtime.node import Node
+from common.runtime.tls import SecureConfigError, check_identity
 from common.wire.config import BusSettings
 from common.wire.config import ConfigError, default_config_path, load_config
 from common.wire.messages import ClockMode, State
-from services.tools.launcher import ProcessSpec, Supervisor, default_launch_path, load_launch
+from services.tools.launcher import ProcessSpec, Supervisor, default_launch_path, load_launch, secure_args
 from services.tools.recorder import Recorder
 from services.tools.summary import summarize
 
@@ -34,11 +36,13 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
-def start_router(config_path: str, endpoint: str, log_file) -> subprocess.Popen:
+def start_router(config_path: str, endpoint: str, log_file, secure_dir: str | None = None) -> subprocess.Popen:
+    """``clarkeflow router --listen endpoint`` (with ``--secure DIR``: on ``DIR/router.json5``)."""
     from services.tools.launcher import _start_service
+    secure = ["--secure", secure_dir] if secure_dir else []
     return subprocess.Popen([sys.executable, "-m", "services.cli", "router", "--config", config_path,
-                             "--listen", endpoint], stdin=subprocess.DEVNULL, stdout=log_file, stderr=log_file,
-                            preexec_fn=_start_service)
+                             "--listen", endpoint, *secure], stdin=subprocess.DEVNULL, stdout=log_file,
+                            stderr=log_file, preexec_fn=_start_service)
 
 
 def wait_port(endpoint: str, timeout: float = 15.0) -> bool:
@@ -69,16 +73,25 @@ def progress(rec: Recorder, config, t_start: float) -> str:
 
 
 def run_demo(config_path: str, out: Path, lockstep: bool, seed: int | None, moves: int | None,
-             launch_path: str, rrd: bool = True, timeout_s: float = 600.0, quiet: bool = False) -> dict:
-    """Run the demo; returns the summary (also written to ``out/summary.json``)."""
+             launch_path: str, rrd: bool = True, timeout_s: float = 600.0, quiet: bool = False,
+             secure_dir: str | None = None) -> dict:
+    """Run the demo; returns the summary (also written to ``out/summary.json``).
+
+    With ``secure_dir`` (a keystore of ``clarkeflow secure init``) the router runs on its
+    ``router.json5`` (mutual TLS, access control) and every process connects over TLS as a client
+    with its own identity; the demo's own sessions are ``launcher`` and ``observer``.
+    """
     config = load_config(config_path)
     mode = ClockMode.LOCKSTEP if lockstep else ClockMode.REALTIME
+    if secure_dir:
+        for name in ("router", "launcher", "observer"):
+            check_identity(secure_dir, name)
     seed = config.planner.seed if seed is None else seed
     moves = config.planner.moves if moves is None else moves
     if moves < 1:
         raise ConfigError("the demo needs --moves >= 1 (it ends after the last move)")
     out.mkdir(parents=True, exist_ok=True)
-    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    endpoint = f"{'tls' if secure_dir else 'tcp'}/127.0.0.1:{free_port()}"
     log_path = out / "services.log"
     log_file = open(log_path, "w")
     specs = []
@@ -92,18 +105,22 @@ def run_demo(config_path: str, out: Path, lockstep: bool, seed: int | None, move
             args += ["--seed", str(seed), "--moves", str(moves)]
         if s.service == "logger":
             args += ["--rrd", str(out / "demo.rrd")]
-        specs.append(ProcessSpec(**{**s.__dict__, "args": tuple(args), "connect": (endpoint,)}))
+        spec = ProcessSpec(**{**s.__dict__, "args": tuple(args), "connect": (endpoint,)})
+        if secure_dir:
+            spec = replace(spec, args=spec.args + secure_args(spec, secure_dir))
+        specs.append(spec)
     t_start = time.monotonic()
     say = (lambda text: None) if quiet else (lambda text: print(text, file=sys.stderr, flush=True))
-    router = start_router(config_path, endpoint, log_file)
+    router = start_router(config_path, endpoint, log_file, secure_dir)
     sup = Supervisor(specs, config_path, log=lambda text: log_file.write(f"[up] {text}\n"),
                      stdout=log_file)
     processes = []
     try:
         if not wait_port(endpoint):
             raise RuntimeError(f"the router did not come up on {endpoint} (see {log_path})")
-        with Recorder(endpoint, config.robot.name) as rec, \
-                Node("demo", BusSettings(mode="client", connect=(endpoint,), robot=config.robot.name),
+        with Recorder(endpoint, config.robot.name, secure_dir=secure_dir) as rec, \
+                Node("demo", BusSettings(mode="client", connect=(endpoint,), robot=config.robot.name,
+                                         secure_dir=secure_dir, identity="launcher"),
                      handle_signals=True, watch_peers=False) as node:
             sup.watch(node)  # the watchdog replaces a frozen service (launch key watchdog_s)
             try:  # the logger first (recording from tick 0), the planner until its first goals are out, the rest
@@ -160,6 +177,7 @@ def run_demo(config_path: str, out: Path, lockstep: bool, seed: int | None, move
     summary["checks"]["processes_exited_0"] = all(r["exit"] == 0 for r in summary["processes"])
     summary["ok"] = all(summary["checks"].values())
     summary["endpoint"] = endpoint
+    summary["secure"] = bool(secure_dir)
     if rrd and (out / "demo.rrd").exists():
         summary["recording"] = str(out / "demo.rrd")
     (out / "summary.json").write_text(json.dumps(summary, indent=2))
@@ -199,12 +217,14 @@ def main(argv: list[str], prog: str = "clarkeflow demo") -> int:
     p.add_argument("--moves", type=int, help="point-to-point moves (default [planner] moves = 1)")
     p.add_argument("--no-rrd", action="store_true", help="do not start the Rerun logger")
     p.add_argument("--timeout", type=float, default=600.0, help="give up after this many wall seconds")
+    p.add_argument("--secure", metavar="DIR",
+                   help="secure mode: mutual TLS and access control with the keystore DIR (clarkeflow secure init)")
     args = p.parse_args(argv)
     out = Path(args.out)
     try:
         summary = run_demo(args.config, out, args.lockstep, args.seed, args.moves, args.launch,
-                           rrd=not args.no_rrd, timeout_s=args.timeout)
-    except (ConfigError, RuntimeError) as e:
+                           rrd=not args.no_rrd, timeout_s=args.timeout, secure_dir=args.secure)
+    except (ConfigError, RuntimeError, SecureConfigError) as e:
         print(f"{prog}: {e}", file=sys.stderr)
         return 1
     print_summary(summary, out)

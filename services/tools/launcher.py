@@ -32,6 +32,7 @@ from common.wire.keys import service_id
 from common.wire.config import HEARTBEAT_TIMEOUT_S, ConfigError, read_toml
 from common.runtime.health import PeerHealth
 from common.runtime.cli import RESTART_ENV, load, service_parser
+from common.wire.permissions import default_identity
 
 SERVICES = ("sim", "encoder", "controller", "trajectory", "planner", "logger")
 PER_SEGMENT = ("encoder", "controller")
@@ -517,7 +518,7 @@ def main(argv: list[str], prog: str = "clarkeflow up") -> int:
     connect = tuple(args.connect or ())
     planner_args = (("--seed", str(args.seed)) if args.seed is not None else ()) + \
         (("--moves", str(args.moves)) if args.moves is not None else ())
-    specs = [_with(s, connect, args.lockstep, args.mode, planner_args) for s in specs]
+    specs = [_with(s, connect, args.lockstep, args.mode, planner_args, settings.secure_dir) for s in specs]
     if args.check:  # one line per process, as a user would type it
         from services.cli import COMMANDS
         absent = sorted({s.service for s in specs if importlib.util.find_spec(COMMANDS[s.service][0]) is None})
@@ -554,9 +555,17 @@ def main(argv: list[str], prog: str = "clarkeflow up") -> int:
 
 
 def _with(spec: ProcessSpec, connect: tuple[str, ...], lockstep: bool, mode: str | None,
-          planner_args: tuple[str, ...] = ()) -> ProcessSpec:
-    """The spec with the launcher's own --connect/--mode/--lockstep (and --seed/--moves) passed on."""
+          planner_args: tuple[str, ...] = (), secure_dir: str | None = None) -> ProcessSpec:
+    """The spec with the launcher's own --connect/--mode/--lockstep (and --seed/--moves) passed on;
+    with ``secure_dir``, ``--secure DIR --identity <its identity>`` too."""
     args = spec.args + (("--lockstep",) if lockstep and spec.service == "sim" else ())
     args += planner_args if spec.service == "planner" else ()
     args += ("--mode", mode) if mode else ()
+    args += secure_args(spec, secure_dir) if secure_dir else ()
     return replace(spec, connect=spec.connect or connect, args=args)
+
+
+def secure_args(spec: ProcessSpec, secure_dir: str) -> tuple[str, ...]:
+    """``--secure DIR --identity NAME`` for ``spec``'s process (``controller-2``, ``external-0``, ...)."""
+    return ("--secure", secure_dir,
+            "--identity", default_identity(spec.service, spec.segment, "--external" in spec.args))

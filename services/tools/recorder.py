@@ -36,12 +36,15 @@ class Recorder:
     :data:`DRAIN_S` and only stores the raw payload (Status is decoded at once, for
     :meth:`latest_status`); everything else is classified and decoded on first access. This keeps
     the recorder's share of the CPU small, and the FIFO channels hold every sample meanwhile, so a
-    busy lockstep run (about 10^4 messages/s) is recorded whole.
+    busy lockstep run (about 10^4 messages/s) is recorded whole. With ``secure_dir`` it connects
+    over mutual TLS as ``identity`` (default ``observer``: read only).
     """
 
-    def __init__(self, endpoint: str, robot: str = "demo", mode: str = "client") -> None:
+    def __init__(self, endpoint: str, robot: str = "demo", mode: str = "client", secure_dir: str | None = None,
+                 identity: str = "observer") -> None:
         self.keys = Keys(robot)
-        self.session = zenoh.open(zenoh_config(BusSettings(mode=mode, connect=(endpoint,), robot=robot)))
+        self.session = zenoh.open(zenoh_config(BusSettings(mode=mode, connect=(endpoint,), robot=robot,
+                                                           secure_dir=secure_dir, identity=identity)))
         self._lock = threading.Lock()
         self._arrived: list[tuple[str, bytes]] = []  # not yet sorted by (kind, segment)
         self._raw: dict[tuple[str, int | None], list[tuple[str, bytes]]] = collections.defaultdict(list)
