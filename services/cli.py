@@ -17,6 +17,8 @@ import importlib
 import signal
 import sys
 
+from common.runtime.session import BusConnectError
+
 COMMANDS = {
     "router": ("services.router", "embedded Zenoh router (eclipse-zenoh in router mode)"),
     "sim": ("services.sim", "hardware-abstraction layer: simulated PT1 actuators with noise, owns the clock"),
@@ -71,7 +73,11 @@ def main(argv: list[str] | None = None) -> int:
 
 def _run(name: str, rest: list[str]) -> int:
     module = importlib.import_module(COMMANDS[name][0])
-    return int(module.main(rest, prog=f"clarkeflow {name}") or 0)
+    try:
+        return int(module.main(rest, prog=f"clarkeflow {name}") or 0)
+    except BusConnectError as e:
+        print(f"clarkeflow {name}: {e}", file=sys.stderr)
+        return 1
 
 
 if __name__ == "__main__":

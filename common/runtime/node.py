@@ -32,7 +32,7 @@ from common.runtime.health import HealthEvent, PeerHealth
 from common.runtime.inputs import Handler, Input, new_token
 from common.runtime.publisher import Latch, Publisher
 from common.runtime.scheduling import Scheduling, apply_scheduling
-from common.runtime.session import zenoh_config
+from common.runtime.session import open_session
 from common.wire import messages as msg
 from common.wire.config import BusSettings
 from common.wire.keys import Keys, service_id
@@ -132,7 +132,7 @@ class Node:
         self._mode_known = False
         if scheduling is not None and not scheduling.realtime_only:
             self._apply(scheduling)
-        self.session = zenoh.open(zenoh_config(settings))
+        self.session = open_session(settings)
         self._status_pub = Publisher(self, self.keys.status(service, segment), msg.Status,
                                      realtime=False, latched=False)
         self._error_pub = Publisher(self, self.keys.errors(service, segment), msg.Error,

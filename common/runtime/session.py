@@ -92,3 +92,27 @@ def secure_settings(settings: BusSettings) -> BusSettings:
                    connect=tuple(secure_endpoint(e) for e in settings.connect),
                    listen=tuple(secure_endpoint(e) for e in settings.listen) if router else (),
                    config_file=config_file, explicit=settings.explicit | {"mode"})
+
+
+class BusConnectError(RuntimeError):
+    """A session that could not be opened; the message says where it tried to go and as whom."""
+
+
+def open_session(settings: BusSettings) -> zenoh.Session:
+    """``zenoh.open(zenoh_config(settings))``, with a clear :class:`BusConnectError` when it fails.
+
+    A client (so every secure session) fails at once when no router accepts it: in secure mode
+    because the router is not there, or one of the two refused the other's certificate (a router
+    of another keystore, a certificate re-issued since).
+    """
+    conf = zenoh_config(settings)
+    try:
+        return zenoh.open(conf)
+    except zenoh.ZError as e:
+        where = ", ".join(json.loads(conf.get_json("connect/endpoints")) or ["(no endpoint)"])
+        if settings.secure_dir:
+            raise BusConnectError(
+                f"cannot connect to {where} as {settings.identity!r} (keystore {settings.secure_dir}): no router "
+                f"there, or the TLS handshake failed (is the router running with this keystore's router.json5, "
+                f"the same CA?)") from e
+        raise BusConnectError(f"cannot open a {settings.mode} session to {where}: {e}") from e

@@ -27,6 +27,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import os
 import signal
 import sys
 import threading
@@ -79,10 +80,35 @@ def source_message(source: str) -> bytes:
     return msgpack.packb({"v": SCHEMA_VERSION, "source": source}, use_bin_type=True)
 
 
-def session_config(endpoints: list[str]) -> zenoh.Config:
-    """A Zenoh client config for the router(s) at ``endpoints``, multicast scouting off."""
+def tls_files(secure_dir: str, identity: str) -> dict[str, str]:
+    """The keystore files of ``identity`` (``ca.pem``, ``<identity>.pem``, ``<identity>.key``), checked
+    to exist and be readable; raises SystemExit naming the file otherwise."""
+    files = {"root_ca_certificate": os.path.join(secure_dir, "ca.pem"),
+             "connect_certificate": os.path.join(secure_dir, f"{identity}.pem"),
+             "connect_private_key": os.path.join(secure_dir, f"{identity}.key")}
+    for path in files.values():
+        try:
+            with open(path, "rb"):
+                pass
+        except OSError as e:
+            raise SystemExit(f"clarkeflow inject: --secure {secure_dir}: identity {identity!r}: cannot read "
+                             f"{path} ({e.strerror})")
+    return {k: os.path.abspath(v) for k, v in files.items()}
+
+
+def session_config(endpoints: list[str], secure_dir: str | None = None, identity: str = "operator") -> zenoh.Config:
+    """A Zenoh client config for the router(s) at ``endpoints``, multicast scouting off.
+
+    With ``secure_dir`` (a keystore of ``clarkeflow secure init``) the client links over mutual
+    TLS with the certificate of ``identity``; ``tcp/`` endpoints become ``tls/``.
+    """
     conf = zenoh.Config()
     conf.insert_json5("mode", json.dumps("client"))
+    if secure_dir:
+        endpoints = ["tls/" + e[4:] if e.startswith("tcp/") else e for e in endpoints]
+        for key, path in tls_files(secure_dir, identity).items():
+            conf.insert_json5(f"transport/link/tls/{key}", json.dumps(path))
+        conf.insert_json5("transport/link/tls/enable_mtls", "true")
     conf.insert_json5("connect/endpoints", json.dumps(list(endpoints)))
     conf.insert_json5("scouting/multicast/enabled", "false")
     return conf
@@ -182,6 +208,10 @@ def parser(prog: str) -> argparse.ArgumentParser:
                    help=f"Zenoh router endpoint (repeatable; default from --config, else {DEFAULT_ENDPOINT})")
     p.add_argument("--robot", help=f"robot name, the <robot> of every key (default from --config, else {DEFAULT_ROBOT})")
     p.add_argument("--config", help="a clarkeflow config; only [robot] name and [zenoh] connect are read")
+    p.add_argument("--secure", metavar="DIR",
+                   help="secure mode: mutual TLS with a certificate of the keystore DIR (tcp/ endpoints become tls/)")
+    p.add_argument("--identity", default="operator", metavar="NAME",
+                   help="secure mode: the certificate to use (default operator)")
     return p
 
 
@@ -195,7 +225,11 @@ def main(argv: list[str], prog: str = "clarkeflow inject") -> int:
     robot = args.robot or cfg_robot or DEFAULT_ROBOT
     endpoints = args.connect or cfg_connect or [DEFAULT_ENDPOINT]
     segments = args.segment or [0]
-    with zenoh.open(session_config(endpoints)) as session:
+    try:
+        session = zenoh.open(session_config(endpoints, args.secure, args.identity))
+    except zenoh.ZError as e:
+        raise SystemExit(f"{prog}: cannot connect to {endpoints}: {e}")
+    with session:
         inj = Injector(session, robot, segments)
         for sig in (signal.SIGINT, signal.SIGTERM):
             signal.signal(sig, lambda *_: inj.stop.set())
