@@ -1,0 +1,244 @@
+"""Secure mode through a real router and real processes: mutual TLS and access control.
+
+The keystore is written by ``clarkeflow secure init`` (the real command) into a temporary directory.
+The attacks run during a lockstep run and are observed from an authorised subscriber (the
+``observer`` identity, which may read every key): none of their puts may arrive, the robot moves
+exactly as in a plain (insecure) run of the same seed, and the operator's source switch (a positive
+control) does arrive.
+
+Mutation check: ``CLARKEFLOW_SECURE_TEST_ACL=off`` starts the secure router on a copy of
+``router.json5`` with access control disabled (TLS unchanged); the attack test must then fail.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import os
+import re
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import zenoh
+from cryptography import x509
+from cryptography.hazmat.primitives import serialization
+
+from common.runtime.session import zenoh_config
+from common.runtime.tls import CA_FILE, CA_KEY_FILE, ROUTER_CONFIG_FILE, identity_files
+from common.wire import messages as msg
+from common.wire.config import BusSettings, load_config
+from common.wire.keys import Keys
+from services.tools.demo import free_port, run_demo, wait_port
+from services.tools.recorder import Recorder
+from services.tools.secure import issue, write_certificate, write_private
+from services.tools.summary import run_end
+from tests.integration.harness import DEMO_CONFIG, ROOT, STOP_TIMEOUT_S, Services, planner_done, router, wait_until
+
+ATTACK_SEQ = 900_000_000
+"""seq of every forged message (so an observer can tell them from the services' own)."""
+OPERATOR_SEQ = 4242
+ACL_OFF = os.environ.get("CLARKEFLOW_SECURE_TEST_ACL") == "off"
+
+
+@pytest.fixture(scope="module")
+def keystore(tmp_path_factory) -> Path:
+    """``clarkeflow secure init`` for the demo config, plus an ``intruder`` certificate signed by its CA."""
+    d = tmp_path_factory.mktemp("secure") / "keys"
+    r = subprocess.run([sys.executable, "-m", "services.cli", "secure", "init", str(d), "--config", str(DEMO_CONFIG)],
+                       cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr
+    ca_key = serialization.load_pem_private_key((d / CA_KEY_FILE).read_bytes(), password=None)
+    ca = x509.load_pem_x509_certificate((d / CA_FILE).read_bytes())
+    key, cert = issue(ca_key, ca, "intruder")
+    pem, key_path = identity_files(d, "intruder")
+    write_private(key_path, key)
+    write_certificate(pem, cert)
+    return d
+
+
+@contextlib.contextmanager
+def secure_router(keystore: Path, log_dir: Path):
+    """``clarkeflow router --secure DIR`` on a free loopback TLS port; yields the ``tls/`` endpoint."""
+    ep = f"tls/127.0.0.1:{free_port()}"
+    cmd = [sys.executable, "-m", "services.cli", "router", "--config", str(DEMO_CONFIG), "--listen", ep]
+    if ACL_OFF:
+        conf = json.loads(re.sub(r"^//.*$", "", (keystore / ROUTER_CONFIG_FILE).read_text(), flags=re.M))
+        conf["access_control"]["enabled"] = False
+        open_conf = log_dir / "router-acl-off.json5"
+        open_conf.write_text(json.dumps(conf))
+        cmd += ["--zenoh-config", str(open_conf)]
+    else:
+        cmd += ["--secure", str(keystore)]
+    log = open(log_dir / "router.log", "w")
+    p = subprocess.Popen(cmd, cwd=ROOT, stdin=subprocess.DEVNULL, stdout=log, stderr=subprocess.STDOUT)
+    log.close()
+    try:
+        assert wait_port(ep), (log_dir / "router.log").read_text()
+        yield ep
+    finally:
+        p.terminate()
+        try:
+            assert p.wait(STOP_TIMEOUT_S) == 0
+        except subprocess.TimeoutExpired:
+            p.kill()
+            p.wait()
+            raise
+
+
+def secure_session(endpoint: str, keystore: Path, identity: str) -> zenoh.Session:
+    return zenoh.open(zenoh_config(BusSettings(connect=(endpoint,), secure_dir=str(keystore), identity=identity)))
+
+
+def raw_client(endpoint: str, mode: str = "client", tls: dict | None = None) -> zenoh.Config:
+    conf = zenoh.Config()
+    conf.insert_json5("mode", json.dumps(mode))
+    conf.insert_json5("connect/endpoints", json.dumps([endpoint]))
+    conf.insert_json5("scouting/multicast/enabled", "false")
+    for key, value in (tls or {}).items():
+        conf.insert_json5(f"transport/link/tls/{key}", json.dumps(value))
+    return conf
+
+
+class SecureServices(Services):
+    """:class:`Services` whose processes run with ``--secure DIR`` (identity from service and segment)."""
+
+    def __init__(self, endpoint: str, log_dir: Path, keystore: Path) -> None:
+        super().__init__(endpoint, log_dir)
+        self.keystore = keystore
+
+    def start(self, service: str, *args: str, segment: int | None = None, config: Path | None = None):
+        return super().start(service, *args, "--secure", str(self.keystore), segment=segment, config=config)
+
+
+def run_chain(services: Services, rec: Recorder, during=None) -> dict:
+    """A lockstep move (seed 1) through sim, encoders, controllers, trajectory and planner; calls
+    ``during()`` once the clock runs; returns joints/measured per segment by tick, up to the run's end."""
+    services.start_system(lockstep=True, planner_args=("--seed", "1", "--moves", "1"))
+    if during is not None:
+        wait_until(lambda: (c := rec.latest("clock")) is not None and c.t >= 0.3, 120, what="the clock running")
+        during()
+    wait_until(lambda: planner_done(rec), 180, what="planner done")
+    config = load_config(DEMO_CONFIG)
+    end = run_end(rec, config) + 1e-9
+    motion = {k: {m.seq: m.q for m in rec.get("joints/measured", k) if m.t <= end} for k in range(config.K)}
+    codes = services.stop_all()
+    assert all(c == 0 for c in codes.values()), codes
+    return motion
+
+
+def test_secure_router_refuses_plain_and_certificate_less_clients(keystore, tmp_path):
+    """Plain TCP to the TLS port and a TLS client without a certificate get no session."""
+    with secure_router(keystore, tmp_path) as ep:
+        with pytest.raises(zenoh.ZError):
+            zenoh.open(raw_client("tcp/" + ep.split("/", 1)[1]))
+        with pytest.raises(zenoh.ZError):
+            zenoh.open(raw_client(ep, tls={"root_ca_certificate": str(keystore / CA_FILE)}))
+        with pytest.raises(zenoh.ZError):  # client certificate offered, but not signed by the router's CA
+            other = tmp_path / "other"
+            subprocess.run([sys.executable, "-m", "services.cli", "secure", "init", str(other)], cwd=ROOT,
+                           check=True, capture_output=True, timeout=120)
+            zenoh.open(zenoh_config(BusSettings(connect=(ep,), secure_dir=str(other), identity="operator")))
+
+
+def test_attacks_during_a_run_reach_nobody_and_the_robot_moves_as_in_a_plain_run(keystore, tmp_path):
+    keys = Keys("demo")
+    plain_dir = tmp_path / "plain"
+    plain_dir.mkdir()
+    with router(plain_dir) as ep, Recorder(ep) as rec:
+        reference = run_chain(Services(ep, plain_dir), rec)
+
+    secure_dir = tmp_path / "secure"
+    secure_dir.mkdir()
+    report: dict[str, object] = {}
+    with secure_router(keystore, secure_dir) as ep, \
+            Recorder(ep, secure_dir=str(keystore), identity="observer") as rec:
+        services = SecureServices(ep, secure_dir, keystore)
+
+        def forged_command() -> bytes:
+            clock = rec.latest("clock")
+            return msg.encode(msg.Joints(seq=clock.seq + 1 if clock else ATTACK_SEQ, t=0.0,
+                                         stamp_ns=msg.now_ns(), q=(0.02, -0.02, 0.02, -0.02, 0.02)))
+
+        def forged_source(i: int) -> bytes:
+            return msg.encode(msg.Source(seq=ATTACK_SEQ + i, t=0.0, stamp_ns=msg.now_ns(), source="external"))
+
+        def attack() -> None:
+            # 1. a certificate of the project's CA whose common name has no rights
+            # 2. controller-1's certificate writing segment 0's joint command (and its own source)
+            # 3. plain TCP to the TLS port in peer mode (opens, but links to nobody)
+            attackers = {"intruder": secure_session(ep, keystore, "intruder"),
+                         "controller-1": secure_session(ep, keystore, "controller-1"),
+                         "plain-peer": zenoh.open(raw_client("tcp/" + ep.split("/", 1)[1], mode="peer"))}
+            operator = secure_session(ep, keystore, "operator")
+            try:
+                for i in range(20):
+                    for s in attackers.values():
+                        for k in range(4):
+                            s.put(keys.joints_command(k), forged_command())
+                            s.put(keys.source(k), forged_source(i))
+                    time.sleep(0.05)
+                report["alive_during_attack"] = sorted(
+                    str(r.ok.key_expr) for r in attackers["controller-1"].liveliness().get(keys.alive(), timeout=2)
+                    if r.ok is not None)
+                # positive control: the operator may select the source (no-op: trajectory stays selected)
+                for k in range(4):
+                    operator.put(keys.source(k), msg.encode(msg.Source(seq=OPERATOR_SEQ, t=0.0, stamp_ns=msg.now_ns(),
+                                                                       source="trajectory")))
+            finally:
+                for s in list(attackers.values()) + [operator]:
+                    s.close()
+
+        motion = run_chain(services, rec, during=attack)
+        sources = {k: [m.seq for m in rec.get("source", k)] for k in range(4)}
+        commands = {k: [m for m in rec.get("joints/command", k)] for k in range(4)}
+        statuses = {name: rec.latest_status(name, seg) for name, seg in
+                    [("sim", None), ("trajectory", None), ("planner", None)]
+                    + [(s, k) for s in ("controller", "encoder") for k in range(4)]}
+        sim_status = statuses["sim"]
+
+    forged = {k: [s for s in seqs if s >= ATTACK_SEQ] for k, seqs in sources.items()}
+    assert not any(forged.values()), f"forged source messages arrived: {forged}"
+    bad = {k: [m.seq for m in ms if m.q == (0.02, -0.02, 0.02, -0.02, 0.02)] for k, ms in commands.items()}
+    assert not any(bad.values()), f"forged joint commands arrived: {bad}"
+    assert sim_status is not None and sim_status.detail.get("rejected", 0) == 0, sim_status
+    assert all(OPERATOR_SEQ in seqs for seqs in sources.values()), f"the operator's switch did not arrive: {sources}"
+    # liveliness and Status keep working for the authorised identities (seen by the observer and controller-1)
+    assert all(st is not None and st.state in ("running", "done", "stopped") for st in statuses.values()), statuses
+    assert {f"clarke/demo/@alive/{n}" for n in ("sim", "controller/0", "encoder/0")} <= set(report["alive_during_attack"])
+    # the robot's motion is exactly that of the plain run (lockstep, same seed)
+    for k in range(4):
+        common = sorted(set(reference[k]) & set(motion[k]))
+        assert len(common) > 300 and len(common) >= 0.99 * len(reference[k]), (k, len(common), len(reference[k]))
+        np.testing.assert_array_equal(np.array([motion[k][s] for s in common]),
+                                      np.array([reference[k][s] for s in common]), err_msg=f"segment {k}")
+
+
+def test_demo_secure_lockstep(keystore, tmp_path):
+    summary = run_demo(str(DEMO_CONFIG), tmp_path / "out", lockstep=True, seed=4, moves=1,
+                       launch_path=str(ROOT / "deploy" / "launch.toml"), quiet=True, secure_dir=str(keystore))
+    assert summary["secure"] and summary["endpoint"].startswith("tls/")
+    assert summary["ok"], json.dumps(summary["checks"])
+    assert summary["missed_deadlines"] == 0
+
+
+@pytest.mark.slow
+def test_demo_secure_realtime(keystore, tmp_path):
+    summary = run_demo(str(DEMO_CONFIG), tmp_path / "out", lockstep=False, seed=4, moves=1,
+                       launch_path=str(ROOT / "deploy" / "launch.toml"), quiet=True, secure_dir=str(keystore))
+    assert summary["ok"], json.dumps(summary["checks"])
+
+
+def test_a_router_of_another_keystore_is_a_clear_error(keystore, tmp_path):
+    other = tmp_path / "other"
+    subprocess.run([sys.executable, "-m", "services.cli", "secure", "init", str(other)], cwd=ROOT, check=True,
+                   capture_output=True, timeout=120)
+    with secure_router(keystore, tmp_path) as ep:
+        r = subprocess.run([sys.executable, "-m", "services.cli", "sim", "--secure", str(other), "--connect", ep],
+                           cwd=ROOT, capture_output=True, text=True, timeout=60)
+    assert r.returncode == 1
+    assert "cannot connect to" in r.stderr and "'sim'" in r.stderr and "TLS handshake failed" in r.stderr, r.stderr
+    assert "Traceback" not in r.stderr
