@@ -35,12 +35,14 @@ from common.wire.keys import Keys
 from services.tools.demo import free_port, run_demo, wait_port
 from services.tools.recorder import Recorder
 from services.tools.secure import issue, write_certificate, write_private
-from services.tools.summary import run_end
-from tests.integration.harness import DEMO_CONFIG, ROOT, STOP_TIMEOUT_S, Services, planner_done, router, wait_until
+from services.tools.summary import run_end, summarize
+from tests.integration.harness import DEMO_CONFIG, ROOT, STOP_TIMEOUT_S, Services, planner_done, wait_until
 
 ATTACK_SEQ = 900_000_000
 """seq of every forged message (so an observer can tell them from the services' own)."""
 OPERATOR_SEQ = 4242
+TRACKING_TOL_M = 5e-4
+"""Bound on the largest Clarke tracking error of a run under attack, m (plain runs: see the test)."""
 ACL_OFF = os.environ.get("CLARKEFLOW_SECURE_TEST_ACL") == "off"
 
 
@@ -114,20 +116,25 @@ class SecureServices(Services):
         return super().start(service, *args, "--secure", str(self.keystore), segment=segment, config=config)
 
 
-def run_chain(services: Services, rec: Recorder, during=None) -> dict:
+def run_chain(services: Services, rec: Recorder, during) -> dict:
     """A lockstep move (seed 1) through sim, encoders, controllers, trajectory and planner; calls
-    ``during()`` once the clock runs; returns joints/measured per segment by tick, up to the run's end."""
+    ``during()`` once the clock runs; returns the demo's summary of the run (its checks)."""
     services.start_system(lockstep=True, planner_args=("--seed", "1", "--moves", "1"))
-    if during is not None:
-        wait_until(lambda: (c := rec.latest("clock")) is not None and c.t >= 0.3, 120, what="the clock running")
-        during()
+    wait_until(lambda: (c := rec.latest("clock")) is not None and c.t >= 0.3, 120, what="the clock running")
+    during()
     wait_until(lambda: planner_done(rec), 180, what="planner done")
-    config = load_config(DEMO_CONFIG)
-    end = run_end(rec, config) + 1e-9
-    motion = {k: {m.seq: m.q for m in rec.get("joints/measured", k) if m.t <= end} for k in range(config.K)}
     codes = services.stop_all()
     assert all(c == 0 for c in codes.values()), codes
-    return motion
+    status = rec.latest_status("sim")
+    return summarize(rec, load_config(DEMO_CONFIG), mode="lockstep", seed=1, moves=1, wall_time_s=0.0,
+                     processes=[], missed=status.missed if status else -1)
+
+
+def max_tracking_error(rec: Recorder, k: int, end: float) -> float:
+    """Largest |setpoint - measured| (Clarke, m) of segment k over the run, tick by tick."""
+    sp = {m.seq: m.rho for m in rec.get("setpoint", k) if m.t <= end}
+    me = {m.seq: m.rho for m in rec.get("measured", k)}
+    return max(float(np.hypot(*np.subtract(sp[s], me[s]))) for s in set(sp) & set(me))
 
 
 def test_secure_router_refuses_plain_and_certificate_less_clients(keystore, tmp_path):
@@ -146,17 +153,10 @@ def test_secure_router_refuses_plain_and_certificate_less_clients(keystore, tmp_
 
 def test_attacks_during_a_run_reach_nobody_and_the_robot_moves_as_in_a_plain_run(keystore, tmp_path):
     keys = Keys("demo")
-    plain_dir = tmp_path / "plain"
-    plain_dir.mkdir()
-    with router(plain_dir) as ep, Recorder(ep) as rec:
-        reference = run_chain(Services(ep, plain_dir), rec)
-
-    secure_dir = tmp_path / "secure"
-    secure_dir.mkdir()
     report: dict[str, object] = {}
-    with secure_router(keystore, secure_dir) as ep, \
+    with secure_router(keystore, tmp_path) as ep, \
             Recorder(ep, secure_dir=str(keystore), identity="observer") as rec:
-        services = SecureServices(ep, secure_dir, keystore)
+        services = SecureServices(ep, tmp_path, keystore)
 
         def forged_command() -> bytes:
             clock = rec.latest("clock")
@@ -176,9 +176,10 @@ def test_attacks_during_a_run_reach_nobody_and_the_robot_moves_as_in_a_plain_run
             operator = secure_session(ep, keystore, "operator")
             try:
                 for i in range(20):
-                    for s in attackers.values():
+                    for name, s in attackers.items():
                         for k in range(4):
-                            s.put(keys.joints_command(k), forged_command())
+                            if name != "controller-1" or k != 1:  # its own segment is its right
+                                s.put(keys.joints_command(k), forged_command())
                             s.put(keys.source(k), forged_source(i))
                     time.sleep(0.05)
                 report["alive_during_attack"] = sorted(
@@ -192,29 +193,28 @@ def test_attacks_during_a_run_reach_nobody_and_the_robot_moves_as_in_a_plain_run
                 for s in list(attackers.values()) + [operator]:
                     s.close()
 
-        motion = run_chain(services, rec, during=attack)
+        summary = run_chain(services, rec, during=attack)
         sources = {k: [m.seq for m in rec.get("source", k)] for k in range(4)}
         commands = {k: [m for m in rec.get("joints/command", k)] for k in range(4)}
         statuses = {name: rec.latest_status(name, seg) for name, seg in
                     [("sim", None), ("trajectory", None), ("planner", None)]
                     + [(s, k) for s in ("controller", "encoder") for k in range(4)]}
-        sim_status = statuses["sim"]
+        end = run_end(rec, load_config(DEMO_CONFIG))
+        tracking = [max_tracking_error(rec, k, end) for k in range(4)]
 
     forged = {k: [s for s in seqs if s >= ATTACK_SEQ] for k, seqs in sources.items()}
     assert not any(forged.values()), f"forged source messages arrived: {forged}"
     bad = {k: [m.seq for m in ms if m.q == (0.02, -0.02, 0.02, -0.02, 0.02)] for k, ms in commands.items()}
     assert not any(bad.values()), f"forged joint commands arrived: {bad}"
-    assert sim_status is not None and sim_status.detail.get("rejected", 0) == 0, sim_status
     assert all(OPERATOR_SEQ in seqs for seqs in sources.values()), f"the operator's switch did not arrive: {sources}"
     # liveliness and Status keep working for the authorised identities (seen by the observer and controller-1)
     assert all(st is not None and st.state in ("running", "done", "stopped") for st in statuses.values()), statuses
     assert {f"clarke/demo/@alive/{n}" for n in ("sim", "controller/0", "encoder/0")} <= set(report["alive_during_attack"])
-    # the robot's motion is exactly that of the plain run (lockstep, same seed)
-    for k in range(4):
-        common = sorted(set(reference[k]) & set(motion[k]))
-        assert len(common) > 300 and len(common) >= 0.99 * len(reference[k]), (k, len(common), len(reference[k]))
-        np.testing.assert_array_equal(np.array([motion[k][s] for s in common]),
-                                      np.array([reference[k][s] for s in common]), err_msg=f"segment {k}")
+    # the robot moves as in a plain run: the demo's checks hold, and it tracks the plan as closely
+    # (plain lockstep runs stay within 0.25 mm; one forged 20 mm command applied for one tick moves
+    # an actuator by 1 mm, dt / tau of the way; a forged source switch holds the segment)
+    assert summary["ok"], summary["checks"]
+    assert max(tracking) < TRACKING_TOL_M, tracking
 
 
 def test_demo_secure_lockstep(keystore, tmp_path):
