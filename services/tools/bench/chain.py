@@ -124,22 +124,25 @@ class ChainRun:
 def run_chain(config_path: Path, log_dir: Path, *, lockstep: bool, max_ticks: int,
               run_timeout_s: float, on_start: Callable[[dict[str, int]], None] | None = None,
               idle_s: float = 0.0, env: dict[str, str] | None = None,
-              service_module: str = "services.cli") -> ChainRun:
+              service_module: str = "services.cli", secure_dir: Path | None = None,
+              service_args: tuple[str, ...] = ()) -> ChainRun:
     """Run the chain on ``config_path`` for ``max_ticks`` ticks; see the module docstring.
 
     ``on_start(pids)`` is called when tick 0 is out (the profiler attaches there). With
     ``idle_s`` > 0 the CPU of the services is also measured for that long before the sim starts
     (no ticks: heartbeats, health watching and the router only), in ``idle_cpu_percent``.
     ``env`` and ``service_module`` start the services differently (services.tools.bench.experiment).
+    ``secure_dir`` runs everything in secure mode with that keystore (router included);
+    ``service_args`` go to every service and the sim (e.g. ``("--mode", "client")``).
     """
     config = load_config(config_path)
     K = config.K
     probe = log_dir / "probe.json"
     for stale in (probe, Path(f"{probe}.started"), Path(f"{probe}.tmp")):
         stale.unlink(missing_ok=True)  # a reused log dir must not satisfy the waits below
-    with System(log_dir, config_path) as system:
-        start = lambda service, *a, **kw: system.start_service(service, *a, module=service_module,  # noqa: E731
-                                                                env=env, **kw)
+    with System(log_dir, config_path, secure_dir=secure_dir) as system:
+        start = lambda service, *a, **kw: system.start_service(service, *a, *service_args,  # noqa: E731
+                                                                module=service_module, env=env, **kw)
         for k in range(K):
             start("encoder", segment=k)
             start("controller", segment=k)
@@ -155,7 +158,8 @@ def run_chain(config_path: Path, log_dir: Path, *, lockstep: bool, max_ticks: in
             time.sleep(idle_s)
             idle = meter.stop()
         sim_args = ["--probe-out", str(probe), "--", "--config", str(config_path), "--connect", system.endpoint,
-                    "--max-ticks", str(max_ticks)] + (["--lockstep"] if lockstep else [])
+                    "--max-ticks", str(max_ticks)] + (["--lockstep"] if lockstep else []) \
+            + system.secure_args("sim") + list(service_args)
         system.start_module("sim", "services.tools.bench.sim_probe", *sim_args, env=env)
         if not wait_file(Path(f"{probe}.started"), START_TIMEOUT_S, system):
             raise RuntimeError(f"the sim published no tick: {system.tail('sim')}")

@@ -11,6 +11,8 @@ Runs the suite of :mod:`services.tools.bench` (it ships with the package):
     soak       ``clarkeflow up --moves 0`` for ``--minutes`` M: RSS slope per process, recording
                bytes per minute, missed deadlines per minute (only with ``--only soak``, or
                15 s with ``--quick``)
+    secure     the cost of secure mode: realtime latency, missed deadlines, CPU and lockstep ticks/s
+               of plain (peers), client (through the router) and secure (mutual TLS + access control)
 
 and writes ``DIR/bench.json`` (format: README "Benchmarks"), ``DIR/bench.png`` (scaling curves) and
 prints a table. ``--quick`` is the same report from tiny counts (seconds; for CI's smoke test).
@@ -30,9 +32,9 @@ import traceback
 from pathlib import Path
 from typing import Any, Callable
 
-from services.tools.bench import lockstep, math_core, messages, realtime, soak, system, transport
+from services.tools.bench import lockstep, math_core, messages, realtime, secure, soak, system, transport
 
-SECTIONS = ("math", "messages", "transport", "realtime", "lockstep", "soak")
+SECTIONS = ("math", "messages", "transport", "realtime", "lockstep", "secure", "soak")
 ON_REQUEST = ("soak",)
 """Sections a full run leaves out unless ``--only`` names them (the soak runs for an hour)."""
 
@@ -167,6 +169,15 @@ def table(report: dict) -> str:
         lines.append("  process          RSS MiB start -> end   slope MiB/h")
         for name, v in sk["rss_mib"].items():
             lines.append(f"  {name:<16} {_fmt(v['start']):>9} -> {_fmt(v['end']):<8} {_fmt(v['slope_mib_per_h']):>10}")
+    sec = report.get("secure")
+    if isinstance(sec, list):
+        lines.append("\nsecure     variant  missed  latency ms p50 / p99 / max  (x plain)   CPU %   lockstep t/s (x plain)")
+        for r in sec:
+            lat, vs = r["latency_ms"], r["vs_plain"]
+            lines.append(f"  {r['variant']:>16} {r['missed']:>7}  {_fmt(lat['p50']):>8} / {_fmt(lat['p99'])} / "
+                         f"{_fmt(lat['max'])}  ({_fmt(vs['latency_p50'])} / {_fmt(vs['latency_p99'])})   "
+                         f"{_fmt(r['cpu_percent_total'])}   {_fmt(r['lockstep_ticks_per_s'])} "
+                         f"({_fmt(vs['lockstep_ticks_per_s'])})")
     tg = report.get("targets") or []
     if tg:
         lines.append("\ntargets")
@@ -282,6 +293,8 @@ def run_bench(quick: bool, only: list[str], out: Path, log_dir: Path | None = No
             report["messages"] = section("messages", lambda: messages.run(quick))
         elif name == "transport":
             report["transport"] = section("transport", lambda: transport.run(quick, logs("transport")))
+        elif name == "secure":
+            report["secure"] = section("secure", lambda: secure.run(quick, log_dir=logs("secure")))
         elif name in ("realtime", "lockstep"):
             if rtt_peer is None:
                 tr = report.get("transport")

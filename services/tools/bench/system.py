@@ -17,6 +17,8 @@ import time
 from pathlib import Path
 from typing import Any, Iterable, Sequence
 
+from common.wire.permissions import default_identity
+
 ROOT = Path(__file__).resolve().parents[3]
 DEMO_CONFIG = ROOT / "deploy" / "demo.toml"
 CLK_TCK = os.sysconf("SC_CLK_TCK")
@@ -218,18 +220,25 @@ class System:
     log file in ``log_dir``; all are stopped when the context exits.
     """
 
-    def __init__(self, log_dir: Path, config: Path = DEMO_CONFIG, router: bool = True) -> None:
+    def __init__(self, log_dir: Path, config: Path = DEMO_CONFIG, router: bool = True,
+                 secure_dir: Path | None = None) -> None:
         self.log_dir = Path(log_dir)
         self.log_dir.mkdir(parents=True, exist_ok=True)
         self.config = Path(config)
-        self.endpoint = f"tcp/127.0.0.1:{free_port()}"
+        self.secure_dir = secure_dir
+        self.endpoint = f"{'tls' if secure_dir else 'tcp'}/127.0.0.1:{free_port()}"
         self.procs: dict[str, subprocess.Popen] = {}
         self._router = router
+
+    def secure_args(self, identity: str) -> list[str]:
+        """``--secure DIR --identity NAME`` in secure mode (``secure_dir``), else nothing."""
+        return ["--secure", str(self.secure_dir), "--identity", identity] if self.secure_dir else []
 
     def __enter__(self) -> "System":
         if self._router:
             self.start_module("router", "services.cli", "router", "--config", str(self.config),
-                              "--listen", self.endpoint)
+                              "--listen", self.endpoint,
+                              *(["--secure", str(self.secure_dir)] if self.secure_dir else []))
             from services.tools.demo import wait_port
             if not wait_port(self.endpoint, timeout=30.0):
                 self.stop_all()
@@ -258,6 +267,7 @@ class System:
                                                               "--connect", self.endpoint]
         if segment is not None:
             cmd += ["--segment", str(segment)]
+        cmd += self.secure_args(default_identity(service, segment, "--external" in args))
         name = service if segment is None else f"{service}/{segment}"
         return self.start_module(name, module, *cmd, *args, env=env)
 
@@ -285,7 +295,8 @@ class System:
         from common.runtime.session import zenoh_config
         from common.wire.config import BusSettings
         from common.wire.keys import Keys
-        session = zenoh.open(zenoh_config(BusSettings(mode="client", connect=(self.endpoint,))))
+        session = zenoh.open(zenoh_config(BusSettings(mode="client", connect=(self.endpoint,), identity="observer",
+                                                      secure_dir=str(self.secure_dir) if self.secure_dir else None)))
         try:
             deadline = time.monotonic() + timeout
             missing = set(names)
