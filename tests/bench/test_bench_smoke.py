@@ -38,7 +38,7 @@ def percentiles(d, keys=("p50", "p99")) -> list[str]:
 def contract_problems(report: dict) -> list[str]:
     """Every way ``report`` misses the contract of out/bench.json (empty = well-formed)."""
     bad: list[str] = []
-    for section in ("machine", "math", "transport", "realtime", "lockstep", "messages"):
+    for section in ("machine", "math", "transport", "realtime", "lockstep", "messages", "secure"):
         if section not in report:
             bad.append(f"missing section {section!r}")
         elif isinstance(report[section], dict) and "error" in report[section]:
@@ -102,6 +102,19 @@ def contract_problems(report: dict) -> list[str]:
                 if not number(rec.get(k))]
         if not number(sk.get("missed_per_min")) or sk.get("up_exit") != 0:
             bad.append(f"soak: missed_per_min = {sk.get('missed_per_min')!r}, up_exit = {sk.get('up_exit')!r}")
+    sec = report["secure"]
+    if not isinstance(sec, list) or [r.get("variant") for r in sec] != ["plain", "client", "secure"]:
+        bad.append(f"secure: expected rows plain, client, secure, got {sec!r:.200}")
+    else:
+        for r in sec:
+            where = f"secure[{r['variant']}]"
+            if not isinstance(r.get("missed"), int) or r["missed"] < 0:
+                bad.append(f"{where}.missed = {r.get('missed')!r}")
+            bad += [f"{where}.latency_ms.{p}" for p in percentiles(r.get("latency_ms"), ("p50", "p99", "max"))]
+            bad += [f"{where}.{k} = {r.get(k)!r}" for k in ("lockstep_ticks_per_s", "cpu_percent_total")
+                    if not number(r.get(k))]
+            if not isinstance(r.get("vs_plain"), dict) or not number(r["vs_plain"].get("latency_p99")):
+                bad.append(f"{where}.vs_plain = {r.get('vs_plain')!r}")
     msgs = report["messages"]
     for name in MESSAGE_TYPES:
         entry = msgs.get(name) if isinstance(msgs, dict) else None
