@@ -242,3 +242,44 @@ def test_a_router_of_another_keystore_is_a_clear_error(keystore, tmp_path):
     assert r.returncode == 1
     assert "cannot connect to" in r.stderr and "'sim'" in r.stderr and "TLS handshake failed" in r.stderr, r.stderr
     assert "Traceback" not in r.stderr
+
+
+def test_secure_two_hosts_routers_linked_over_tls(keystore, tmp_path):
+    """``deploy/secure-two-hosts.md`` on loopback: two routers on the keystore's router.json5, the
+    control side's linked to the robot side's over TLS with the router certificate (DNS name
+    ``localhost`` checked against its subjectAltName), services split as in deploy/two-hosts.toml."""
+    a, b = f"tls/127.0.0.1:{free_port()}", f"tls/127.0.0.1:{free_port()}"
+    link = "tls/localhost:" + a.rsplit(":", 1)[1]
+    routers = []
+    for listen, connect, name in ((a, None, "robot"), (b, link, "control")):
+        cmd = [sys.executable, "-m", "services.cli", "router", "--secure", str(keystore), "--listen", listen]
+        cmd += ["--connect", connect] if connect else []
+        with open(tmp_path / f"router-{name}.log", "w") as log:
+            routers.append(subprocess.Popen(cmd, cwd=ROOT, stdin=subprocess.DEVNULL, stdout=log,
+                                            stderr=subprocess.STDOUT))
+        assert wait_port(listen), (tmp_path / f"router-{name}.log").read_text()
+    from services.tools.launcher import load_launch
+    specs = load_launch(ROOT / "deploy" / "two-hosts.toml", 4)
+    host_endpoint = {"robot": a, "control": b}
+    procs: dict[str, SecureServices] = {}
+    try:
+        with Recorder(b, secure_dir=str(keystore), identity="observer") as rec:  # the control side
+            for spec in specs:
+                if spec.service == "logger":
+                    continue
+                s = procs.setdefault(spec.host, SecureServices(host_endpoint[spec.host], tmp_path, keystore))
+                s.start(spec.service, *(("--lockstep",) if spec.service == "sim" else ()), segment=spec.segment)
+            wait_until(lambda: planner_done(rec), 180, what="planner done across two secure routers")
+            plan = rec.get("plan")[-1]
+            for k in range(4):
+                np.testing.assert_allclose(rec.get("setpoint", k)[-1].rho, plan.segments[k].goal, atol=1e-12)
+                assert rec.get("joints/measured", k), "robot-side data reached the control side"
+            assert not rec.invalid
+    finally:
+        codes = {}
+        for s in procs.values():
+            codes.update(s.stop_all())
+        for r in routers:
+            r.terminate()
+            r.wait(STOP_TIMEOUT_S)
+    assert all(c == 0 for c in codes.values()), codes
