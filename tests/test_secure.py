@@ -300,3 +300,21 @@ def test_secure_router_refuses_a_config_without_access_control(keystore, tmp_pat
     r = subprocess.run([sys.executable, "-m", "services.cli", "router", "--secure", str(keystore), "--zenoh-config",
                         str(f), "--listen", "tcp/127.0.0.1:1"], cwd=ROOT, capture_output=True, text=True, timeout=60)
     assert r.returncode == 2 and "default-deny access control" in r.stderr, r.stderr
+
+
+def test_router_hosts_add_what_config_and_launch_descriptor_connect_to():
+    from services.tools.secure import router_hosts
+    assert router_hosts(["robot.lab"], CONFIG, ["tcp/10.0.0.7:7447", "tls/[::1]:7447", "tcp/0.0.0.0:7447"]) == \
+        ["robot.lab", "127.0.0.1", "10.0.0.7", "::1"]
+
+
+def test_secure_init_command_writes_and_then_refuses_to_overwrite(tmp_path):
+    d = tmp_path / "keys"
+    cmd = [sys.executable, "-m", "services.cli", "secure", "init", str(d), "--launch",
+           str(ROOT / "deploy" / "two-hosts.toml"), "--hosts", "robot.lab,10.1.2.3"]
+    first = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=60)
+    assert first.returncode == 0, first.stderr
+    assert "router subjectAltName: robot.lab, 10.1.2.3, 127.0.0.1" in first.stderr
+    assert stat.S_IMODE(d.stat().st_mode) == 0o700
+    again = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=60)
+    assert again.returncode == 2 and "pass --force" in again.stderr

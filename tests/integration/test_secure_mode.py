@@ -283,3 +283,17 @@ def test_secure_two_hosts_routers_linked_over_tls(keystore, tmp_path):
             r.terminate()
             r.wait(STOP_TIMEOUT_S)
     assert all(c == 0 for c in codes.values()), codes
+
+
+@pytest.mark.parametrize("identity, arrives", [("operator", True), ("observer", False)])
+def test_inject_secure_streams_only_as_an_identity_that_may(keystore, tmp_path, identity, arrives):
+    """``clarkeflow inject --secure DIR`` (zenoh, msgpack and the standard library only) connects over
+    mutual TLS; its joint stream reaches subscribers as the operator and nobody as the observer."""
+    with secure_router(keystore, tmp_path) as ep, Recorder(ep, secure_dir=str(keystore), identity="observer") as rec:
+        r = subprocess.run([sys.executable, "-m", "services.cli", "inject", "--connect", ep, "--secure", str(keystore),
+                            "--identity", identity, "--segment", "0", "--seconds", "1", "--wait-s", "0"],
+                           cwd=ROOT, capture_output=True, text=True, timeout=60)
+        assert r.returncode == 0, r.stderr
+        rec.wait_quiet(0.3, timeout=5.0)
+        got = rec.get("joints/external", 0)
+    assert (len(got) > 10) if arrives else (got == []), (identity, len(got))
