@@ -17,7 +17,7 @@ from cryptography.hazmat.primitives import serialization
 
 from common.runtime.session import secure_settings, zenoh_config
 from common.runtime.tls import (CA_FILE, CA_KEY_FILE, ROUTER_CONFIG_FILE, SecureConfigError, check_identity,
-                                identity_files, secure_endpoint)
+                                check_keystore, identity_files, secure_endpoint)
 from common.wire.config import BusSettings, load_config
 from common.wire.keys import Keys
 from common.wire.permissions import (KEY_RULES, ROUTER_IDENTITY, access_control, default_identity, grant,
@@ -318,3 +318,15 @@ def test_secure_init_command_writes_and_then_refuses_to_overwrite(tmp_path):
     assert stat.S_IMODE(d.stat().st_mode) == 0o700
     again = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=60)
     assert again.returncode == 2 and "pass --force" in again.stderr
+
+
+def test_a_keystore_for_another_robot_or_fewer_segments_is_refused(keystore):
+    check_keystore(keystore, "demo", CONFIG.K)
+    check_keystore(keystore, "demo", CONFIG.K - 1)
+    with pytest.raises(SecureConfigError, match=r"written for robot 'demo' with 4 segments, the config has robot 'arm' with 4"):
+        check_keystore(keystore, "arm", CONFIG.K)
+    with pytest.raises(SecureConfigError, match="with 4 segments, the config has robot 'demo' with 6"):
+        check_keystore(keystore, "demo", 6)
+    r = subprocess.run([sys.executable, "-m", "services.cli", "sim", "--robot", "arm", "--secure", str(keystore)],
+                       cwd=ROOT, capture_output=True, text=True, timeout=60)
+    assert r.returncode == 2 and "would deny this robot's keys" in r.stderr, r.stderr

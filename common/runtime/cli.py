@@ -7,7 +7,7 @@ import os
 from dataclasses import replace
 
 from common.runtime.session import secure_settings
-from common.runtime.tls import SecureConfigError, check_identity
+from common.runtime.tls import SecureConfigError, check_identity, check_keystore
 
 from common.wire.config import DEFAULT_ENDPOINT, BusSettings, Config, ConfigError, default_config_path, load_config
 from common.wire.keys import DEFAULT_ROBOT
@@ -85,6 +85,7 @@ def load(parser: argparse.ArgumentParser, argv: list[str]) -> tuple[argparse.Nam
         try:  # every error Zenoh would report late or vaguely, now and by name
             secure_settings(settings)
             check_identity(settings.secure_dir, settings.identity)
+            check_keystore(settings.secure_dir, config.robot, config.K)
         except SecureConfigError as e:
             parser.exit(2, f"{parser.prog}: {e}\n")
     return args, config, settings

@@ -15,6 +15,7 @@ common name that is not the identity. No Zenoh here.
 from __future__ import annotations
 
 import datetime as dt
+import json
 from pathlib import Path
 
 from cryptography import x509
@@ -26,6 +27,8 @@ CA_FILE = "ca.pem"
 CA_KEY_FILE = "ca.key"
 ROUTER_CONFIG_FILE = "router.json5"
 PERMISSIONS_FILE = "permissions.md"
+KEYSTORE_FILE = "keystore.json"
+"""What the keystore's access control was generated for: ``{"robot": name, "segments": K}``."""
 TLS = "transport/link/tls"
 
 
@@ -136,3 +139,22 @@ def secure_endpoint(endpoint: str) -> str:
         return f"tls/{rest}"
     raise SecureConfigError(f"endpoint {endpoint!r}: secure mode links over tls/ (or tcp/, turned into tls/) only")
 
+
+
+def check_keystore(directory: str | Path, robot: str, K: int) -> None:
+    """Check that the keystore's access control covers robot ``robot`` with ``K`` segments.
+
+    The router's rules name the robot's keys and every segment's identities; a config with another
+    robot name or more segments would find its messages silently denied. Raises
+    :class:`SecureConfigError` saying what the keystore was written for.
+    """
+    path = Path(directory) / KEYSTORE_FILE
+    try:
+        meta = json.loads(_read(path, "keystore description"))
+    except json.JSONDecodeError as e:
+        raise SecureConfigError(f"keystore description {path}: not JSON ({e})") from None
+    if meta.get("robot") != robot or not isinstance(meta.get("segments"), int) or meta["segments"] < K:
+        raise SecureConfigError(f"keystore {directory} was written for robot {meta.get('robot')!r} with "
+                                f"{meta.get('segments')} segments, the config has robot {robot!r} with {K}: "
+                                f"its access control would deny this robot's keys (run `clarkeflow secure init` "
+                                f"with this config)")

@@ -20,7 +20,8 @@ from dataclasses import replace
 from pathlib import Path
 
 from common.runtime.node import Node
-from common.runtime.tls import SecureConfigError, check_identity
+from common.runtime.tls import SecureConfigError, check_identity, check_keystore
+from common.wire.permissions import default_identity
 from common.wire.config import BusSettings
 from common.wire.config import ConfigError, default_config_path, load_config
 from common.wire.messages import ClockMode, State
@@ -84,8 +85,7 @@ def run_demo(config_path: str, out: Path, lockstep: bool, seed: int | None, move
     config = load_config(config_path)
     mode = ClockMode.LOCKSTEP if lockstep else ClockMode.REALTIME
     if secure_dir:
-        for name in ("router", "launcher", "observer"):
-            check_identity(secure_dir, name)
+        check_keystore(secure_dir, config.robot, config.K)
     seed = config.planner.seed if seed is None else seed
     moves = config.planner.moves if moves is None else moves
     if moves < 1:
@@ -109,6 +109,10 @@ def run_demo(config_path: str, out: Path, lockstep: bool, seed: int | None, move
         if secure_dir:
             spec = replace(spec, args=spec.args + secure_args(spec, secure_dir))
         specs.append(spec)
+    if secure_dir:  # every identity before anything starts: a clear error instead of a process that exits
+        for name in ["router", "launcher", "observer"] + [default_identity(s.service, s.segment, "--external" in s.args)
+                                                          for s in specs]:
+            check_identity(secure_dir, name)
     t_start = time.monotonic()
     say = (lambda text: None) if quiet else (lambda text: print(text, file=sys.stderr, flush=True))
     router = start_router(config_path, endpoint, log_file, secure_dir)

@@ -32,6 +32,7 @@ from common.wire.keys import service_id
 from common.wire.config import HEARTBEAT_TIMEOUT_S, ConfigError, read_toml
 from common.runtime.health import PeerHealth
 from common.runtime.cli import RESTART_ENV, load, service_parser
+from common.runtime.tls import SecureConfigError, check_identity
 from common.wire.permissions import default_identity
 
 SERVICES = ("sim", "encoder", "controller", "trajectory", "planner", "logger")
@@ -519,6 +520,12 @@ def main(argv: list[str], prog: str = "clarkeflow up") -> int:
     planner_args = (("--seed", str(args.seed)) if args.seed is not None else ()) + \
         (("--moves", str(args.moves)) if args.moves is not None else ())
     specs = [_with(s, connect, args.lockstep, args.mode, planner_args, settings.secure_dir) for s in specs]
+    if settings.secure_dir:  # every child's identity now: a clear error instead of a child that exits
+        try:
+            for s in specs:
+                check_identity(settings.secure_dir, default_identity(s.service, s.segment, "--external" in s.args))
+        except SecureConfigError as e:
+            p.exit(2, f"{prog}: {e}\n")
     if args.check:  # one line per process, as a user would type it
         from services.cli import COMMANDS
         absent = sorted({s.service for s in specs if importlib.util.find_spec(COMMANDS[s.service][0]) is None})

@@ -5,7 +5,7 @@
 and launch descriptor connect to), one certificate per identity (``<identity>.pem``/``.key``, the
 common name being the identity, :func:`common.wire.permissions.identities`), the router's complete
 Zenoh config ``router.json5`` (mTLS listener, default-deny access control generated from the key
-contract) and ``permissions.md``. Keys are EC P-256, private keys mode 0600. An existing non-empty
+contract), ``permissions.md`` and ``keystore.json`` (the robot and segment count it was written for). Keys are EC P-256, private keys mode 0600. An existing non-empty
 DIR is never overwritten without ``--force``.
 
 ``clarkeflow secure renew DIR NAME...`` re-issues the named certificates (new key pair, same CA):
@@ -27,7 +27,7 @@ from cryptography.hazmat.primitives import hashes, serialization
 from cryptography.hazmat.primitives.asymmetric import ec
 from cryptography.x509.oid import ExtendedKeyUsageOID, NameOID
 
-from common.runtime.tls import (CA_FILE, CA_KEY_FILE, PERMISSIONS_FILE, ROUTER_CONFIG_FILE, SecureConfigError,
+from common.runtime.tls import (CA_FILE, CA_KEY_FILE, KEYSTORE_FILE, PERMISSIONS_FILE, ROUTER_CONFIG_FILE, SecureConfigError,
                                 identity_files, load_certificate, router_tls_settings, secure_endpoint)
 from common.wire.config import Config, ConfigError, default_config_path, load_config
 from common.wire.permissions import ROUTER_IDENTITY, access_control, identity_names, permissions_markdown
@@ -184,7 +184,8 @@ def init(directory: Path, config: Config, hosts: list[str], force: bool = False,
         written += [pem, key_path]
     written.append(write_router_config(directory, config))
     (directory / PERMISSIONS_FILE).write_text(permissions_markdown(config.K, config.robot))
-    written.append(directory / PERMISSIONS_FILE)
+    (directory / KEYSTORE_FILE).write_text(json.dumps({"robot": config.robot, "segments": config.K}) + "\n")
+    written += [directory / PERMISSIONS_FILE, directory / KEYSTORE_FILE]
     return written
 
 
