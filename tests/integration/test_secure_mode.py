@@ -139,16 +139,18 @@ def max_tracking_error(rec: Recorder, k: int, end: float) -> float:
 
 def test_secure_router_refuses_plain_and_certificate_less_clients(keystore, tmp_path):
     """Plain TCP to the TLS port and a TLS client without a certificate get no session."""
+    other = tmp_path / "other"
+    subprocess.run([sys.executable, "-m", "services.cli", "secure", "init", str(other)], cwd=ROOT,
+                   check=True, capture_output=True, timeout=120)
     with secure_router(keystore, tmp_path) as ep:
         with pytest.raises(zenoh.ZError):
             zenoh.open(raw_client("tcp/" + ep.split("/", 1)[1]))
         with pytest.raises(zenoh.ZError):
             zenoh.open(raw_client(ep, tls={"root_ca_certificate": str(keystore / CA_FILE)}))
         with pytest.raises(zenoh.ZError):  # client certificate offered, but not signed by the router's CA
-            other = tmp_path / "other"
-            subprocess.run([sys.executable, "-m", "services.cli", "secure", "init", str(other)], cwd=ROOT,
-                           check=True, capture_output=True, timeout=120)
             zenoh.open(zenoh_config(BusSettings(connect=(ep,), secure_dir=str(other), identity="operator")))
+        with secure_session(ep, keystore, "observer") as s:  # the positive control: a valid identity
+            assert list(s.info.routers_zid())
 
 
 def test_attacks_during_a_run_reach_nobody_and_the_robot_moves_as_in_a_plain_run(keystore, tmp_path):
