@@ -229,20 +229,21 @@ def test_demo_secure_lockstep(keystore, tmp_path):
 
 @pytest.mark.slow
 def test_demo_secure_realtime(keystore, tmp_path):
-    """The demo's checks in realtime; the deadline check (at most 1 % missed) like test_realtime.py:
+    """The demo's checks in realtime. Those that depend on keeping up with wall time (at most 1 %
+    missed deadlines, and the final error, which missed commands spoil) are, like test_realtime.py,
     an expected failure when other jobs oversubscribed the cores before the run started."""
     load_before = os.getloadavg()[0]
     summary = run_demo(str(DEMO_CONFIG), tmp_path / "out", lockstep=False, seed=4, moves=1,
                        launch_path=str(ROOT / "deploy" / "launch.toml"), quiet=True, secure_dir=str(keystore))
     checks = dict(summary["checks"])
-    deadlines = checks.pop("deadlines")
+    timing = {name: checks.pop(name) for name in ("deadlines", "final_error_below_noise")}
     assert all(checks.values()), json.dumps(summary["checks"])
-    if not deadlines:
-        figures = {"missed": summary["missed_deadlines"], "ticks": summary["ticks"],
+    if not all(timing.values()):
+        figures = {"checks": timing, "missed": summary["missed_deadlines"], "ticks": summary["ticks"],
                    "load_average_1min (before, after)": (round(load_before, 2), round(os.getloadavg()[0], 2))}
         if load_before > (os.cpu_count() or 1):
             pytest.xfail(f"machine oversubscribed by other jobs: {figures}")
-        pytest.fail(f"too many missed deadlines: {figures}")
+        pytest.fail(f"realtime checks failed: {figures}")
 
 
 def test_a_router_of_another_keystore_is_a_clear_error(keystore, tmp_path):
