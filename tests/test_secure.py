@@ -174,7 +174,7 @@ def test_router_config_is_complete_and_zenoh_accepts_it(keystore):
     assert conf["mode"] == "router" and conf["listen"]["endpoints"] == ["tls/127.0.0.1:7447"]
     assert conf["transport"]["link"]["tls"]["enable_mtls"] is True
     assert conf["scouting"]["multicast"]["enabled"] is False and conf["scouting"]["gossip"]["enabled"] is False
-    assert conf["access_control"] == access_control(CONFIG.K, CONFIG.robot)
+    assert conf["access_control"] == access_control(CONFIG.K, CONFIG.robot.name)
     z = zenoh.Config.from_file(str(keystore / ROUTER_CONFIG_FILE))
     assert json.loads(z.get_json("access_control/default_permission")) == "deny"
 

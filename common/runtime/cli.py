@@ -85,7 +85,7 @@ def load(parser: argparse.ArgumentParser, argv: list[str]) -> tuple[argparse.Nam
         try:  # every error Zenoh would report late or vaguely, now and by name
             secure_settings(settings)
             check_identity(settings.secure_dir, settings.identity)
-            check_keystore(settings.secure_dir, config.robot, config.K)
+            check_keystore(settings.secure_dir, config.robot.name, config.K)
         except SecureConfigError as e:
             parser.exit(2, f"{parser.prog}: {e}\n")
     return args, config, settings

@@ -85,7 +85,7 @@ def run_demo(config_path: str, out: Path, lockstep: bool, seed: int | None, move
     config = load_config(config_path)
     mode = ClockMode.LOCKSTEP if lockstep else ClockMode.REALTIME
     if secure_dir:
-        check_keystore(secure_dir, config.robot, config.K)
+        check_keystore(secure_dir, config.robot.name, config.K)
     seed = config.planner.seed if seed is None else seed
     moves = config.planner.moves if moves is None else moves
     if moves < 1:

@@ -149,7 +149,7 @@ def router_config(directory: Path, config: Config, listen: list[str] | None = No
         # secure mode is clients through routers only
         "scouting": {"multicast": {"enabled": False}, "gossip": {"enabled": False}},
         "transport": {"link": {"tls": tls}},
-        "access_control": access_control(config.K, config.robot),
+        "access_control": access_control(config.K, config.robot.name),
     }
 
 
@@ -183,8 +183,8 @@ def init(directory: Path, config: Config, hosts: list[str], force: bool = False,
         write_certificate(pem, cert)
         written += [pem, key_path]
     written.append(write_router_config(directory, config))
-    (directory / PERMISSIONS_FILE).write_text(permissions_markdown(config.K, config.robot))
-    (directory / KEYSTORE_FILE).write_text(json.dumps({"robot": config.robot, "segments": config.K}) + "\n")
+    (directory / PERMISSIONS_FILE).write_text(permissions_markdown(config.K, config.robot.name))
+    (directory / KEYSTORE_FILE).write_text(json.dumps({"robot": config.robot.name, "segments": config.K}) + "\n")
     written += [directory / PERMISSIONS_FILE, directory / KEYSTORE_FILE]
     return written
 

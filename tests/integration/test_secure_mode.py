@@ -126,7 +126,7 @@ def run_chain(services: Services, rec: Recorder, during) -> dict:
     codes = services.stop_all()
     assert all(c == 0 for c in codes.values()), codes
     status = rec.latest_status("sim")
-    return summarize(rec, load_config(DEMO_CONFIG), mode="lockstep", seed=1, moves=1, wall_time_s=0.0,
+    return summarize(rec, load_config(DEMO_CONFIG), mode=msg.ClockMode.LOCKSTEP, seed=1, moves=1, wall_time_s=0.0,
                      processes=[], missed=status.missed if status else -1)
 
 
