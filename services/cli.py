@@ -17,6 +17,8 @@ import importlib
 import signal
 import sys
 
+from common.runtime.session import BusConnectError
+
 COMMANDS = {
     "router": ("services.router", "embedded Zenoh router (eclipse-zenoh in router mode)"),
     "sim": ("services.sim", "hardware-abstraction layer: simulated PT1 actuators with noise, owns the clock"),
@@ -29,6 +31,7 @@ COMMANDS = {
     "demo": ("services.tools.demo", "the paper's four-segment demonstration on an embedded router"),
     "inject": ("services.tools.inject", "example external client: joint streams of another robot design"),
     "goto": ("services.tools.goto", "send the robot to a bending angle and plane now (replanning), or stop it"),
+    "secure": ("services.tools.secure", "secure mode keystore: CA, certificates, router access control (init, renew)"),
     "bench": ("services.tools.bench.report", "benchmarks, JSON report"),
 }
 CLEAN_STOP = frozenset({"router", "sim", "encoder", "controller", "trajectory", "planner", "logger", "up"})
@@ -71,7 +74,11 @@ def main(argv: list[str] | None = None) -> int:
 
 def _run(name: str, rest: list[str]) -> int:
     module = importlib.import_module(COMMANDS[name][0])
-    return int(module.main(rest, prog=f"clarkeflow {name}") or 0)
+    try:
+        return int(module.main(rest, prog=f"clarkeflow {name}") or 0)
+    except BusConnectError as e:
+        print(f"clarkeflow {name}: {e}", file=sys.stderr)
+        return 1
 
 
 if __name__ == "__main__":
