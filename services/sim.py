@@ -335,27 +335,39 @@ class Sim:
                 sent = now
 
     def handshake(self) -> bool:
-        """Publish tick 0 (again every ``resend_s``) until every segment has answered it."""
+        """Publish tick 0 (again every ``resend_s``) until every segment has answered it, then run
+        ``[sim] warmup_ticks`` ticks at the real rate but stepping only once every command is in
+        (as in lockstep; not deadlines yet), so the chain's code paths, caches and links are warm
+        when the wall clock starts."""
         self.publish_tick()
         sent = time.monotonic()
+        warm_until = self.config.sim.warmup_ticks
+        due = time.perf_counter()
         while self.node.running:
             self.node.spin(self.config.sim.resend_s / 5)
             if self.commands_complete():
-                return True
-            if time.monotonic() - sent > self.config.sim.resend_s:
+                if self.tick >= warm_until:
+                    return True
+                due += self.dt
+                time.sleep(max(0.0, due - time.perf_counter()))
+                self.step()
+                self.publish_tick()
+                sent = time.monotonic()
+            elif time.monotonic() - sent > self.config.sim.resend_s:
                 self.republish()
                 sent = time.monotonic()
         return False
 
     def run_realtime(self) -> None:
-        """Tick on wall time, starting once the whole chain has answered tick 0.
+        """Tick on wall time, starting once the whole chain has answered tick 0 and the warm-up
+        ticks (:meth:`handshake`).
 
         Deadlines are on ``time.perf_counter()``, the clock of ``Input.received_at``. Once every
         command of the tick is in, the loop sleeps until the deadline (no further wake-up)."""
         if not self.handshake():
             return
         node = self.node
-        start = time.perf_counter()
+        start = time.perf_counter() - self.tick * self.dt  # the clock of tick k is start + k dt
         while node.running and not self.done():
             self.deadline = start + (self.tick + 1) * self.dt
             late, self._late = self._late, []

@@ -275,7 +275,7 @@ def test_run_realtime_counts_late_arrivals_as_missed():
     make it skip one) with a scripted input: on tick 1 segment 3's command is in the batch but
     stamped after the deadline."""
     node = FakeNode()
-    s = Sim(node, CONFIG.with_values(sim={"dt": 0.25}), lockstep=False, max_ticks=3)
+    s = Sim(node, CONFIG.with_values(sim={"dt": 0.25, "warmup_ticks": 0}), lockstep=False, max_ticks=3)
     q = LAYOUT.decode([1e-3, 0.0])
     served, applied_seq = set(), []
 

@@ -116,6 +116,8 @@ class SimConfig:
     command_timeout_s: float = key(0.5, "no fresh command for this long: hold and report, s", POSITIVE)
     resume_after_s: float = key(0.05, "realtime: a hold at least this long ends with a rate-limited resume, s",
                                 POSITIVE)
+    warmup_ticks: int = key(50, "realtime: ticks stepped when every command is in (not on deadlines) before "
+                                "the wall clock starts", NON_NEGATIVE)
 
 
 @dataclass(frozen=True)
