@@ -1,32 +1,28 @@
-"""Browser check: the web viewer shows a logger recording in headless Chromium (``screenshot.py``).
+"""The tool that makes ``docs/demo.png`` (``screenshot.py``): a PNG of the web viewer with the robot drawn.
 
-Skips when Debian's ``chromium`` is not installed (``apt-get install chromium``). The recording is a
-short synthetic one written by the logger's own writer (loads in seconds in a software-rendered page).
+Skips, saying why, when Debian's ``chromium`` is not installed (``.ci/run`` installs it). The recording is
+a short synthetic one written by the logger's own writer (it loads in seconds in a software-rendered page).
 """
 
 from __future__ import annotations
 
-import sys
 from pathlib import Path
 
 import pytest
 
-HERE = Path(__file__).resolve().parent
-sys.path.insert(0, str(HERE))
-import screenshot  # noqa: E402
+from tests.browser import screenshot
+from tests.browser import webviewer as wv
 
-pytestmark = [pytest.mark.slow,
-              pytest.mark.skipif(not Path(screenshot.CHROMIUM).exists(),
-                                 reason=f"{screenshot.CHROMIUM} not installed (Debian package chromium): "
-                                        f"the browser check needs a headless Chromium")]
+pytestmark = [pytest.mark.integration, pytest.mark.slow,
+              pytest.mark.skipif(wv.skip_reason() is not None, reason=wv.skip_reason() or "")]
 
 
 def synthetic_recording(path: Path) -> Path:
     import rerun as rr
 
-    from services.logger.service import APPLICATION_ID, RerunWriter
     from services.logger.blueprint import blueprint
     from services.logger.rows import LogModel
+    from services.logger.service import APPLICATION_ID, RerunWriter
     from tests.test_logger import CONFIG, synthetic_run
 
     rec = rr.RecordingStream(APPLICATION_ID, recording_id="browser-check")
@@ -41,18 +37,19 @@ def synthetic_recording(path: Path) -> Path:
     return path
 
 
-def test_web_viewer_renders_a_recording(tmp_path):
+def test_screenshot_tool_draws_the_robot(tmp_path):
+    from PIL import Image
+
+    from services.logger.blueprint import seg_color
+    from tests.test_logger import CONFIG
+
     rrd = synthetic_recording(tmp_path / "synthetic.rrd")
-    png = screenshot.screenshot(rrd, tmp_path / "shot.png", width=1280, height=720, settle_s=15.0, timeout_s=120.0)
-    data = png.read_bytes()
-    assert data[:8] == b"\x89PNG\r\n\x1a\n"
-    try:
-        from PIL import Image
-    except ImportError:  # Pillow is optional: size is a weaker proxy for "something was drawn"
-        assert len(data) > 30_000
-        return
-    img = Image.open(png).convert("RGB")
-    assert img.size == (1280, 720)
-    colours = img.getcolors(maxcolors=1 << 20)
-    # the loading screens have < 1000 colours; the drawn robot and plots ~10 000
-    assert colours is not None and len(colours) > 3000, len(colours or [])
+    png = screenshot.screenshot(rrd, tmp_path / "shot.png", width=1024, height=640, settle_s=1.0, timeout_s=120.0)
+    img = Image.open(png)
+    assert img.size == (1024, 640)
+    # the blueprint puts the 3D view in the left 2/5 of the page, under the top bar: the robot is
+    # there, every segment in its colour
+    left = tmp_path / "left.png"
+    img.crop((0, 64, 400, 600)).save(left)
+    counts = wv.hue_pixels(left.read_bytes(), [seg_color(k) for k in range(CONFIG.K)])
+    assert all(c >= 40 for c in counts), f"robot segment colours in the 3D view: {counts} pixels"

@@ -31,12 +31,12 @@ from tests.browser import webviewer as wv
 from tests.integration.harness import DEMO_CONFIG, ROOT, Services, router, wait_until
 
 pytestmark = [pytest.mark.integration, pytest.mark.slow,
-              pytest.mark.skipif(wv.chromium_missing() is not None, reason=wv.chromium_missing() or "")]
+              pytest.mark.skipif(wv.skip_reason() is not None, reason=wv.skip_reason() or "")]
 
 TABS = ["Closed loop", "Clarke", "Plan", "Services", "Setup"]  # the words, not the code's constant
 ROBOT_VIEW = "robot (m): measured (colour), desired (white)"
 WIDTH, HEIGHT = 1024, 640  # small: software rendering draws every pixel on the CPU
-LOAD_TIMEOUT_S = 120.0  # generous for a loaded CI machine; quiet, the demo's file loads in ~25 s
+LOAD_TIMEOUT_S = 300.0  # for a machine loaded by others (seen: load average 40); quiet, the demo's file loads in ~25 s
 CONFIG = load_config(DEMO_CONFIG)
 
 
@@ -93,16 +93,19 @@ def test_demo_recording_opens_with_the_blueprint_the_robot_and_the_last_tick(dem
 
         # the blueprint's tabs, in order, the first one active ...
         assert page.tabs() == [(name, name == TABS[0]) for name in TABS]
-        # ... drawn as a tab bar of five, each showing its own views when a person clicks it
+        contents = {name: set(page.tab_contents(name)) for name in TABS}
+        assert all(contents.values()), contents
+        # ... drawn as a tab bar of five; a click on each shows that tab's views and only those
         buttons = tab_buttons(page)
         assert [b.toggled for b in buttons] == ["true"] + ["false"] * (len(TABS) - 1), buttons
         for name, button in zip(TABS, buttons):
-            views = set(page.tab_contents(name))
-            assert views, name
             page.page.mouse.click(*button.center())
-            page.wait(lambda p: views <= panes_on_screen(p), 30, f"the views of tab {name!r} on screen ({views})")
-            others = {v for t in TABS if t != name for v in page.tab_contents(t)} - views
-            assert not others & panes_on_screen(page), (name, others & panes_on_screen(page))
+            views = contents[name]
+            on_screen = page.wait(lambda p: (v := panes_on_screen(p)) >= views and v, 30,
+                                  f"the views of tab {name!r} on screen ({sorted(views)})")
+            others = set().union(*(contents[t] for t in TABS if t != name)) - views
+            assert not others & on_screen, (name, others & on_screen)
+            assert (name, True) in page.tabs(), page.tabs()
 
         # the 3D view is not blank: the robot, in each segment's colour
         from services.logger.blueprint import seg_color

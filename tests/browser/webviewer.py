@@ -48,6 +48,10 @@ CHROMIUM_ARGS = ["--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-
                  "--enable-unsafe-swiftshader", "--hide-scrollbars", "--mute-audio"]
 
 
+REQUIRE_ENV = "CLARKEFLOW_REQUIRE_BROWSER"
+"""Set (to 1) by ``.ci/run``: a missing browser then fails the browser checks instead of skipping them."""
+
+
 def chromium_missing() -> str | None:
     """Why the browser checks cannot run here, or None when they can."""
     if not Path(CHROMIUM).exists():
@@ -58,6 +62,12 @@ def chromium_missing() -> str | None:
     except ImportError:
         return "playwright is not installed (pip install -e '.[test]')"
     return None
+
+
+def skip_reason() -> str | None:
+    """The reason to skip the browser checks, or None to run them: they run whenever the browser is
+    there, and always when ``$CLARKEFLOW_REQUIRE_BROWSER`` is set (then a missing one is a failure)."""
+    return None if os.environ.get(REQUIRE_ENV) else chromium_missing()
 
 
 # ------------------------------------------------------------------------------------ processes
@@ -149,6 +159,9 @@ def rerun_web_viewer(log_path: Path):
 @contextlib.contextmanager
 def chromium(executable: str = CHROMIUM):
     """A headless Chromium (Debian's) under Playwright; closed with everything it opened."""
+    missing = chromium_missing() if executable == CHROMIUM else None
+    if missing:
+        raise RuntimeError(missing)
     from playwright.sync_api import sync_playwright
 
     with sync_playwright() as pw:
@@ -255,6 +268,11 @@ class ViewerState:
     loading: list[str]
     active_recording: str | None
 
+    def __str__(self) -> str:
+        recs = "; ".join(f"{r.store_id} " + ", ".join(f"{t.name} {t.start}..{t.end}" for t in r.timelines.values())
+                         + f" (cursor {r.cursor_timeline} {r.cursor})" for r in self.recordings)
+        return f"recordings [{recs}], {len(self.views)} views, loading {self.loading}"
+
 
 def _timeline(msg: dict) -> Timeline:
     name = _text(pb_decode(_one(msg, 1, b"")), 1)
@@ -357,26 +375,31 @@ class ViewerPage:
         body = pb_decode(self.control(GET_BLUEPRINT, pb_field(2)))  # target: recording (the active one)
         return json.loads(_text(body, 2))
 
+    def _items(self) -> dict[str, dict]:
+        """The blueprint's items by path without the leading "/" (the viewer writes references to
+        other items both ways: ``container/<id>`` as logged, ``/container/<id>`` once it rewrote them)."""
+        return {k.lstrip("/"): v for k, v in self.blueprint().items()}
+
     def tabs(self) -> list[tuple[str, bool]]:
         """Every tab container of the blueprint: ``[(tab name, is active)]``, in order."""
-        bp = self.blueprint()
-        containers = {k.removeprefix("/"): v["ContainerBlueprint"] for k, v in bp.items()
-                      if "ContainerBlueprint" in v}
+        items = self._items()
         out = []
-        for c in containers.values():
+        for item in items.values():
+            c = item.get("ContainerBlueprint", {})
             if c.get("container_kind") == "Tabs":
-                for child in c.get("contents", []):
-                    out.append((containers.get(child, {}).get("display_name", ""), child == c.get("active_tab")))
+                active = c.get("active_tab", "").lstrip("/")
+                for child in (x.lstrip("/") for x in c.get("contents", [])):
+                    name = items.get(child, {}).get("ContainerBlueprint", {}).get("display_name", "")
+                    out.append((name, child == active))
         return out
 
     def tab_contents(self, name: str) -> list[str]:
         """The names of the views inside the blueprint's tab ``name`` (any depth)."""
-        bp = self.blueprint()
-        items = {k.removeprefix("/"): v for k, v in bp.items()}
+        items = self._items()
         tab = next(k for k, v in items.items() if v.get("ContainerBlueprint", {}).get("display_name") == name)
         names, todo = [], [tab]
         while todo:
-            item = items.get(todo.pop(), {})
+            item = items.get(todo.pop().lstrip("/"), {})
             if "ViewBlueprint" in item:
                 names.append(item["ViewBlueprint"].get("display_name", ""))
             todo.extend(item.get("ContainerBlueprint", {}).get("contents", []))
@@ -420,8 +443,9 @@ class ViewerPage:
             if value:
                 return value
             if time.monotonic() > deadline:
-                raise TimeoutError(f"web viewer at {self.url}: no {what} after {timeout_s} s; "
-                                   f"state {self.state()}; console tail {self.console[-5:]}")
+                errors = [c[:300] for c in self.console if c.startswith(("error", "pageerror"))]
+                raise TimeoutError(f"web viewer at {self.url}: no {what} after {timeout_s} s; viewer: {self.state()}; "
+                                   f"page errors (last 3): {errors[-3:]}")
             self.page.wait_for_timeout(poll_s * 1000)
 
 
