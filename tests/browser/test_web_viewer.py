@@ -37,6 +37,7 @@ TABS = ["Closed loop", "Clarke", "Plan", "Services", "Setup"]  # the issue's wor
 ROBOT_VIEW = "robot (m): measured (colour), desired (white)"
 WIDTH, HEIGHT = 1024, 640  # small: software rendering draws every pixel on the CPU
 LOAD_TIMEOUT_S = 300.0  # for a machine loaded by others (seen: load average 40); quiet, the demo's file loads in ~25 s
+READ_TIMEOUT_S = 120.0  # for each read of the live time control
 CONFIG = load_config(DEMO_CONFIG)
 
 
@@ -162,9 +163,11 @@ def test_a_live_lockstep_run_streams_into_an_open_page(live, browser):
     person looks at shows later and later sim times, and the viewer's tick timeline grows."""
     with wv.ViewerPage(browser, live.url, WIDTH, HEIGHT) as page:
         page.wait(lambda p: p.state().recordings, LOAD_TIMEOUT_S, "the logger's recording")
-        assert "tick" not in page.state().recordings[0].timelines  # nothing has run yet
+        before = page.state().recordings[0].timelines.get("tick")
+        assert before is None or before.end == 0, before  # nothing has run yet (heartbeats carry tick 0)
         s = live.services
-        s.start_system(lockstep=True, planner_args=("--moves", "0"))  # moves forever, until teardown
+        # three moves (~16 s of sim time); the clock keeps ticking after them until teardown
+        s.start_system(lockstep=True, planner_args=("--moves", "3"))
         sim = next(proc for name, proc in s.procs if name == "sim")
         step_ns = 10**9  # successive reads at least 1 s of sim time apart
         reads: list[tuple[str, int]] = []
@@ -175,7 +178,7 @@ def test_a_live_lockstep_run_streams_into_an_open_page(live, browser):
                 shown, ns = p.time_control()
                 return ns is not None and ns >= floor and (shown, ns)
 
-            reads.append(page.wait(later, LOAD_TIMEOUT_S, f"the time control at or past {floor} ns (reads {reads})"))
+            reads.append(page.wait(later, READ_TIMEOUT_S, f"the time control at or past {floor} ns (reads {reads})"))
             assert sim.poll() is None, "the run must still be going"
         assert len({shown for shown, _ in reads}) == 3, reads
         tick = page.state().recordings[0].timelines["tick"]
