@@ -76,8 +76,14 @@ def panes_on_screen(page: wv.ViewerPage) -> set[str]:
 # ------------------------------------------------------------------------------ 1. from a file
 
 def test_demo_recording_opens_with_the_blueprint_the_robot_and_the_last_tick(demo_run, browser, tmp_path):
+    from services.logger.read import read_recording
+
     rrd, summary = demo_run
-    last_tick = summary["ticks"] + summary["recorded_ticks_missing"] - 1  # the run's clock: highest seq seen
+    seen = summary["ticks"] + summary["recorded_ticks_missing"] - 1  # the demo's own recorder: highest tick
+    # the recording's last tick, read from the file (the logger may hold a tick the recorder missed)
+    last_tick = max(t for chunks in read_recording(rrd).temporal.values() for c in chunks
+                    for t in c.to_record_batch().column("tick").to_pylist() if t is not None)
+    assert last_tick >= seen, (last_tick, summary)
     www = tmp_path / "www"
     www.mkdir()
     (www / "demo.rrd").symlink_to(rrd)
@@ -166,8 +172,10 @@ def test_a_live_lockstep_run_streams_into_an_open_page(live, browser):
         before = page.state().recordings[0].timelines.get("tick")
         assert before is None or before.end == 0, before  # nothing has run yet (heartbeats carry tick 0)
         s = live.services
-        # three moves (~16 s of sim time); the clock keeps ticking after them until teardown
-        s.start_system(lockstep=True, planner_args=("--moves", "3"))
+        # three moves (~16 s of sim time), the clock bounded to 2000 ticks: an unbounded lockstep run
+        # outpaces the logger's viewer stream (its memory grows by ~1 GB a minute and the page falls
+        # behind), see the README
+        s.start_system(lockstep=True, planner_args=("--moves", "3"), sim_args=("--max-ticks", "2000"))
         sim = next(proc for name, proc in s.procs if name == "sim")
         step_ns = 10**9  # successive reads at least 1 s of sim time apart
         reads: list[tuple[str, int]] = []
