@@ -296,7 +296,7 @@ class ControllerService:
                     wait_on = self.setpoints
                     if not self.lockstep:
                         timeout = max(0.0, self.setpoint_wait_s - (time.monotonic() - self.pending_since))
-            node.spin(timeout, wait_on=wait_on)
+            node.spin(timeout, wait_on=wait_on, precise=timeout < IDLE_S)
             self.act()
 
 

@@ -381,7 +381,7 @@ class Sim:
                     self.housekeeping()
                     time.sleep(max(0.0, self.deadline - time.perf_counter()))
                     break
-                node.spin(remaining)
+                node.spin(remaining, precise=True)
             node.poll()  # queued while the loop was busy
             self.account_misses()
             self.step()

@@ -107,7 +107,7 @@ class FakeNode:
             received_at = 0.0
         return Inp()
 
-    def spin(self, timeout=None, wait_on=None):
+    def spin(self, timeout=None, wait_on=None, precise=False):
         return 0
 
     def poll(self):
@@ -279,7 +279,7 @@ def test_run_realtime_counts_late_arrivals_as_missed():
     q = LAYOUT.decode([1e-3, 0.0])
     served, applied_seq = set(), []
 
-    def spin(timeout=0.1, wait_on=None):
+    def spin(timeout=0.1, wait_on=None, precise=False):
         if s.tick in served:
             time.sleep(timeout or 0.0)
             return 0

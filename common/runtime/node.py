@@ -118,6 +118,7 @@ class Node:
         self._blocked: Input | None = None    # the input whose recv() the loop is in
         self._wake_at: float | None = None    # monotonic deadline of the current wait
         self._waker = threading.Condition()
+        self._waker_until = 0.0  # monotonic time the heartbeat thread sleeps until (0: awake)
         self._token = new_token()
         self._pubs: list[Publisher] = []
         self._latches: list[Latch] = []
@@ -289,7 +290,9 @@ class Node:
                 now = time.monotonic()
                 until = next_at if self._wake_at is None else min(next_at, self._wake_at)
                 if until > now and not self._status_now.is_set():
+                    self._waker_until = until
                     self._waker.wait(until - now)
+                    self._waker_until = 0.0
                 wake_at, blocked = self._wake_at, self._blocked
                 if wake_at is not None and time.monotonic() >= wake_at:
                     self._wake_at = None
@@ -376,12 +379,15 @@ class Node:
         """Report a payload that is no valid message (its ``seq`` if one can be read) on ``@errors``."""
         self.reject(key, reason, _peek_seq(payload))
 
-    def spin(self, timeout: float | None = IDLE_S, wait_on: Input | None = None) -> int:
+    def spin(self, timeout: float | None = IDLE_S, wait_on: Input | None = None, precise: bool = False) -> int:
         """Handle what every input holds; if nothing, wait up to ``timeout`` s for the trigger (or
         for ``wait_on``) and handle what arrived. Returns the number of valid messages handled.
 
-        ``timeout=0`` only polls; None waits until a message or :meth:`stop`. A wait may end early
-        (a stale wake): callers loop on their own clock.
+        ``timeout=0`` only polls; None waits until a message or :meth:`stop`. The heartbeat thread
+        ends a wait at its deadline: with ``precise`` at once (it is woken to do so: one more thread
+        wake-up, for real-time deadlines), else at its next heartbeat (up to ``1/STATUS_HZ`` later;
+        idle waits and coarse timeouts cost nothing). A wait may end early (a stale wake): callers
+        loop on their own clock.
         """
         n = self.poll()
         target = wait_on or self._trigger
@@ -390,7 +396,8 @@ class Node:
         with self._waker:
             self._blocked = target
             self._wake_at = None if timeout is None else time.monotonic() + timeout
-            self._waker.notify()
+            if precise and self._wake_at is not None and self._wake_at < self._waker_until:
+                self._waker.notify()
         try:
             if self.running:
                 n = target.wait()
