@@ -14,6 +14,8 @@ from pathlib import Path
 
 import pytest
 
+from services.tools.bench.realtime import RUNS
+
 ROOT = Path(__file__).resolve().parents[2]
 
 pytestmark = [pytest.mark.integration, pytest.mark.slow]
@@ -64,14 +66,13 @@ def contract_problems(report: dict) -> list[str]:
     bad += [f"transport.rtt_router_us.{p}" for p in percentiles(t.get("rtt_router_us"))]
     bad += [f"transport.rtt_peer_us.{p}" for p in percentiles(t.get("rtt_peer_us"))]
     rt = report["realtime"]
-    if not isinstance(rt, list) or {r.get("rate_hz") for r in rt} != {100, 500}:
-        bad.append(f"realtime: expected one row at 100 Hz and one at 500 Hz, got {rt!r:.200}")
+    runs = {(rate, segments) for rate, segments, _ in RUNS}
+    if not isinstance(rt, list) or {(r.get("rate_hz"), r.get("segments")) for r in rt} != runs:
+        bad.append(f"realtime: expected one row per (rate, segments) of {sorted(runs)}, got {rt!r:.200}")
     else:
         for r in rt:
-            where = f"realtime[{r.get('rate_hz')} Hz]"
+            where = f"realtime[{r.get('rate_hz')} Hz x {r.get('segments')}]"
             bad += [f"{where}.{k} missing" for k in REALTIME_FIELDS if k not in r]
-            if r.get("segments") != 4:
-                bad.append(f"{where}.segments = {r.get('segments')!r}, expected 4")
             if not isinstance(r.get("missed"), int) or r["missed"] < 0:
                 bad.append(f"{where}.missed = {r.get('missed')!r}")
             bad += [f"{where}.latency_ms.{p}" for p in percentiles(r.get("latency_ms"), ("p50", "p99", "max"))]
