@@ -59,7 +59,6 @@ MOVING_SPAN_S = 1.5
 """Moving rounds: uniform in [0, this] after the first plan is out, s."""
 UP_TRIALS = 6
 UP_SPAN_S = 8.0
-FIGURES: dict[str, dict] = {}
 
 
 def system_specs(endpoint: str, rrd: Path) -> list:
@@ -144,22 +143,23 @@ def stop_figures(results: list[dict]) -> dict:
             "load_avg_1min": round(os.getloadavg()[0], 2)}
 
 
-def test_every_service_exits_0_at_random_moments_of_start_up_and_of_a_move(endpoint, tmp_path):
+def test_every_service_exits_0_at_random_moments_of_start_up_and_of_a_move(endpoint, tmp_path, figure):
     rng = random.Random(1714)
     results = []
     with open(tmp_path / "services.log", "w") as log:
         for i in range(START_ROUNDS + MOVING_ROUNDS):
             results += run_round(endpoint, tmp_path, rng, moving=i % 2 == 1, log=log)
-    FIGURES["services"] = stop_figures(results)
-    FIGURES["services"]["slowest"] = sorted(results, key=lambda r: -(r["stop_s"] or 1e9))[:3]
+    services_figure = stop_figures(results)
+    services_figure["slowest"] = sorted(results, key=lambda r: -(r["stop_s"] or 1e9))[:3]
+    figure("services", **services_figure)
     bad = [r for r in results if r["exit"] != 0 or r["stop_s"] > BOUND_S]
-    assert not bad, ("\n".join(map(str, bad)), FIGURES["services"],
+    assert not bad, ("\n".join(map(str, bad)), services_figure,
                      (tmp_path / "services.log").read_text()[-3000:])
     services = {r["name"] for r in results}
     assert len(services) == 12 and {r["round"] for r in results} == {"start-up", "moving"}
 
 
-def test_a_stop_does_not_wait_for_a_latched_query_that_hangs(endpoint, tmp_path):
+def test_a_stop_does_not_wait_for_a_latched_query_that_hangs(endpoint, tmp_path, figure):
     """The planner's fetch of the latched plan is answered by nobody (the queryable keeps the
     query, as a frozen publisher would): its ``wait_latched`` would wait 2 x 2 s; SIGTERM ends it."""
     keys = Keys("demo")
@@ -186,7 +186,7 @@ def test_a_stop_does_not_wait_for_a_latched_query_that_hangs(endpoint, tmp_path)
     held.clear()
     queryable.undeclare()
     session.close()
-    FIGURES["planner in a hanging query"] = {"exit": code, "stop_s": round(stop_s, 3)}
+    figure("planner in a hanging query", exit=code, stop_s=round(stop_s, 3))
     assert code == 0 and stop_s < BOUND_S, (code, stop_s, (tmp_path / "planner.log").read_text())
 
 
@@ -203,7 +203,7 @@ def up_processes(endpoint: str) -> list[int]:
     return pids
 
 
-def test_up_exits_0_on_sigint_or_sigterm_at_any_moment(endpoint, tmp_path):
+def test_up_exits_0_on_sigint_or_sigterm_at_any_moment(endpoint, tmp_path, figure):
     rng = random.Random(2417)
     launch = tmp_path / "launch.toml"
     launch.write_text((ROOT / "deploy" / "launch.toml").read_text().replace(
@@ -235,12 +235,6 @@ def test_up_exits_0_on_sigint_or_sigterm_at_any_moment(endpoint, tmp_path):
             os.kill(pid, signal.SIGKILL)
         trials.append({"how": kind, "at_s": round(moment, 3), "exit": code, "stop_s": round(stop_s, 3),
                        "left": left})
-    FIGURES["up"] = {"trials": trials, "load_avg_1min": round(os.getloadavg()[0], 2)}
+    figure("up", trials=trials, load_avg_1min=round(os.getloadavg()[0], 2))
     bad = [t for t in trials if t["exit"] != 0 or t["left"]]
     assert not bad, (bad, "\n".join((tmp_path / f"up-{i}.log").read_text()[-1500:] for i in range(UP_TRIALS)))
-
-
-def test_zz_print_figures():
-    """Not a check: prints the figures of this module for the README (run with -s)."""
-    for name, fig in FIGURES.items():
-        print(f"FIGURE {name}: {fig}")

@@ -155,7 +155,7 @@ def test_sigkill_sim_halts_safely(endpoint, tmp_path, figure):
            halted_after_s=round(fault.recovered_s, 3), ticks=max(ticks))
 
 
-def test_sigkill_logger_mid_move_restarted_files_verified_and_complete(endpoint, tmp_path):
+def test_sigkill_logger_mid_move_restarted_files_verified_and_complete(endpoint, tmp_path, figure):
     """A killed logger (realtime, supervised with restart on failure): its restart finalises the file
     and writes on into the next part under the same recording id; every part passes ``rerun rrd
     verify``, no tick is written twice, and the only ticks missing are one block: those published
@@ -193,9 +193,8 @@ def test_sigkill_logger_mid_move_restarted_files_verified_and_complete(endpoint,
             assert killed_at_tick - 20 <= missing[0] and missing[-1] <= alive_at_tick + 20, \
                 (missing[0], missing[-1], killed_at_tick, alive_at_tick)
         gaps.append(len(missing))
-    FIGURES["SIGKILL logger"] = dict(gap_ticks=max(gaps), kill_to_alive_ticks=alive_at_tick - killed_at_tick,
-                                     restarted_alive_s=round(fault.recovered_s, 3), ticks=max(published[0]),
-                                     parts=len(parts))
+    figure("SIGKILL logger", gap_ticks=max(gaps), kill_to_alive_ticks=alive_at_tick - killed_at_tick,
+           restarted_alive_s=round(fault.recovered_s, 3), ticks=max(published[0]), parts=len(parts))
 
 
 def peers_frozen(status: dict) -> list[str]:

@@ -53,7 +53,6 @@ STATE_BOUND_M = 2 * V_MAX * DT + (1 - A) * CATCH_M
 """Largest actuator-state step of a realtime run with a hold (m): the bound of
 ``test_faults_realtime`` with its fault-free figure replaced by the ceiling that test puts on it
 (2 v_max dt: K_P x noise jitter passed by the PT1), plus the limiter's hand-over ``(1 - a) catch_m``."""
-FIGURES: dict[str, dict] = {}
 
 
 def _skip_reason() -> str | None:
@@ -230,7 +229,7 @@ class TwoHosts:
         return st.detail
 
 
-def test_lockstep_across_two_network_stacks_ends_at_the_goals(netns, tmp_path):
+def test_lockstep_across_two_network_stacks_ends_at_the_goals(netns, tmp_path, figure):
     with TwoHosts(netns, tmp_path) as hosts:
         t0 = time.monotonic()
         hosts.start_up("robot", "--lockstep")
@@ -238,11 +237,11 @@ def test_lockstep_across_two_network_stacks_ends_at_the_goals(netns, tmp_path):
         hosts.wait_done()
         hosts.check_goal_reached()
         detail = hosts.sim_detail()
-        FIGURES["lockstep"] = {"link": hosts.info["DELAY"], "ticks": detail["ticks"],
-                               "wall_s": round(time.monotonic() - t0, 1)}
+        figure("lockstep", **{"link": hosts.info["DELAY"], "ticks": detail["ticks"],
+                               "wall_s": round(time.monotonic() - t0, 1)})
 
 
-def test_realtime_link_cut_for_1_s_mid_move_holds_and_completes(netns, tmp_path):
+def test_realtime_link_cut_for_1_s_mid_move_holds_and_completes(netns, tmp_path, figure):
     with TwoHosts(netns, tmp_path) as hosts:
         hosts.start_up("robot")
         hosts.start_up("control")
@@ -266,17 +265,17 @@ def test_realtime_link_cut_for_1_s_mid_move_holds_and_completes(netns, tmp_path)
         assert sim.state == "running", sim
         # the hold and the rate-limited resume added no jump to the actuators
         assert detail["max_state_step_m"] <= STATE_BOUND_M, (detail["max_state_step_m"], STATE_BOUND_M)
-        FIGURES["realtime cut"] = {"link": hosts.info["DELAY"], "cut_s": round(healed_at - cut_at, 3),
+        figure("realtime cut", **{"link": hosts.info["DELAY"], "cut_s": round(healed_at - cut_at, 3),
                                    "resumes": detail["resumes"] - before.get("resumes", 0),
                                    "resume_seen_s_after_heal": round(resumed_s, 3), "missed": sim.missed,
                                    "ticks": detail["ticks"], "at_goal_s_after_done": round(catch_up_s, 3),
                                    "final_error_m": max(hosts.final_errors()),
                                    "max_state_step_m": detail["max_state_step_m"],
-                                   "state_bound_m": STATE_BOUND_M, "max_applied_step_m": detail["max_applied_step_m"]}
+                                   "state_bound_m": STATE_BOUND_M, "max_applied_step_m": detail["max_applied_step_m"]})
         assert item.detail["resumes"] >= 1
 
 
-def test_router_of_the_robot_side_restarted_mid_run_rejoins(netns, tmp_path):
+def test_router_of_the_robot_side_restarted_mid_run_rejoins(netns, tmp_path, figure):
     with TwoHosts(netns, tmp_path) as hosts:
         hosts.start_up("robot", "--lockstep")
         hosts.start_up("control")
@@ -294,11 +293,5 @@ def test_router_of_the_robot_side_restarted_mid_run_rejoins(netns, tmp_path):
         hosts.wait_done()
         hosts.check_goal_reached()
         assert hosts.ups["robot"].poll() is None and hosts.ups["control"].poll() is None
-        FIGURES["robot router restart"] = {"link": hosts.info["DELAY"], "down_s": round(restarted_at - killed_at, 3),
-                                           "ticks_again_s_after_restart": round(rejoined_s, 3)}
-
-
-def test_zz_print_figures():
-    """Not a check: prints the figures of this module for the README (run with -s)."""
-    for name, fig in FIGURES.items():
-        print(f"FIGURE {name}: {fig}")
+        figure("robot router restart", **{"link": hosts.info["DELAY"], "down_s": round(restarted_at - killed_at, 3),
+                                           "ticks_again_s_after_restart": round(rejoined_s, 3)})

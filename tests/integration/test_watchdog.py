@@ -23,10 +23,9 @@ from tests.integration.harness import wait_until
 from tests.integration.test_faults import baseline, check_steps
 
 VICTIM = "controller/1"
-FIGURES: dict[str, dict] = {}
 
 
-def test_frozen_controller_is_replaced_by_the_watchdog_and_the_move_completes(endpoint, tmp_path):
+def test_frozen_controller_is_replaced_by_the_watchdog_and_the_move_completes(endpoint, tmp_path, figure):
     base = baseline(endpoint, tmp_path)
     with FaultRun(endpoint, tmp_path) as run:
         proc = run.proc(VICTIM)
@@ -59,12 +58,5 @@ def test_frozen_controller_is_replaced_by_the_watchdog_and_the_move_completes(en
         steps = check_steps(run, base)
         run.check_no_crash(allowed={VICTIM})
         assert proc.exits == [-signal.SIGKILL] and proc.restarts == 1 and proc.watchdog_kills == 1
-    FIGURES[f"frozen {VICTIM}"] = dict(frozen_seen_s=round(fault.detected_s, 3), by=by,
-                                       silent_at_kill_s=kill["silent_s"], replaced_s=round(replaced_s, 3),
-                                       rejoined_s=round(rejoined_s, 3), ticks=last, **steps)
-
-
-def test_zz_print_figures():
-    """Not a check: prints the figures of this module for the README (run with -s)."""
-    for name, fig in FIGURES.items():
-        print(f"FIGURE {name}: {fig}")
+    figure(f"frozen {VICTIM}", frozen_seen_s=round(fault.detected_s, 3), by=by, silent_at_kill_s=kill["silent_s"],
+           replaced_s=round(replaced_s, 3), rejoined_s=round(rejoined_s, 3), ticks=last, **steps)
