@@ -214,10 +214,10 @@ class ControllerService:
         self.outputs = {"joints/command": node.publisher(keys.joints_command(k), msg.Joints),
                         "command": node.publisher(keys.command(k), msg.Clarke)}
         # drained in this order: what a tick needs (source, setpoints, the clock's mode) before the tick
-        node.subscribe(keys.source(k), msg.Source, self.on_source, depth=4)
-        node.subscribe(keys.external_setpoint(k), msg.Setpoint, self.on_external, depth=4)
+        node.subscribe(keys.source(k), msg.Source, self.on_source)
+        node.subscribe(keys.external_setpoint(k), msg.Setpoint, self.on_external)
         self.setpoints = node.subscribe(keys.setpoint(k), msg.Setpoint, self.on_setpoint, depth=16)
-        self.clock = node.subscribe(keys.clock, msg.Tick, self.on_clock, depth=4)
+        self.clock = node.subscribe(keys.clock, msg.Tick, self.on_clock)
         node.subscribe(keys.measured(k), msg.Clarke, self.on_measured, depth=8, trigger=True)
         self.lockstep: bool | None = None  # unknown until the first Tick
         self.clock_seq = -1  # newest tick seen on the clock

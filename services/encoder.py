@@ -60,7 +60,7 @@ def run(node: Node, layout: JointLayout, k: int) -> None:
         node.rate.mark()
 
     # the clock only for its mode (real-time scheduling in realtime runs); read when a tick wakes the loop
-    node.subscribe(keys.clock, msg.Tick, lambda tick, key: node.clock_mode(tick.lockstep), depth=1)
+    node.subscribe(keys.clock, msg.Tick, lambda tick, key: node.clock_mode(tick.lockstep))
     node.subscribe(keys.joints_measured(k), msg.Joints, on_joints, trigger=True)
     node.ready()
     node.set_state(msg.State.RUNNING)

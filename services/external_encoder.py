@@ -295,7 +295,7 @@ def run(node: Node, core: ExternalEncoderCore, k: int) -> None:
             newest[:] = [out]
             node.rate.mark()
 
-    node.subscribe(keys.clock, msg.Tick, on_tick, depth=1)
+    node.subscribe(keys.clock, msg.Tick, on_tick)
     node.subscribe(keys.joints_external(k), msg.Joints, on_joints, depth=64, trigger=True)
     node.detail.update(core.detail())
     node.ready()

@@ -121,9 +121,10 @@ def run(node: Node, config: Config, seed: int, moves: int, retarget_every: float
         clock[:] = [tick.t]
         node.sim_time = tick.t
 
-    node.subscribe(keys.goal("*"), msg.Clarke, on_goal, depth=4 * core.K, latched=True)
-    node.subscribe(keys.plan, msg.Plan, on_plan, depth=4, latched=True, trigger=True)
-    node.subscribe(keys.clock, msg.Tick, on_tick, depth=1)
+    # goals are read when a plan (or the idle timeout, IDLE_S) wakes the loop: room for what arrives meanwhile
+    node.subscribe(keys.goal("*"), msg.Clarke, on_goal, depth=max(256, 4 * core.K), latched=True)
+    node.subscribe(keys.plan, msg.Plan, on_plan, latched=True, trigger=True)
+    node.subscribe(keys.clock, msg.Tick, on_tick)
     node.set_state(msg.State.CATCHING_UP)
     node.wait_latched()
     node.ready()

@@ -231,7 +231,7 @@ def run(node: Node, config: Config) -> None:
     # goals, then ticks. At start-up the clock runs while the latched fetch is still out, so one batch
     # may hold early ticks together with the fetched goals: a goal set named for tick 0 must still start
     # at tick 0, or a lockstep run would depend on that race.
-    node.subscribe(keys.plan, msg.Plan, on_plan, depth=4, latched=True)
+    node.subscribe(keys.plan, msg.Plan, on_plan, latched=True)
     node.subscribe(keys.goal("*"), msg.Clarke, on_goal, depth=4 * core.K, latched=True)
     node.subscribe(keys.clock, msg.Tick, on_tick, depth=8, trigger=True)
     node.set_state(msg.State.CATCHING_UP)

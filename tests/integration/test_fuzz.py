@@ -36,7 +36,8 @@ from tests.integration.harness import wait_until
 KEYS = Keys("demo")
 # key -> (message type, services subscribed to it)
 CTRL = [f"controller/{k}" for k in range(K)]
-TARGETS: dict[str, tuple[type[msg.Message], list[str]]] = {KEYS.clock: (msg.Tick, CTRL + ["trajectory", "planner"]),
+ENC = [f"encoder/{k}" for k in range(K)]  # the encoders read the clock's mode
+TARGETS: dict[str, tuple[type[msg.Message], list[str]]] = {KEYS.clock: (msg.Tick, CTRL + ENC + ["trajectory", "planner"]),
                                                             KEYS.plan: (msg.Plan, ["trajectory", "planner"])}
 for _k in range(K):
     TARGETS[KEYS.goal(_k)] = (msg.Clarke, ["trajectory", "planner"])
