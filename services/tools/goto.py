@@ -143,7 +143,7 @@ def main(argv: list[str], prog: str = "clarkeflow goto") -> int:
         ap.exit(2, f"{prog}: name the segments to move (--segment K, repeatable) or --all\n")
     if not (math.isfinite(args.wait_s) and args.wait_s > 0):
         ap.exit(2, f"{prog}: --wait-s = {args.wait_s!r}; bound: a finite number > 0\n")
-    robot = args.robot or config.robot
+    robot = args.robot or config.robot.name
     root = f"clarke/{robot}"
     with zenoh.open(session_config(args.connect or list(config.bus().connect))) as session:
         latched_goals, latched_plan = _read_latched(session, root, config.K)
