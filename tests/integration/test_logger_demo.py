@@ -114,8 +114,10 @@ def test_recorded_values_match_what_was_published(run):
             np.testing.assert_allclose(times, ticks * CONFIG.sim.dt, rtol=0, atol=1e-9)
         last = rec.get("measured", k)[-1]
         ticks, _, rho = recording.scalars(f"demo/seg/{k}/measured")
-        assert ticks[-1] == last.seq
-        np.testing.assert_array_equal(rho[-1], last.rho)  # final measured == last published
+        # the logger holds the last tick the demo's recorder saw (the two observers stop independently:
+        # the logger may also hold the one tick published while the recorder was closing)
+        assert last.seq in ticks and ticks[-1] - last.seq in (0, 1), (ticks[-1], last.seq)
+        np.testing.assert_array_equal(rho[list(ticks).index(last.seq)], last.rho)
 
 
 def test_backbone_tip_is_the_segment_transform_of_the_measured_coordinates(run):
