@@ -54,10 +54,11 @@ class PlannerCore:
         """Why a goal seen on ``seg/<k>/goal`` is invalid (then it does not count as issued), or None."""
         if k is None or not 0 <= k < self.K:
             return f"no segment {k} in this robot (0..{self.K - 1})"
-        if goal.seq > self.issued + MAX_GOAL_SETS_AHEAD:
-            return (f"seq: goal set {goal.seq} is more than {MAX_GOAL_SETS_AHEAD} ahead of the newest issued "
-                    f"{self.issued}: implausible, ignored")
-        return goal_error(goal.rho, float(self.d_ref[k]), self.phi_max, self.theta_max)
+        why = goal_error(goal.rho, float(self.d_ref[k]), self.phi_max, self.theta_max)
+        if why is None and goal.seq > self.issued + MAX_GOAL_SETS_AHEAD:
+            why = (f"seq: goal set {goal.seq} is more than {MAX_GOAL_SETS_AHEAD} ahead of the newest issued "
+                   f"{self.issued}: implausible, ignored")
+        return why
 
     def saw_goal(self, seq: int) -> None:
         self.issued = max(self.issued, seq)

@@ -216,7 +216,9 @@ class LogModel:
             self.ignored += 1  # a segment this robot does not have
             return False
         last = self._last_seq.get(key)
-        if last is not None and last == m.seq and kind not in ("source",):
+        # a re-sent tick repeats its seq; the trajectory re-sends the setpoints of ticks k and k+1 (it
+        # publishes one tick ahead), so for setpoints an older seq is a re-send too
+        if last is not None and kind not in ("source",) and (m.seq == last or (kind == "setpoint" and m.seq < last)):
             self.duplicates += 1
             return False
         self._last_seq[key] = m.seq
