@@ -382,6 +382,8 @@ class Sim:
                     time.sleep(max(0.0, self.deadline - time.perf_counter()))
                     break
                 node.spin(remaining, precise=True)
+            if not node.running:
+                break  # stopped mid-tick: the tick is not over, so nothing in it was missed
             node.poll()  # queued while the loop was busy
             self.account_misses()
             self.step()
