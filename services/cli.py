@@ -3,7 +3,7 @@
 Clean stop at any moment: for the services and ``up`` (:data:`CLEAN_STOP`), SIGINT/SIGTERM
 exits 0 whatever the process is doing. Before the command has opened anything (while Python
 imports the service: numpy, zenoh, rerun take a second or more on a loaded machine) there is
-nothing to close, so the first handler exits at once with status 0; the service's
+nothing to close, so the first handler exits at once with status 0 (``os._exit``); the service's
 :class:`common.runtime.node.Node` then installs its own handler, which stops the loop and closes
 the session. ``clarkeflow up`` starts its children with SIGINT/SIGTERM blocked (pending, not lost)
 and :func:`main` unblocks them once that first handler is in, so even a signal that arrives while
@@ -14,6 +14,7 @@ ignored: the process is already on its way out with its status.
 from __future__ import annotations
 
 import importlib
+import os
 import signal
 import sys
 
@@ -41,8 +42,14 @@ STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM)
 
 
 def _exit_before_start(signum: int, frame) -> None:
-    """SIGINT/SIGTERM while the command is still importing: nothing is open yet, exit 0 now."""
-    raise SystemExit(0)
+    """SIGINT/SIGTERM while the command is still importing: nothing is open yet, exit 0 now.
+
+    ``os._exit``, not ``SystemExit``: a signal handler runs wherever the main thread is, and an
+    exception raised inside an import machinery callback (a module lock's weakref callback) is
+    printed as "ignored" and lost, so the process would run on with its stop request consumed."""
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os._exit(0)
 
 
 def usage() -> str:

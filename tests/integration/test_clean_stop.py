@@ -237,4 +237,5 @@ def test_up_exits_0_on_sigint_or_sigterm_at_any_moment(endpoint, tmp_path, figur
                        "left": left})
     figure("up", trials=trials, load_avg_1min=round(os.getloadavg()[0], 2))
     bad = [t for t in trials if t["exit"] != 0 or t["left"]]
-    assert not bad, (bad, "\n".join((tmp_path / f"up-{i}.log").read_text()[-1500:] for i in range(UP_TRIALS)))
+    assert not bad, (bad, "\n".join(f"--- up-{i}.log\n" + (tmp_path / f"up-{i}.log").read_text()[-3000:]
+                                     for i, t in enumerate(trials) if t in bad))
