@@ -28,9 +28,16 @@ Faults (README, "Faults and recovery"):
   command moves from the held one to the newest command along the straight line in joint space
   (so it stays on the manifold) with a speed profile bounded by ``[limits] v_max`` and ``a_max``
   (infinity norm over the joints), then passes commands through again.
+- **Outdated commands expire.** A command for a tick ``resume_after_s`` or more behind the sim's
+  tick is ignored (realtime only; in lockstep no tick passes without its commands). After a link
+  cut the network delivers what it buffered in a burst: the controllers answer the backlog of
+  measurements with commands for long-gone ticks, in seq order, one tick apart. Applied, they
+  would replay the cut's motion within a few ticks, each a small seq gap that looks like no hold
+  at all; ignored, the first fresh command ends the hold with a rate-limited resume.
 - **Evidence.** Status ``detail`` carries ``max_applied_step_m`` (largest change of any applied joint
-  command between ticks), ``max_state_step_m`` (same for the actuator state), ``resumes`` and
-  ``stale_ignored`` (commands dropped as duplicate or older than the applied one).
+  command between ticks), ``max_state_step_m`` (same for the actuator state), ``resumes``,
+  ``stale_ignored`` (commands dropped as duplicate or older than the applied one) and
+  ``expired_ignored`` (commands dropped as outdated).
 - **A restarted sim does not resume.** The sim *is* the robot: the actuator state died with the
   process, and starting again from the configured start pose at tick 0 would teleport the robot
   and run the clock backwards under every service's seq checks. A sim started by the launcher as
@@ -163,6 +170,7 @@ class Sim:
         # a miss of a tick or two is jitter (its jump is K_P x noise sized); a longer hold is a fault
         self.resume_after_ticks = max(2, round(config.sim.resume_after_s / self.dt))
         self.stale_ignored = 0
+        self.expired_ignored = 0
         self.max_applied_step = [0.0] * self.K
         self.max_state_step = [0.0] * self.K
         self.layouts = config.layouts()
@@ -223,6 +231,9 @@ class Sim:
         if joints.seq <= self.plant.command_seq[k]:
             self.stale_ignored += 1
             return  # duplicate or stale: never applied twice or out of order
+        if self.tick - joints.seq >= self.resume_after_ticks:
+            self.expired_ignored += 1
+            return  # computed for a tick a hold ago (a backlog replayed after a link cut): outdated
         gap = joints.seq - self.plant.command_seq[k]
         if gap >= self.resume_after_ticks and self.plant.command_seq[k] >= 0:  # resume after a hold
             self.limiters[k].start()
@@ -288,6 +299,7 @@ class Sim:
         d["max_state_step_m"] = max(self.max_state_step)
         d["resumes"] = self.resumes
         d["stale_ignored"] = self.stale_ignored
+        d["expired_ignored"] = self.expired_ignored
         d["resuming"] = [k for k, lim in enumerate(self.limiters) if lim.active]
         if self.missed_at:
             d["missed_at"] = self.missed_at

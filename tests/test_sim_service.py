@@ -301,6 +301,36 @@ def test_run_realtime_counts_late_arrivals_as_missed():
     assert applied_seq == [0, 0, 2]
 
 
+
+def test_realtime_a_backlog_replayed_after_a_hold_expires_and_the_resume_is_rate_limited():
+    """A link cut, healed: the held segments' controllers answer the buffered measurements with
+    commands for the 100 ticks of the cut, delivered in seq order, 50 per tick (consecutive seqs,
+    so no seq gap shows a hold), then fresh ones. Applied, the backlog would replay 8 mm of motion
+    in two ticks. It is outdated and ignored; the first fresh command ends the hold with the rate
+    limiter, so no applied step exceeds the limiter's hand-over (``catch_m``)."""
+    s = Sim(FakeNode(), CONFIG, lockstep=False)
+
+    def q(seq):  # 0.08 mm/tick along the manifold up to tick 111, then at rest
+        return LAYOUT.decode([8e-5 * min(seq, 111), 0.0])
+
+    def tick(seqs):
+        s.publish_tick()
+        take_commands(s, [command_event(k, seq, q(seq)) for seq in seqs for k in range(4)])
+        s.account_misses()
+        s.step()
+
+    for j in range(10):
+        tick([j])
+    for _ in range(100):
+        tick([])  # ticks 10..109, the cut: the sim holds tick 9's command
+    tick(range(10, 60))  # tick 110, healed: the backlog ...
+    tick([*range(60, 110), 111])  # tick 111: ... and the first fresh command
+    while s.tick < 400:
+        tick([s.tick])
+    assert s.expired_ignored >= 4 * 90 and s.resumes == 4, (s.expired_ignored, s.resumes)
+    assert max(s.max_applied_step) <= s.limiters[0].catch_m + 1e-12, s.max_applied_step
+    np.testing.assert_allclose(s.plant.applied[0], q(111), atol=1e-15)
+
 # ---------------------------------------------------------------- MeasuredEncoder
 
 def joints(seq, q):

@@ -241,10 +241,6 @@ def test_lockstep_across_two_network_stacks_ends_at_the_goals(netns, tmp_path, f
                                "wall_s": round(time.monotonic() - t0, 1)})
 
 
-@pytest.mark.xfail(strict=False, reason=(
-    "open regression since the runtime's new receive path (aba8af1): after a 1 s link cut in realtime, client "
-    "mode through two routers, the largest actuator-state step exceeds the bound (0.65-15 mm against 0.249 mm); "
-    "not yet understood, see issue 14's note. The lockstep and router-restart cases pass."))
 def test_realtime_link_cut_for_1_s_mid_move_holds_and_completes(netns, tmp_path, figure):
     with TwoHosts(netns, tmp_path) as hosts:
         hosts.start_up("robot")
