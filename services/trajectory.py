@@ -16,7 +16,8 @@ limits); with ``"queue"`` it waits until the move has ended. A goal set whose go
 ``stop = true`` brings every segment to rest as fast as the limits allow
 (``common.trajectory.stop``). A restarted trajectory generator adopts the latched plan and
 continues it (a replanned one too: the Plan carries the state it started from), so the setpoints
-do not jump and the move still ends at its goal.
+do not jump and the move still ends at its goal. Only at start-up: once it serves ticks it is the
+plan's author, and a newer plan from anybody else is rejected on ``@errors``.
 """
 
 from __future__ import annotations
@@ -200,6 +201,11 @@ def run(node: Node, config: Config) -> None:
             del sent[old]
 
     def on_plan(p: msg.Plan, key: str) -> None:
+        if sent:  # serving ticks: this generator plans itself (its own plans come back here too)
+            if p.seq > core.plan_seq:
+                node.reject(key, f"plan {p.seq}: not adopted, a plan is adopted only at start-up "
+                                 f"(this generator's newest is {core.plan_seq})", p.seq)
+            return
         if core.adopt(p):
             plan_pub.put(p)  # keep serving it to late joiners
             node.log(f"continuing plan {p.seq} (goal set {p.goal_seq}, ends at t = {p.t_end:.2f} s)")

@@ -11,6 +11,7 @@ import pytest
 
 from common.runtime.inputs import concrete_key
 from common.runtime.node import Node
+from common.runtime.owners import ANONYMOUS, MAX_KEYS, KeyOwners
 from common.wire import messages as msg
 from common.wire.config import BusSettings
 
@@ -90,3 +91,53 @@ def test_injected_payloads_come_first(node):
     inp.inject("unit/latched", msg.encode(msg.Tick(seq=1, t=0.0, dt=0.01)))
     settle(node, lambda: len(got) == 2)
     assert got == [1, 2]
+
+
+# ---------------------------------------------------------------- one publisher per key
+
+def test_key_owners_first_publisher_owns_until_silent_for_the_hold():
+    owners = KeyOwners(hold_s=0.5)
+    a, b = ("zid-a", 1), ("zid-b", 7)
+    assert owners.admit("k", a, 10.0) == (True, None)
+    ok, why = owners.admit("k", b, 10.3)
+    assert not ok and "second publisher zid-b/7" in why and "belongs to zid-a/1" in why
+    assert owners.admit("k", a, 10.6) == (True, None)  # the owner's own samples keep it live
+    assert owners.admit("other", b, 10.6) == (True, None)  # ownership is per concrete key
+    ok, note = owners.admit("k", ANONYMOUS, 11.2)  # the owner silent for 0.6 s: taken over
+    assert ok and "anonymous took the key over from zid-a/1" in note
+    assert owners.owner("k") == ANONYMOUS and not owners.admit("k", a, 11.3)[0]
+
+
+def test_key_owners_forget_the_longest_silent_keys_first():
+    owners = KeyOwners(hold_s=1.0)
+    for i in range(MAX_KEYS + 10):
+        owners.admit(f"k/{i}", ("z", 1), float(i))
+    assert owners.owner("k/0") is None and owners.owner(f"k/{MAX_KEYS + 9}") == ("z", 1)
+
+
+def test_a_second_live_publisher_is_rejected_and_counted_then_takes_over_once_the_owner_is_silent():
+    settings = BusSettings(mode="peer", connect=(), robot="unit", heartbeat_timeout_s=0.3)
+    with Node("test", settings, handle_signals=False, watch_peers=False) as node:
+        got, shared = [], []
+        node.subscribe("unit/stream", msg.Clarke, lambda m, key: got.append(m.seq))
+        goal = node.keys.goal(0)  # a shared kind (common.wire.keys.SHARED_KINDS)
+        node.subscribe(goal, msg.Clarke, lambda m, key: shared.append(m.seq))
+        owner = node.publisher("unit/stream", msg.Clarke)
+        owner.put(msg.Clarke(seq=1, rho=(0.0, 0.0)))
+        settle(node, lambda: got == [1])
+        forged = msg.encode(msg.Clarke(seq=2 ** 40, rho=(0.0, 0.0)))  # an absurd seq, anonymous
+        put(node, "unit/stream", forged)
+        owner.put(msg.Clarke(seq=2, rho=(0.0, 0.0)))
+        settle(node, lambda: got == [1, 2] and node.rejected == 1)
+        assert node.detail["foreign"] == {"unit/stream": 1}
+        assert "second publisher anonymous" in node._last_error
+        time.sleep(0.4)  # the owner silent for longer than the hold: the next publisher takes over
+        put(node, "unit/stream", msg.encode(msg.Clarke(seq=0, rho=(0.0, 0.0))))
+        settle(node, lambda: got == [1, 2, 0])
+        owner.put(msg.Clarke(seq=3, rho=(0.0, 0.0)))  # now the first publisher is the second one
+        settle(node, lambda: node.rejected == 2)
+        assert got == [1, 2, 0]
+        # a shared key takes every publisher
+        node.publisher(goal, msg.Clarke).put(msg.Clarke(seq=1, rho=(0.0, 0.0)))
+        put(node, goal, msg.encode(msg.Clarke(seq=2, rho=(0.0, 0.0))))
+        settle(node, lambda: shared == [1, 2])

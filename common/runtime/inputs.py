@@ -23,6 +23,7 @@ from typing import Any, Callable, Generic
 
 import zenoh
 
+from common.runtime.owners import KeyOwners, source_of
 from common.wire import messages as msg
 
 Handler = Callable[[Any, str], None]
@@ -38,14 +39,23 @@ class Input(Generic[msg.T]):
     """One subscription: samples of ``key`` decoded as ``msg_type``, each passed to ``handler``.
 
     ``received`` counts the valid messages handed over, ``rejected`` the invalid ones (reported by
-    the node on ``@errors``). ``injected`` holds payloads that reached the input another way (the
+    the node on ``@errors``). With ``owners`` (:class:`~common.runtime.owners.KeyOwners`) a sample
+    from a second live publisher of its key is not decoded: ``on_foreign`` reports it and
+    ``foreign`` counts it; a take-over from a silent owner is passed to ``on_takeover``. ``injected`` holds payloads that reached the input another way (the
     replies of a latched fetch); they are taken before the channel's samples.
     """
 
     def __init__(self, session: zenoh.Session, key: str, msg_type: type[msg.T], handler: Handler,
-                 on_invalid: Callable[[str, str, bytes], None], depth: int, token: bytes) -> None:
+                 on_invalid: Callable[[str, str, bytes], None], depth: int, token: bytes,
+                 owners: KeyOwners | None = None,
+                 on_foreign: Callable[[str, str, bytes], None] | None = None,
+                 on_takeover: Callable[[str, str], None] | None = None) -> None:
         self.key, self.msg_type, self.handler = key, msg_type, handler
         self._on_invalid = on_invalid
+        self.owners = owners
+        self._on_foreign = on_foreign or on_invalid
+        self._on_takeover = on_takeover
+        self.foreign = 0
         self._token = token
         self._sub = session.declare_subscriber(key, zenoh.handlers.RingChannel(depth))
         self._wake = session.declare_publisher(concrete_key(key),
@@ -74,9 +84,20 @@ class Input(Generic[msg.T]):
         payload = sample.payload.to_bytes()
         if payload == self._token:
             return 0
-        return self._handle(str(sample.key_expr), payload)
+        key = str(sample.key_expr)
+        if self.owners is not None:
+            admitted, note = self.owners.admit(key, source_of(sample), self.received_at)
+            if not admitted:
+                self.foreign += 1
+                self._on_foreign(key, note, payload)
+                return 0
+            if note and self._on_takeover is not None:
+                self._on_takeover(key, note)
+        return self._handle(key, payload)
 
     def _handle(self, key: str, payload: bytes) -> int:
+        """Decode and hand over one payload (latched replies come here directly: they answer this
+        node's own query, so they are not subject to the owner rule)."""
         try:
             m = msg.decode(self.msg_type, payload)
         except msg.MessageError as e:

@@ -30,12 +30,13 @@ import zenoh
 
 from common.runtime.health import HealthEvent, PeerHealth
 from common.runtime.inputs import Handler, Input, new_token
+from common.runtime.owners import KeyOwners
 from common.runtime.publisher import Latch, Publisher
 from common.runtime.scheduling import Scheduling, apply_scheduling
 from common.runtime.session import open_session
 from common.wire import messages as msg
 from common.wire.config import BusSettings
-from common.wire.keys import Keys, service_id
+from common.wire.keys import Keys, is_shared, service_id
 from common.wire.outcome import Outcome
 
 STATUS_HZ = 10.0
@@ -44,6 +45,8 @@ INPUT_DEPTH = 64
 """Samples an input holds by default before the oldest is dropped."""
 IDLE_S = 0.2
 """How long :meth:`Node.spin` waits for its trigger by default, s."""
+FOREIGN_KEYS_KEPT = 32
+"""Keys listed at most in Status ``detail["foreign"]`` (counts of second publishers' samples)."""
 LATCH_QUERY_TIMEOUT_S = 2.0
 STOPPED_GRACE_S = 0.05
 """Pause between the final Status and the token's removal, so watchers see a clean stop, s."""
@@ -140,6 +143,7 @@ class Node:
                                     realtime=False, latched=False)
         self._alive = self.session.liveliness().declare_token(self.keys.alive(service, segment))
         self._heartbeat_period = 1.0 / status_hz
+        self._owner_hold_s = settings.heartbeat_timeout_s
         self.rejected = 0
         self.health: PeerHealth | None = None
         if watch_peers is not False:
@@ -349,13 +353,19 @@ class Node:
                   latched: bool = False, trigger: bool = False) -> Input:
         """Hand every valid ``msg_type`` message on ``key`` (may be a wildcard) to ``handler(message, key)``.
 
+        Each concrete key has one publisher (:mod:`common.runtime.owners`): a second live one is
+        rejected on ``@errors`` and counted in Status ``detail["foreign"]``; the keys of
+        :data:`~common.wire.keys.SHARED_KINDS` (goals, plan, source selection) take every publisher.
+
         Invalid payloads are rejected on ``@errors``. Inputs are drained in the order they were
         subscribed (a service subscribes what must be known first, first). ``trigger`` makes this
         input the one :meth:`spin` waits on (the first one subscribed if none is marked). With
         ``latched``, the latched publishers of ``key`` are also asked for their last message, so a
         late joiner catches up (replies and live samples may overlap: dedupe by ``seq``).
         """
-        inp = Input(self.session, key, msg_type, handler, self.reject_payload, depth, self._token)
+        owners = None if is_shared(key) else KeyOwners(self._owner_hold_s)
+        inp = Input(self.session, key, msg_type, handler, self.reject_payload, depth, self._token,
+                    owners=owners, on_foreign=self._on_foreign, on_takeover=self._on_takeover)
         self._inputs.append(inp)
         if trigger or self._trigger is None:
             self._trigger = inp
@@ -374,6 +384,16 @@ class Node:
             self.reject(key, reason, seq)
         for text in outcome.notes:
             self.log(text)
+
+    def _on_foreign(self, key: str, reason: str, payload: bytes) -> None:
+        """A sample of a second live publisher: rejected, and counted per key in Status ``detail["foreign"]``."""
+        foreign = self.detail.setdefault("foreign", {})
+        if key in foreign or len(foreign) < FOREIGN_KEYS_KEPT:
+            foreign[key] = foreign.get(key, 0) + 1
+        self.reject_payload(key, reason, payload)
+
+    def _on_takeover(self, key: str, note: str) -> None:
+        self.log(f"{key}: {note}")
 
     def reject_payload(self, key: str, reason: str, payload: bytes) -> None:
         """Report a payload that is no valid message (its ``seq`` if one can be read) on ``@errors``."""

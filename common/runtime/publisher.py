@@ -45,8 +45,8 @@ class Latch:
 
 
 class Publisher:
-    """A declared Zenoh publisher that encodes messages; ``latched`` answers late joiners' queries
-    with the last message published (a :class:`Latch`)."""
+    """A declared Zenoh publisher that encodes messages and stamps its source info on each;
+    ``latched`` answers late joiners' queries with the last message published (a :class:`Latch`)."""
 
     def __init__(self, node: "Node", key: str, msg_type: type[msg.Message], *, realtime: bool,
                  latched: bool) -> None:
@@ -56,6 +56,8 @@ class Publisher:
             priority=zenoh.Priority.REAL_TIME if realtime else zenoh.Priority.DATA,
             express=realtime, congestion_control=zenoh.CongestionControl.DROP)
         self._latch = Latch(node.session, key, msg_type) if latched else None
+        self._id = self._pub.id
+        self._sn = 0
 
     def put(self, message: msg.Message, extra: dict | None = None) -> bytes:
         """Encode and publish ``message`` (with ``extra`` fields beside the contract ones, which
@@ -65,9 +67,12 @@ class Publisher:
         return payload
 
     def put_raw(self, payload: bytes) -> None:
+        """Publish ``payload`` with this publisher's source info (entity id, sample number): the
+        receivers' owner rule (:mod:`common.runtime.owners`) tells its stream from any other."""
         if self._latch is not None:
             self._latch.hold_raw(payload)
-        self._pub.put(payload)
+        self._sn += 1
+        self._pub.put(payload, source_info=zenoh.SourceInfo(self._id, self._sn))
 
     def undeclare(self) -> None:
         if self._latch is not None:

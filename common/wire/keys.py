@@ -117,6 +117,17 @@ def key_kind(key: str) -> tuple[str, int | None]:
     return "/".join(parts), None
 
 
+SHARED_KINDS = frozenset({"goal", "plan", "source"})
+"""Key kinds several publishers share by design (goals: the planner, ``clarkeflow goto``, an
+operator; the plan: a restarted trajectory generator; the source selection: any operator tool).
+Every other key carries one publisher's stream (:mod:`common.runtime.owners`)."""
+
+
+def is_shared(key: str) -> bool:
+    """Whether ``key`` (a contract key or key expression) is of a :data:`SHARED_KINDS` kind."""
+    return key_kind(key)[0] in SHARED_KINDS
+
+
 def message_type(kind: str) -> type[msg.Message] | None:
     """The message type a key kind carries (see :func:`key_kind`), or None if unknown."""
     if kind == "@status":

@@ -3,6 +3,13 @@
 It opens its own Zenoh session (client of a router), subscribes to ``clarke/<robot>/**`` and the
 ``@status``/``@errors`` spaces, and keeps each valid message by kind and segment. Payloads that do
 not decode are kept too (``invalid``): what the services published must always decode.
+
+Traffic injected on a key can neither fail nor pass a check of the demo's summary: a sample from a
+second live publisher of a one-publisher key (:mod:`common.runtime.owners`, the rule every service
+applies to its inputs) is *foreign*: counted per key kind in :attr:`Recorder.foreign`, not
+recorded. Every clarkeflow publisher stamps Zenoh source info; a payload without it that does not
+decode (on a shared key such as a goal, or from an external client) is listed in
+:attr:`Recorder.invalid_foreign`, not in :attr:`Recorder.invalid`.
 """
 
 from __future__ import annotations
@@ -16,9 +23,10 @@ from typing import Any
 import zenoh
 
 from common.wire import messages as msg
+from common.runtime.owners import ANONYMOUS, KeyOwners, source_of
 from common.runtime.session import zenoh_config
-from common.wire.config import BusSettings
-from common.wire.keys import Keys, key_kind, message_type
+from common.wire.config import HEARTBEAT_TIMEOUT_S, BusSettings
+from common.wire.keys import Keys, is_shared, key_kind, message_type
 
 
 CHANNEL_DEPTH = 1 << 17
@@ -46,12 +54,17 @@ class Recorder:
         self.session = zenoh.open(zenoh_config(BusSettings(mode=mode, connect=(endpoint,), robot=robot,
                                                            secure_dir=secure_dir, identity=identity)))
         self._lock = threading.Lock()
-        self._arrived: list[tuple[str, bytes]] = []  # not yet sorted by (kind, segment)
-        self._raw: dict[tuple[str, int | None], list[tuple[str, bytes]]] = collections.defaultdict(list)
+        self._arrived: list[tuple[str, bytes, bool]] = []  # (key, payload, anonymous), not yet sorted
+        self._raw: dict[tuple[str, int | None], list[tuple[str, bytes, bool]]] = collections.defaultdict(list)
         self._decoded: dict[tuple[str, int | None], list[msg.Message]] = collections.defaultdict(list)
+        self._decoded_services: dict[tuple[str, int | None], list[msg.Message]] = collections.defaultdict(list)
         self._done: dict[tuple[str, int | None], int] = collections.defaultdict(int)
         self._invalid: list[tuple[str, str]] = []
+        self._invalid_foreign: list[tuple[str, str]] = []
         self.count = 0
+        self.foreign: collections.Counter[str] = collections.Counter()
+        """Foreign samples (not published by the services) per key kind, not recorded."""
+        self._owners = KeyOwners(HEARTBEAT_TIMEOUT_S)
         self.last_at = time.monotonic()
         self.status: dict[tuple[str, int | None], msg.Status] = {}
         # FIFO channels drained by one thread (as the logger does): Zenoh's receive path only
@@ -87,6 +100,11 @@ class Recorder:
         if sample.kind != zenoh.SampleKind.PUT:
             return
         key = str(sample.key_expr)
+        source = source_of(sample)
+        if not is_shared(key) and not self._owners.admit(key, source, time.monotonic())[0]:
+            with self._lock:
+                self.foreign[key_kind(key)[0]] += 1
+            return
         payload = sample.payload.to_bytes()
         status = None
         if "/@status/" in key:
@@ -97,16 +115,16 @@ class Recorder:
         with self._lock:
             if status is not None:
                 self.status[(status.service, status.segment)] = status
-            self._arrived.append((key, payload))
+            self._arrived.append((key, payload, source == ANONYMOUS))
             self.count += 1
             self.last_at = time.monotonic()
 
     def _sort_arrived(self) -> None:
         """File what arrived under its (kind, segment) (caller holds the lock)."""
-        for key, payload in self._arrived:
-            kind, seg = key_kind(key)
+        for item in self._arrived:
+            kind, seg = key_kind(item[0])
             if message_type(kind) is not None:
-                self._raw[(kind, seg)].append((key, payload))
+                self._raw[(kind, seg)].append(item)
         self._arrived.clear()
 
     def _decode_pending(self, where: tuple[str, int | None]) -> None:
@@ -116,27 +134,31 @@ class Recorder:
         if start == len(raw):
             return
         typ = message_type(where[0])
-        out = self._decoded[where]
-        for key, payload in raw[start:]:
+        out, services = self._decoded[where], self._decoded_services[where]
+        for key, payload, anonymous in raw[start:]:
             try:
-                out.append(msg.decode(typ, payload))
+                m = msg.decode(typ, payload)
+                out.append(m)
+                if not anonymous:
+                    services.append(m)
             except msg.MessageError as e:
-                self._invalid.append((key, str(e)))
+                (self._invalid_foreign if anonymous else self._invalid).append((key, str(e)))
         self._done[where] = len(raw)
 
-    def get(self, kind: str, segment: int | None = None) -> list[Any]:
-        """Every valid message recorded on ``kind`` (see :func:`common.wire.keys.key_kind`) of ``segment``."""
+    def get(self, kind: str, segment: int | None = None, services_only: bool = False) -> list[Any]:
+        """Every valid message recorded on ``kind`` (see :func:`common.wire.keys.key_kind`) of
+        ``segment``; with ``services_only`` only those with source info (a clarkeflow publisher's)."""
         self._read_sync()
         with self._lock:
             self._decode_pending((kind, segment))
-            return list(self._decoded.get((kind, segment), []))
+            return list((self._decoded_services if services_only else self._decoded).get((kind, segment), []))
 
     def latest(self, kind: str, segment: int | None = None) -> Any | None:
         """The newest valid message on ``kind`` of ``segment`` (decodes only what it must), or None."""
         self._read_sync()
         with self._lock:
             self._sort_arrived()
-            for key, payload in reversed(self._raw.get((kind, segment), [])):
+            for key, payload, _ in reversed(self._raw.get((kind, segment), [])):
                 try:
                     return msg.decode(message_type(kind), payload)
                 except msg.MessageError:
@@ -145,13 +167,25 @@ class Recorder:
 
     @property
     def invalid(self) -> list[tuple[str, str]]:
-        """(key, reason) of every recorded payload that does not decode."""
+        """(key, reason) of every payload a clarkeflow publisher (source info stamped) published
+        that does not decode."""
+        self._decode_all()
+        with self._lock:
+            return list(self._invalid)
+
+    @property
+    def invalid_foreign(self) -> list[tuple[str, str]]:
+        """(key, reason) of every payload without source info (not from a service) that does not decode."""
+        self._decode_all()
+        with self._lock:
+            return list(self._invalid_foreign)
+
+    def _decode_all(self) -> None:
         self._read_sync()
         with self._lock:
             self._sort_arrived()
             for where in list(self._raw):
                 self._decode_pending(where)
-            return list(self._invalid)
 
     @property
     def data(self) -> dict[tuple[str, int | None], list[msg.Message]]:

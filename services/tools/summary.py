@@ -14,6 +14,10 @@ Definitions (all in SI units; joint values from decoding Clarke setpoints with t
   last setpoint with nonzero velocity); ``synchronised_end`` checks that every moving segment's
   ``t_end`` is the same and lies within one tick after the plan's ``t0 + T``.
 
+Every figure and check is computed from what the services published (``services_only``: samples
+with a clarkeflow publisher's source info, and on one-publisher keys only the owner's), so traffic
+injected on a key can neither fail nor pass a check; ``foreign_messages`` counts it separately.
+
 The tracking figures use the ticks up to the end of the run as the planner defines it (the last
 plan's end + ``[planner] settle_s``), not the few ticks the sim runs on while everything stops, so
 two lockstep runs with one seed give identical figures.
@@ -37,18 +41,18 @@ def _by_seq(messages) -> dict[int, object]:
 
 def run_end(rec, config: Config) -> float:
     """Sim time (s) at which the run is over: the last plan's end + settle_s (inf without a plan)."""
-    plans = rec.get("plan")
+    plans = rec.get("plan", services_only=True)
     return plans[-1].t_end + config.planner.settle_s if plans else float("inf")
 
 
 def segment_figures(rec, config: Config, k: int) -> dict:
     layout = config.segments[k].layout()
     end = run_end(rec, config) + 1e-9
-    setpoints = _by_seq(m for m in rec.get("setpoint", k) if m.t <= end)
-    measured = _by_seq(rec.get("measured", k))
-    jmeasured = _by_seq(rec.get("joints/measured", k))
-    commands = list(_by_seq(m for m in rec.get("joints/command", k) if m.t <= end).values())
-    plans = rec.get("plan")
+    setpoints = _by_seq(m for m in rec.get("setpoint", k, services_only=True) if m.t <= end)
+    measured = _by_seq(rec.get("measured", k, services_only=True))
+    jmeasured = _by_seq(rec.get("joints/measured", k, services_only=True))
+    commands = list(_by_seq(m for m in rec.get("joints/command", k, services_only=True) if m.t <= end).values())
+    plans = rec.get("plan", services_only=True)
     ticks = sorted(set(setpoints) & set(measured))
     out = {"segment": k, "n": layout.n, "ticks": len(ticks)}
     if not ticks:
@@ -103,10 +107,10 @@ def summarize(rec, config: Config, *, mode: ClockMode, seed: int, moves: int, wa
               processes: list[dict], missed: int) -> dict:
     """The ``summary.json`` document (see README, "The demo")."""
     per = [segment_figures(rec, config, k) for k in range(config.K)]
-    clock = rec.get("clock")
+    clock = rec.get("clock", services_only=True)
     ticks = len({m.seq for m in clock})
     sim_time = max((m.t for m in clock), default=0.0)
-    plans = rec.get("plan")
+    plans = rec.get("plan", services_only=True)
     lim = config.limits
     tol = 1e-9
     noise = config.sim.noise
@@ -141,6 +145,7 @@ def summarize(rec, config: Config, *, mode: ClockMode, seed: int, moves: int, wa
         "a_max": lim.a_max,
         "max_constraint_residual": max((p["max_constraint_residual"] or 0.0) for p in per),
         "invalid_messages": len(rec.invalid),
+        "foreign_messages": {"second_publisher": dict(rec.foreign), "invalid_without_source": len(rec.invalid_foreign)},
         "recorded_ticks_missing": (max((m.seq for m in clock), default=-1) + 1) - ticks,
         "processes": processes,
         "per_segment": per,

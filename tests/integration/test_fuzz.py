@@ -8,8 +8,9 @@
   ticking while the payloads arrive (the rates before and during are printed, not asserted).
 - ``test_flood_and_stale_replay``: 10,000 messages/s for 3 s on a controller's ``measured`` and the
   sim's ``joints/command`` (garbage plus *valid* stale messages: old seq, wild on-manifold values):
-  the loop keeps ticking, the controller's RSS does not grow past a bound, and no stale command is
-  ever applied (the actuator state never steps more than in a fault-free run).
+  the loop keeps ticking, the controller's RSS does not grow past a bound, the flooder's samples are
+  rejected as a second live publisher's (Status ``foreign``), and no stale command is ever applied
+  (the actuator state never steps more than in a fault-free run).
 """
 
 from __future__ import annotations
@@ -224,7 +225,8 @@ def test_flood_and_stale_replay(endpoint, tmp_path):
             n = len(run.rec.get("clock"))
             wait_until(lambda: len(run.rec.get("clock")) > n + 50, 20, what="the clock ticking after the flood")
             d = run.sim_detail()
-            assert d["stale_ignored"] > 0
+            # the flooder is a second live publisher of joints/command/0: its samples never reach the core
+            assert d.get("foreign", {}).get(KEYS.joints_command(0), 0) > 0, d
             # a stale wild command applied even once would step the actuators by millimetres
             assert d["max_state_step_m"] < 1.3e-4, d
             run.check_no_crash()
@@ -232,6 +234,6 @@ def test_flood_and_stale_replay(endpoint, tmp_path):
             print(f"FIGURE flood: {sent} msgs in {flood_s:.1f} s ({sent / flood_s:.0f}/s), lockstep "
                   f"{rate_before:.0f} ticks/s before, {rate_during:.0f} during, controller/0 RSS "
                   f"{rss_before} -> peak {rss_peak} KiB, inbox_dropped {ctl.get('inbox_dropped', 0)}, "
-                  f"sim stale_ignored {d['stale_ignored']}, max state step {d['max_state_step_m']:.2e} m")
+                  f"sim foreign {d.get('foreign')}, max state step {d['max_state_step_m']:.2e} m")
         finally:
             pub_session.close()
