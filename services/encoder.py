@@ -59,8 +59,13 @@ def run(node: Node, layout: JointLayout, k: int) -> None:
         node.sim_time = joints.t
         node.rate.mark()
 
-    # the clock only for its mode (real-time scheduling in realtime runs); read when a tick wakes the loop
-    node.subscribe(keys.clock, msg.Tick, lambda tick, key: node.clock_mode(tick.lockstep))
+    # the clock only for its mode (real-time scheduling in realtime runs), read when a tick wakes the
+    # loop; then dropped: K deliveries per tick less on the chain's two cores
+    def on_clock(tick: msg.Tick, key: str) -> None:
+        node.clock_mode(tick.lockstep)
+        node.unsubscribe(clock)
+
+    clock = node.subscribe(keys.clock, msg.Tick, on_clock)
     node.subscribe(keys.joints_measured(k), msg.Joints, on_joints, trigger=True)
     node.ready()
     node.set_state(msg.State.RUNNING)

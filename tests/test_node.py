@@ -141,3 +141,22 @@ def test_a_second_live_publisher_is_rejected_and_counted_then_takes_over_once_th
         node.publisher(goal, msg.Clarke).put(msg.Clarke(seq=1, rho=(0.0, 0.0)))
         put(node, goal, msg.encode(msg.Clarke(seq=2, rho=(0.0, 0.0))))
         settle(node, lambda: shared == [1, 2])
+
+
+def test_an_input_dropped_from_its_own_handler_receives_nothing_more(node):
+    got = []
+
+    def once(m, key):
+        got.append(m.seq)
+        node.unsubscribe(inp)
+
+    inp = node.subscribe("unit/once", msg.Clarke, once)
+    node.subscribe("unit/trigger", msg.Clarke, lambda m, key: None, trigger=True)
+    for seq in (1, 2, 3):
+        put(node, "unit/once", msg.encode(msg.Clarke(seq=seq, rho=(0.0, 0.0))))
+    settle(node, lambda: got == [1])
+    put(node, "unit/once", msg.encode(msg.Clarke(seq=4, rho=(0.0, 0.0))))
+    node.spin(0.1)
+    assert got == [1] and inp.closed
+    with pytest.raises(ValueError, match="trigger"):
+        node.unsubscribe(node._trigger)

@@ -56,6 +56,7 @@ class Input(Generic[msg.T]):
         self._on_foreign = on_foreign or on_invalid
         self._on_takeover = on_takeover
         self.foreign = 0
+        self.closed = False
         self._token = token
         self._sub = session.declare_subscriber(key, zenoh.handlers.RingChannel(depth))
         self._wake = session.declare_publisher(concrete_key(key),
@@ -111,10 +112,10 @@ class Input(Generic[msg.T]):
     def poll(self) -> int:
         """Handle everything queued now (without blocking); the number of valid messages."""
         n = 0
-        while self.injected:
+        while self.injected and not self.closed:
             self.received_at = time.perf_counter()
             n += self._handle(*self.injected.popleft())
-        while (sample := self._sub.try_recv()) is not None:
+        while not self.closed and (sample := self._sub.try_recv()) is not None:
             self.received_at = time.perf_counter()
             n += self._take(sample)
         return n
@@ -129,6 +130,8 @@ class Input(Generic[msg.T]):
         return self._take(sample)
 
     def undeclare(self) -> None:
+        """Stop receiving (also from its own handler: the poll in progress ends)."""
+        self.closed = True
         for entity in (self._sub, self._wake):
             try:
                 entity.undeclare()

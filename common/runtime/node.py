@@ -375,6 +375,13 @@ class Node:
             self._fetch_threads.append(self._start_thread(lambda: self._fetch_latched(inp, done), f"fetch:{key}"))
         return inp
 
+    def unsubscribe(self, inp: Input) -> None:
+        """Drop an input that is no longer needed (safe from its own handler); not the trigger."""
+        if inp is self._trigger:
+            raise ValueError(f"{inp.key}: the trigger input cannot be dropped")
+        self._inputs = [i for i in self._inputs if i is not inp]
+        inp.undeclare()
+
     def apply(self, outcome: Outcome, key: str, outputs: dict[str, Publisher]) -> None:
         """Carry out a core's :class:`~common.wire.outcome.Outcome` for an input on ``key``: publish
         on ``outputs[name]``, report the rejects on ``@errors``, log the notes."""
