@@ -198,11 +198,6 @@ class ControllerCore:
                 "limited_ticks": self.limited_ticks, "external_age_s": age}
 
 
-CLOCK_LEAD_TICKS = 2
-"""A measurement may arrive this many ticks ahead of the clock message (they travel separately);
-one further ahead is forged or from another run, and would otherwise make every real tick stale."""
-
-
 class ControllerService:
     """The loop: inputs to the core, one command per tick, published joint command first."""
 
@@ -213,14 +208,15 @@ class ControllerService:
         keys = node.keys
         self.outputs = {"joints/command": node.publisher(keys.joints_command(k), msg.Joints),
                         "command": node.publisher(keys.command(k), msg.Clarke)}
-        # drained in this order: what a tick needs (source, setpoints, the clock's mode) before the tick
+        # drained in this order: what a tick needs (source, setpoints, the clock's mode) before the tick;
+        # the clock is read for its mode only and dropped after the first Tick (no per-tick delivery):
+        # a measurement's seq is guarded by the one-publisher rule (common.runtime.owners)
         node.subscribe(keys.source(k), msg.Source, self.on_source)
         node.subscribe(keys.external_setpoint(k), msg.Setpoint, self.on_external)
         self.setpoints = node.subscribe(keys.setpoint(k), msg.Setpoint, self.on_setpoint, depth=16)
         self.clock = node.subscribe(keys.clock, msg.Tick, self.on_clock)
         node.subscribe(keys.measured(k), msg.Clarke, self.on_measured, depth=8, trigger=True)
         self.lockstep: bool | None = None  # unknown until the first Tick
-        self.clock_seq = -1  # newest tick seen on the clock
         self.pending: msg.Clarke | None = None
         self.pending_since = 0.0
         self.last_tick = -1
@@ -228,9 +224,9 @@ class ControllerService:
 
     # ---- inputs
     def on_clock(self, tick: msg.Tick, key: str) -> None:
-        if tick.seq >= self.clock_seq:
-            self.lockstep, self.clock_seq = tick.lockstep, tick.seq
-            self.node.clock_mode(tick.lockstep)
+        self.lockstep = tick.lockstep
+        self.node.clock_mode(tick.lockstep)
+        self.node.unsubscribe(self.clock)
 
     def on_setpoint(self, sp: msg.Setpoint, key: str) -> None:
         self.core.add_setpoint(sp)
@@ -246,9 +242,6 @@ class ControllerService:
 
     def on_measured(self, m: msg.Clarke, key: str) -> None:
         node = self.node
-        if self.clock_seq >= 0 and m.seq > self.clock_seq + CLOCK_LEAD_TICKS:
-            node.reject(key, f"seq: {m.seq} is ahead of the clock (tick {self.clock_seq})", m.seq)
-            return
         if m.seq == self.last_tick and self.last_payloads:  # the sim re-sent this tick
             for pub, payload in zip(self.outputs.values(), self.last_payloads):
                 pub.put_raw(payload)

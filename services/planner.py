@@ -123,14 +123,15 @@ def run(node: Node, config: Config, seed: int, moves: int, retarget_every: float
             core.saw_plan(p)
             plan_latch.hold(p)
 
-    def on_tick(tick: msg.Tick, key: str) -> None:
-        clock[:] = [tick.t]
-        node.sim_time = tick.t
+    def on_sim_status(st: msg.Status, key: str) -> None:  # sim time at 10 Hz: no per-tick delivery
+        if st.service == "sim":
+            clock[:] = [st.t]
+            node.sim_time = st.t
 
     # goals are read when a plan (or the idle timeout, IDLE_S) wakes the loop: room for what arrives meanwhile
     node.subscribe(keys.goal("*"), msg.Clarke, on_goal, depth=max(256, 4 * core.K), latched=True)
     node.subscribe(keys.plan, msg.Plan, on_plan, latched=True, trigger=True)
-    node.subscribe(keys.clock, msg.Tick, on_tick)
+    node.subscribe(keys.status("sim"), msg.Status, on_sim_status)
     node.set_state(msg.State.CATCHING_UP)
     node.wait_latched()
     node.poll()  # what the latched fetch brought, before the plans that follow must match issued goals

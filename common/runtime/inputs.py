@@ -39,9 +39,10 @@ class Input(Generic[msg.T]):
     """One subscription: samples of ``key`` decoded as ``msg_type``, each passed to ``handler``.
 
     ``received`` counts the valid messages handed over, ``rejected`` the invalid ones (reported by
-    the node on ``@errors``). With ``owners`` (:class:`~common.runtime.owners.KeyOwners`) a sample
-    from a second live publisher of its key is not decoded: ``on_foreign`` reports it and
-    ``foreign`` counts it; a take-over from a silent owner is passed to ``on_takeover``. ``injected`` holds payloads that reached the input another way (the
+    the node on ``@errors``). With ``owners`` (:class:`~common.runtime.owners.KeyOwners`) a valid
+    message from a second live publisher of its key is not handed over: ``on_foreign`` reports it
+    and ``foreign`` counts it (an invalid one is rejected as invalid, whoever sent it); a take-over
+    from a silent owner is passed to ``on_takeover``. ``injected`` holds payloads that reached the input another way (the
     replies of a latched fetch); they are taken before the channel's samples.
     """
 
@@ -86,7 +87,13 @@ class Input(Generic[msg.T]):
         if payload == self._token:
             return 0
         key = str(sample.key_expr)
-        if self.owners is not None:
+        try:
+            m = msg.decode(self.msg_type, payload)
+        except msg.MessageError as e:
+            self.rejected += 1
+            self._on_invalid(key, str(e), payload)
+            return 0
+        if self.owners is not None:  # a valid message: is it the owner's?
             admitted, note = self.owners.admit(key, source_of(sample), self.received_at)
             if not admitted:
                 self.foreign += 1
@@ -94,7 +101,9 @@ class Input(Generic[msg.T]):
                 return 0
             if note and self._on_takeover is not None:
                 self._on_takeover(key, note)
-        return self._handle(key, payload)
+        self.received += 1
+        self.handler(m, key)
+        return 1
 
     def _handle(self, key: str, payload: bytes) -> int:
         """Decode and hand over one payload (latched replies come here directly: they answer this

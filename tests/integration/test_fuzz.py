@@ -37,8 +37,9 @@ from tests.integration.harness import wait_until
 KEYS = Keys("demo")
 # key -> (message type, services subscribed to it)
 CTRL = [f"controller/{k}" for k in range(K)]
-# (the encoders read only the first Tick, for the clock's mode, and then drop the clock)
-TARGETS: dict[str, tuple[type[msg.Message], list[str]]] = {KEYS.clock: (msg.Tick, CTRL + ["trajectory", "planner"]),
+# (encoders and controllers read only the first Tick, for the clock's mode, then drop the clock;
+# the planner takes sim time from the sim's Status)
+TARGETS: dict[str, tuple[type[msg.Message], list[str]]] = {KEYS.clock: (msg.Tick, ["trajectory"]),
                                                             KEYS.plan: (msg.Plan, ["trajectory", "planner"])}
 for _k in range(K):
     TARGETS[KEYS.goal(_k)] = (msg.Clarke, ["trajectory", "planner"])

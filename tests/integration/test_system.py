@@ -268,16 +268,17 @@ def cases():
     key = KEYS.joints_command(SEG)
     c += [(key, GARBAGE, [("sim", "not msgpack")]), (key, v2(joints_wire(GOOD_Q)), [("sim", "version")]),
           (key, pack(joints_wire([0.0, math.nan, 0.0, 0.0, 0.0])), [("sim", "finite")]),
-          (key, pack(joints_wire([0.0] * 4)), [("sim", "expected 5 joint values")]),
-          (key, pack(joints_wire(OFF_MANIFOLD_Q)), [("sim", "off the manifold")]),
+          # valid messages on a key controller/1 owns: a second live publisher's (common.runtime.owners)
+          (key, pack(joints_wire([0.0] * 4)), [("sim", "second publisher")]),
+          (key, pack(joints_wire(OFF_MANIFOLD_Q)), [("sim", "second publisher")]),
           (KEYS.joints_command(9), pack(joints_wire(GOOD_Q)), [("sim", "no segment 9")])]
     # encoder: joints/measured
     key = KEYS.joints_measured(SEG)
     enc = f"encoder/{SEG}"
     c += [(key, GARBAGE, [(enc, "not msgpack")]), (key, v2(joints_wire(GOOD_Q)), [(enc, "version")]),
           (key, pack(joints_wire([math.inf, 0.0, 0.0, 0.0, 0.0])), [(enc, "finite")]),
-          (key, pack(joints_wire([0.0] * 6)), [(enc, "expected 5 joint values")]),
-          (key, pack(joints_wire(OFF_MANIFOLD_Q)), [(enc, "off the manifold")])]
+          (key, pack(joints_wire([0.0] * 6)), [(enc, "second publisher")]),  # the sim owns the key
+          (key, pack(joints_wire(OFF_MANIFOLD_Q)), [(enc, "second publisher")])]
     # external encoder: joints/external
     key = KEYS.joints_external(SEG)
     ext = f"external/{SEG}"
@@ -295,8 +296,8 @@ def cases():
     key = KEYS.source(SEG)
     c += [(key, GARBAGE, [(ctrl, "not msgpack")]), (key, pack({"v": 2, "source": "external"}), [(ctrl, "version")]),
           (key, pack({"v": 1, "source": "joystick"}), [(ctrl, "joystick")])]
-    # everyone on the clock
-    on_clock = [f"controller/{k}" for k in range(K)] + ["trajectory", "planner"]
+    # the clock: the trajectory generator (encoders and controllers drop it after the first Tick)
+    on_clock = ["trajectory"]
     key = KEYS.clock
     c += [(key, GARBAGE, [(r, "not msgpack") for r in on_clock]),
           (key, v2(TICK), [(r, "version") for r in on_clock]),
