@@ -16,7 +16,7 @@ from common.kinematics import backbone, segment_transform
 from common.trajectory import PointToPoint
 from services.logger.geometry import (RobotShape, joint_offsets, polyline_length, quaternions_xyzw,
                                       robot_geometry)
-from services.logger.rows import PLAN_EVERY, LogModel, entity_tree
+from services.logger.rows import DERIVED_EVERY, PLAN_EVERY, LogModel, entity_tree
 
 ROOT = Path(__file__).resolve().parents[1]
 CONFIG = load_config(ROOT / "deploy" / "demo.toml")
@@ -160,7 +160,7 @@ def rows_of(cols):
 
 def test_messages_become_columns_on_message_timelines():
     run = synthetic_run(CONFIG)
-    model = LogModel(CONFIG)
+    model = LogModel(CONFIG, derived_every=1)
     for key, m in run:
         model.add(key, m)
     cols = collect(model)
@@ -215,7 +215,7 @@ def test_messages_become_columns_on_message_timelines():
 
 def test_duplicates_are_dropped_and_open_loop_is_a_pt1():
     run = synthetic_run(CONFIG, ticks=30)
-    model2 = LogModel(CONFIG)
+    model2 = LogModel(CONFIG, derived_every=1)
     for key, m in run:
         model2.add(key, m)
         model2.add(key, m)  # lockstep re-publish: same seq twice in a row
@@ -226,6 +226,24 @@ def test_duplicates_are_dropped_and_open_loop_is_a_pt1():
     alpha = math.exp(-CONFIG.sim.dt / CONFIG.sim.tau)
     np.testing.assert_allclose(ol[0], q_d[0])
     np.testing.assert_allclose(ol[1:], q_d[:-1] + (ol[:-1] - q_d[:-1]) * alpha, atol=1e-15)
+
+
+def test_derived_quantities_are_written_on_every_nth_tick_and_the_streams_on_every_tick():
+    run = synthetic_run(CONFIG)
+    every, full = LogModel(CONFIG), LogModel(CONFIG, derived_every=1)
+    assert every.derived_every == DERIVED_EVERY == 5
+    for key, m in run:
+        every.add(key, m)
+        full.add(key, m)
+    a, b = collect(every), collect(full)
+    for name in ("seg/1/setpoint", "seg/1/measured", "seg/1/error", "seg/1/joints/measured"):
+        assert rows_of(a[(name, "scalars")])[0].tolist() == rows_of(b[(name, "scalars")])[0].tolist()
+    for leaf in ("setpoint/rho_dot", "setpoint/bending", "setpoint/joints", "setpoint/joints/open_loop",
+                 "measured/bending"):
+        ta, _, va = rows_of(a[(f"seg/1/{leaf}", "scalars")])
+        tb, _, vb = rows_of(b[(f"seg/1/{leaf}", "scalars")])
+        assert ta.tolist() == [t for t in tb.tolist() if t % 5 == 0] and len(ta) < len(tb)
+        np.testing.assert_array_equal(va, vb[tb % 5 == 0])  # the same values (the model steps every tick)
 
 
 def test_robot_poses_wait_for_every_segment_and_carry_forward():

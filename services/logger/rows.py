@@ -45,6 +45,12 @@ at the final take), and a newer plan that replaces it mid-move (``Plan.replaces`
 samples from its own first tick on, so the plot never holds two plans at one tick."""
 THETA_NOISE_FACTOR = 3.0
 """theta is logged as NaN while phi < THETA_NOISE_FACTOR * [sim] noise / d_ref (straight: undefined)."""
+DERIVED_EVERY = 5
+"""Quantities the logger derives from a stream (setpoint velocity and acceleration, bending angles,
+joint-space setpoints, the open-loop model) are written on every DERIVED_EVERY-th tick (20 Hz at
+100 Hz); the streams themselves keep every tick. The derived setpoint curves are smooth (heptic
+plans: drawn at 20 Hz they look the same), and they were half of the rows of a recording, each row
+paying Rerun's row id and both timelines."""
 PENDING_TICKS = 400
 """Ticks a half-complete pairing (error, robot pose) waits for its other half before it is dropped."""
 
@@ -158,9 +164,13 @@ class LogModel:
     robot : the root of every entity path (``<robot>``).
     robot_every : draw the 3D robot on every n-th tick only (1 = every tick; the plots keep every
         tick). The 3D drawing is ~80% of the recording's size: long runs may want 2-10.
+    derived_every : write the derived quantities on every n-th tick only (:data:`DERIVED_EVERY`;
+        1 = every tick).
     """
 
-    def __init__(self, config: Config, robot: str | None = None, robot_every: int = 1) -> None:
+    def __init__(self, config: Config, robot: str | None = None, robot_every: int = 1,
+                 derived_every: int = DERIVED_EVERY) -> None:
+        self.derived_every = max(1, int(derived_every))
         self.root = robot or config.robot.name
         self.config = config
         self.K = config.K
@@ -375,14 +385,25 @@ class LogModel:
         q_d = lay.decode(rho)
         phi, theta = _bending(rho, self.d_ref[k], self.phi_min[k])
         base = self._seg(k, "setpoint")
-        cols = [
-            (base, rho), (f"{base}/rho_dot", vel), (f"{base}/rho_ddot", acc),
+        open_loop = self._open_loop_rows(k, ticks, q_d)  # the model steps on every tick
+        sel = self._derived(ticks)
+        derived = [
+            (f"{base}/rho_dot", vel), (f"{base}/rho_ddot", acc),
             (f"{base}/bending", np.stack([phi, theta], axis=1)),
             (f"{base}/joints", q_d), (f"{base}/joints/velocity", lay.decode(vel)),
             (f"{base}/joints/acceleration", lay.decode(acc)),
-            (f"{base}/joints/open_loop", self._open_loop_rows(k, ticks, q_d)),
+            (f"{base}/joints/open_loop", open_loop),
         ]
-        return [Columns(e, "scalars", ticks, times, {"scalars": v}) for e, v in cols]
+        out = [Columns(base, "scalars", ticks, times, {"scalars": rho})]
+        if sel is not None:
+            ticks, times, derived = ticks[sel], times[sel], [(e, v[sel]) for e, v in derived]
+        if len(ticks):
+            out += [Columns(e, "scalars", ticks, times, {"scalars": v}) for e, v in derived]
+        return out
+
+    def _derived(self, ticks: np.ndarray) -> np.ndarray | None:
+        """The rows of ``ticks`` whose derived quantities are written (None: all of them)."""
+        return None if self.derived_every == 1 else ticks % self.derived_every == 0
 
     def _open_loop_rows(self, k: int, ticks: np.ndarray, q_d: np.ndarray) -> np.ndarray:
         """The open-loop PT1 model (the paper's first column): the actuators driven by q_d directly.
@@ -408,10 +429,15 @@ class LogModel:
             return []
         self._me[k] = []
         ticks, times, rho = _unzip(rows)
-        phi, theta = _bending(rho, self.d_ref[k], self.phi_min[k])
+        sel = self._derived(ticks)
         base = self._seg(k, "measured")
-        return [Columns(base, "scalars", ticks, times, {"scalars": rho}),
-                Columns(f"{base}/bending", "scalars", ticks, times, {"scalars": np.stack([phi, theta], axis=1)})]
+        out = [Columns(base, "scalars", ticks, times, {"scalars": rho})]
+        if sel is not None:
+            ticks, times, rho = ticks[sel], times[sel], rho[sel]
+        if len(ticks):
+            phi, theta = _bending(rho, self.d_ref[k], self.phi_min[k])
+            out.append(Columns(f"{base}/bending", "scalars", ticks, times, {"scalars": np.stack([phi, theta], axis=1)}))
+        return out
 
 
 SLOW_PREFIXES = ("status/", "missed/", "errors/", "plan")

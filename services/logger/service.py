@@ -51,7 +51,7 @@ from common.runtime.cli import load, service_parser
 from services.logger.blueprint import blueprint, service_style, static_entities
 from services.logger.geometry import RobotShape, robot_geometry
 from services.logger.parts import RESTART_ENV, Journal, Recovered, clean, journal_path, part_path, recover
-from services.logger.rows import Columns, LogModel
+from services.logger.rows import DERIVED_EVERY, Columns, LogModel
 
 APPLICATION_ID = "clarkeflow"
 DEFAULT_RRD = "out/run.rrd"
@@ -328,10 +328,11 @@ def close_recording(rec: rr.RecordingStream, say=print) -> None:
 class Logger:
     """The service: subscriptions, journal, decode, buffer, periodic column writes, rotation."""
 
-    def __init__(self, node: Node, config: Config, flush_s: float = FLUSH_S, robot_every: int = ROBOT_EVERY) -> None:
+    def __init__(self, node: Node, config: Config, flush_s: float = FLUSH_S, robot_every: int = ROBOT_EVERY,
+                 derived_every: int = DERIVED_EVERY) -> None:
         self.node, self.config, self.flush_s = node, config, flush_s
         self.root = node.keys.robot
-        self.model = LogModel(config, self.root, robot_every=robot_every)
+        self.model = LogModel(config, self.root, robot_every=robot_every, derived_every=derived_every)
         self.rec: rr.RecordingStream | None = None
         self.writer: RerunWriter | None = None
         self.files: RrdFiles | None = None
@@ -521,11 +522,18 @@ def main(argv: list[str], prog: str = "clarkeflow logger") -> int:
     g.add_argument("--robot-every", type=int, default=ROBOT_EVERY, metavar="N",
                    help=f"draw the 3D robot on every N-th tick (default {ROBOT_EVERY}; 1 = every tick; "
                         f"the plots keep every tick)")
+    g.add_argument("--derived-every", type=int, default=DERIVED_EVERY, metavar="N",
+                   help=f"write the derived quantities (setpoint velocity, acceleration, bending, joint space, "
+                        f"open-loop model) on every N-th tick (default {DERIVED_EVERY}; 1 = every tick; the "
+                        f"streams themselves keep every tick)")
     g.add_argument("--strict", action="store_true", help="Rerun strict mode: bad data raises (tests)")
     args, config, settings = load(p, argv)
     for name in ("rrd_max_mb", "rrd_rotate_s"):
         if getattr(args, name) < 0:
             p.error(f"--{name.replace('_', '-')} must be >= 0")
+    for name in ("robot_every", "derived_every"):
+        if getattr(args, name) < 1:
+            p.error(f"--{name.replace('_', '-')} must be >= 1")
     if args.strict:
         rr.set_strict_mode(True)
 
@@ -538,7 +546,7 @@ def main(argv: list[str], prog: str = "clarkeflow logger") -> int:
     viewers = args.serve_web or viewer_up
     with Node("logger", settings, scheduling=Scheduling.from_config(config, "observer")) as node:
         flush_s = args.flush_s or (FLUSH_S if viewers else FLUSH_FILE_S)
-        logger = Logger(node, config, flush_s=flush_s, robot_every=args.robot_every)
+        logger = Logger(node, config, flush_s=flush_s, robot_every=args.robot_every, derived_every=args.derived_every)
         logger.subscribe()  # before taking over the files: the channels buffer meanwhile
         recovered = None
         files = None

@@ -117,7 +117,7 @@ def test_a_killed_logger_is_taken_over_by_its_restart(services, recorder, sessio
     rrd = tmp_path / "killed.rrd"
     items = synthetic_run(services_config(), ticks=300)
     first, gap, second = split_at_ticks(items, 149, 199)
-    p = start_logger(services, recorder, "--rrd", str(rrd), "--flush-s", "0.2", recording_id=None)
+    p = start_logger(services, recorder, "--rrd", str(rrd), "--flush-s", "0.2", "--derived-every", "1", recording_id=None)
     publish(session, first, rate_hz=100.0)
     wait_logged(recorder, len(first))  # the file holds the rows of the last sync, the journal the rest
     code, _ = stop_timed(services, p, signal.SIGKILL)
@@ -125,7 +125,8 @@ def test_a_killed_logger_is_taken_over_by_its_restart(services, recorder, sessio
     services.procs = [(name, q) for name, q in services.procs if q is not p]  # killed on purpose
     publish(session, gap)  # nobody records these
     killed_id = read_recording(rrd).recording_ids
-    q = start_logger(services, recorder, "--rrd", str(rrd), recording_id=None, env={"CLARKEFLOW_RESTART": "1"})
+    q = start_logger(services, recorder, "--rrd", str(rrd), "--derived-every", "1", recording_id=None,
+                     env={"CLARKEFLOW_RESTART": "1"})
     publish(session, second, rate_hz=100.0)
     detail = wait_logged(recorder, len(second))
     code, took = stop_timed(services, q)
@@ -149,7 +150,7 @@ def test_a_killed_logger_is_taken_over_by_its_restart(services, recorder, sessio
 def test_rotation_by_age_keeps_every_tick_in_verified_parts(services, recorder, session, tmp_path):
     rrd = tmp_path / "rot.rrd"
     p = start_logger(services, recorder, "--rrd", str(rrd), "--rrd-rotate-s", "1", "--flush-s", "0.2",
-                     "--robot-every", "1")
+                     "--robot-every", "1", "--derived-every", "1")
     items = synthetic_run(services_config(), ticks=350)
     publish(session, items, rate_hz=100.0)
     wait_logged(recorder, len(items))
