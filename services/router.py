@@ -1,7 +1,9 @@
 """``clarkeflow router``: an embedded Zenoh router (eclipse-zenoh in router mode).
 
 It forwards pub/sub, queries and liveliness between the services' sessions, and gossips the
-peers' locators so that peers on one host link directly. On several machines use ``zenohd``
+peers' locators so that peers on one host link directly. Where the control chain's traffic passes
+through the router (secure mode and client mode: every service is the router's client), run it
+with ``--realtime`` so that it relays at the chain's real-time priority. On several machines use ``zenohd``
 with ``deploy/zenoh-router.json5`` or this command with ``--connect`` to the other routers.
 """
 
@@ -15,6 +17,7 @@ import threading
 
 import zenoh
 
+from common.runtime.scheduling import Scheduling, apply_scheduling
 from common.runtime.session import zenoh_config
 from common.runtime.tls import SecureConfigError
 from common.wire.config import BusSettings
@@ -52,6 +55,9 @@ def main(argv: list[str], prog: str = "clarkeflow router") -> int:
     p.add_argument("--connect", action="append", metavar="ENDPOINT", help="other routers (repeatable)")
     p.add_argument("--zenoh-config", metavar="JSON5", help="Zenoh config file; flags override it")
     p.add_argument("--robot", help="ignored (accepted like every service)")
+    p.add_argument("--realtime", action="store_true",
+                   help="run at the control chain's [realtime] scheduling (SCHED_FIFO by default): for a router "
+                        "that relays the chain itself (secure mode, client mode), not only observers")
     p.add_argument("--secure", metavar="DIR",
                    help="secure mode: DIR/router.json5 (mTLS, access control; clarkeflow secure init) with the "
                         "TLS files of DIR; tcp/ endpoints become tls/")
@@ -75,6 +81,10 @@ def main(argv: list[str], prog: str = "clarkeflow router") -> int:
         p.exit(2, f"{prog}: {e}\n")
     if not args.zenoh_config:
         conf.insert_json5(WAIT_BEFORE_DROP_KEY, str(ROUTER_WAIT_BEFORE_DROP_US))
+    if args.realtime:  # before the session: Zenoh's threads inherit it
+        outcome = apply_scheduling(Scheduling.from_config(config, "chain"))
+        if outcome.warning:
+            print(f"[router] {outcome.warning}", file=sys.stderr, flush=True)
     try:
         session = zenoh.open(conf)
     except zenoh.ZError as e:

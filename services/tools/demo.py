@@ -37,13 +37,15 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
-def start_router(config_path: str, endpoint: str, log_file, secure_dir: str | None = None) -> subprocess.Popen:
-    """``clarkeflow router --listen endpoint`` (with ``--secure DIR``: on ``DIR/router.json5``)."""
+def start_router(config_path: str, endpoint: str, log_file, secure_dir: str | None = None,
+                 realtime: bool = False) -> subprocess.Popen:
+    """``clarkeflow router --listen endpoint`` (with ``--secure DIR``: on ``DIR/router.json5``;
+    ``realtime``: at the chain's real-time scheduling, for a router the chain's traffic passes)."""
     from services.tools.launcher import _start_service
     secure = ["--secure", secure_dir] if secure_dir else []
     return subprocess.Popen([sys.executable, "-m", "services.cli", "router", "--config", config_path,
-                             "--listen", endpoint, *secure], stdin=subprocess.DEVNULL, stdout=log_file,
-                            stderr=log_file, preexec_fn=_start_service)
+                             "--listen", endpoint, *secure, *(["--realtime"] if realtime else [])],
+                            stdin=subprocess.DEVNULL, stdout=log_file, stderr=log_file, preexec_fn=_start_service)
 
 
 def wait_port(endpoint: str, timeout: float = 15.0) -> bool:
@@ -115,7 +117,8 @@ def run_demo(config_path: str, out: Path, lockstep: bool, seed: int | None, move
             check_identity(secure_dir, name)
     t_start = time.monotonic()
     say = (lambda text: None) if quiet else (lambda text: print(text, file=sys.stderr, flush=True))
-    router = start_router(config_path, endpoint, log_file, secure_dir)
+    # secure mode: every service is the router's client, so the chain's hops pass through it
+    router = start_router(config_path, endpoint, log_file, secure_dir, realtime=bool(secure_dir) and not lockstep)
     sup = Supervisor(specs, config_path, log=lambda text: log_file.write(f"[up] {text}\n"),
                      stdout=log_file)
     processes = []

@@ -140,7 +140,9 @@ def run_chain(config_path: Path, log_dir: Path, *, lockstep: bool, max_ticks: in
     probe = log_dir / "probe.json"
     for stale in (probe, Path(f"{probe}.started"), Path(f"{probe}.tmp")):
         stale.unlink(missing_ok=True)  # a reused log dir must not satisfy the waits below
-    with System(log_dir, config_path, secure_dir=secure_dir) as system:
+    # secure and client mode route the chain's hops through the router: it relays at the chain's priority
+    relays_chain = secure_dir is not None or "client" in service_args
+    with System(log_dir, config_path, secure_dir=secure_dir, router_realtime=relays_chain and not lockstep) as system:
         start = lambda service, *a, **kw: system.start_service(service, *a, *service_args,  # noqa: E731
                                                                 module=service_module, env=env, **kw)
         for k in range(K):

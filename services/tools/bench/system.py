@@ -221,7 +221,7 @@ class System:
     """
 
     def __init__(self, log_dir: Path, config: Path = DEMO_CONFIG, router: bool = True,
-                 secure_dir: Path | None = None) -> None:
+                 secure_dir: Path | None = None, router_realtime: bool = False) -> None:
         self.log_dir = Path(log_dir)
         self.log_dir.mkdir(parents=True, exist_ok=True)
         self.config = Path(config)
@@ -229,6 +229,7 @@ class System:
         self.endpoint = f"{'tls' if secure_dir else 'tcp'}/127.0.0.1:{free_port()}"
         self.procs: dict[str, subprocess.Popen] = {}
         self._router = router
+        self._router_realtime = router_realtime
 
     def secure_args(self, identity: str) -> list[str]:
         """``--secure DIR --identity NAME`` in secure mode (``secure_dir``), else nothing."""
@@ -238,7 +239,8 @@ class System:
         if self._router:
             self.start_module("router", "services.cli", "router", "--config", str(self.config),
                               "--listen", self.endpoint,
-                              *(["--secure", str(self.secure_dir)] if self.secure_dir else []))
+                              *(["--secure", str(self.secure_dir)] if self.secure_dir else []),
+                              *(["--realtime"] if self._router_realtime else []))
             from services.tools.demo import wait_port
             if not wait_port(self.endpoint, timeout=30.0):
                 self.stop_all()
