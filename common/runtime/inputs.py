@@ -86,14 +86,18 @@ class Input(Generic[msg.T]):
         payload = sample.payload.to_bytes()
         if payload == self._token:
             return 0
-        key = str(sample.key_expr)
+        return self._handle(str(sample.key_expr), payload, sample)
+
+    def _handle(self, key: str, payload: bytes, sample: zenoh.Sample | None = None) -> int:
+        """Decode one payload and hand it over if its publisher owns ``key`` (``sample``: where it
+        came from; None for a latched reply, which answers this node's own query: no owner rule)."""
         try:
             m = msg.decode(self.msg_type, payload)
         except msg.MessageError as e:
             self.rejected += 1
             self._on_invalid(key, str(e), payload)
             return 0
-        if self.owners is not None:  # a valid message: is it the owner's?
+        if self.owners is not None and sample is not None:  # a valid message: is it the owner's?
             admitted, note = self.owners.admit(key, source_of(sample), self.received_at)
             if not admitted:
                 self.foreign += 1
@@ -101,19 +105,6 @@ class Input(Generic[msg.T]):
                 return 0
             if note and self._on_takeover is not None:
                 self._on_takeover(key, note)
-        self.received += 1
-        self.handler(m, key)
-        return 1
-
-    def _handle(self, key: str, payload: bytes) -> int:
-        """Decode and hand over one payload (latched replies come here directly: they answer this
-        node's own query, so they are not subject to the owner rule)."""
-        try:
-            m = msg.decode(self.msg_type, payload)
-        except msg.MessageError as e:
-            self.rejected += 1
-            self._on_invalid(key, str(e), payload)
-            return 0
         self.received += 1
         self.handler(m, key)
         return 1

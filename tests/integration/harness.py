@@ -16,6 +16,7 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
 import pytest
 import zenoh
 
@@ -86,12 +87,14 @@ class Services:
 
 
 @contextlib.contextmanager
-def router(log_dir: Path):
-    """A real ``clarkeflow router`` on a free loopback port; yields its endpoint, stops it (exit 0)."""
-    ep = f"tcp/127.0.0.1:{free_port()}"
+def router(log_dir: Path, scheme: str = "tcp", args: tuple[str, ...] = ()):
+    """A real ``clarkeflow router`` (with ``args``) on a free loopback port; yields its
+    ``<scheme>/`` endpoint, stops it (exit 0)."""
+    ep = f"{scheme}/127.0.0.1:{free_port()}"
     log = open(log_dir / "router.log", "w")
     p = subprocess.Popen([sys.executable, "-m", "services.cli", "router", "--config", str(DEMO_CONFIG),
-                          "--listen", ep], cwd=ROOT, stdin=subprocess.DEVNULL, stdout=log, stderr=subprocess.STDOUT)
+                          "--listen", ep, *args], cwd=ROOT, stdin=subprocess.DEVNULL, stdout=log,
+                         stderr=subprocess.STDOUT)
     log.close()
     try:
         assert wait_port(ep), (log_dir / "router.log").read_text()
@@ -104,6 +107,33 @@ def router(log_dir: Path):
             p.kill()
             p.wait()
             raise
+
+
+def run_split_over_two_routers(rec, services_of_host, start_args: tuple[str, ...] = ()) -> dict[str, int]:
+    """``deploy/two-hosts.toml`` across two routers, observed by ``rec`` on the control side:
+    ``services_of_host(host)`` gives the (cached) Services of a host; every service but the logger
+    is started with ``start_args`` (the sim in lockstep), the run must end at the goals with the
+    robot side's data on the control side. Returns the exit codes of every process stopped."""
+    from services.tools.launcher import load_launch
+    procs: dict[str, Services] = {}
+    try:
+        for spec in load_launch(ROOT / "deploy" / "two-hosts.toml", 4):
+            if spec.service == "logger":
+                continue
+            s = procs.setdefault(spec.host, services_of_host(spec.host))
+            s.start(spec.service, *start_args, *(("--lockstep",) if spec.service == "sim" else ()),
+                    segment=spec.segment)
+        wait_until(lambda: planner_done(rec), 180, what="planner done across two routers")
+        plan = rec.get("plan")[-1]
+        for k in range(4):
+            np.testing.assert_allclose(rec.get("setpoint", k)[-1].rho, plan.segments[k].goal, atol=1e-12)
+            assert rec.get("joints/measured", k), "robot-side data reached the control side"
+        assert not rec.invalid
+    finally:
+        codes = {}
+        for s in procs.values():
+            codes.update(s.stop_all())
+    return codes
 
 
 @pytest.fixture

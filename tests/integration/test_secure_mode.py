@@ -36,7 +36,8 @@ from services.tools.demo import free_port, run_demo, wait_port
 from services.tools.recorder import Recorder
 from services.tools.secure import issue, write_certificate, write_private
 from services.tools.summary import run_end, summarize
-from tests.integration.harness import DEMO_CONFIG, ROOT, STOP_TIMEOUT_S, Services, planner_done, wait_until
+from tests.integration.harness import (DEMO_CONFIG, ROOT, STOP_TIMEOUT_S, Services, planner_done, router,
+                                      run_split_over_two_routers, wait_until)
 
 ATTACK_SEQ = 900_000_000
 """seq of every forged message (so an observer can tell them from the services' own)."""
@@ -65,30 +66,16 @@ def keystore(tmp_path_factory) -> Path:
 @contextlib.contextmanager
 def secure_router(keystore: Path, log_dir: Path):
     """``clarkeflow router --secure DIR`` on a free loopback TLS port; yields the ``tls/`` endpoint."""
-    ep = f"tls/127.0.0.1:{free_port()}"
-    cmd = [sys.executable, "-m", "services.cli", "router", "--config", str(DEMO_CONFIG), "--listen", ep]
     if ACL_OFF:
         conf = json.loads(re.sub(r"^//.*$", "", (keystore / ROUTER_CONFIG_FILE).read_text(), flags=re.M))
         conf["access_control"]["enabled"] = False
         open_conf = log_dir / "router-acl-off.json5"
         open_conf.write_text(json.dumps(conf))
-        cmd += ["--zenoh-config", str(open_conf)]
+        args = ("--zenoh-config", str(open_conf))
     else:
-        cmd += ["--secure", str(keystore)]
-    log = open(log_dir / "router.log", "w")
-    p = subprocess.Popen(cmd, cwd=ROOT, stdin=subprocess.DEVNULL, stdout=log, stderr=subprocess.STDOUT)
-    log.close()
-    try:
-        assert wait_port(ep), (log_dir / "router.log").read_text()
+        args = ("--secure", str(keystore))
+    with router(log_dir, "tls", args) as ep:
         yield ep
-    finally:
-        p.terminate()
-        try:
-            assert p.wait(STOP_TIMEOUT_S) == 0
-        except subprocess.TimeoutExpired:
-            p.kill()
-            p.wait()
-            raise
 
 
 def secure_session(endpoint: str, keystore: Path, identity: str) -> zenoh.Session:
@@ -272,27 +259,11 @@ def test_secure_two_hosts_routers_linked_over_tls(keystore, tmp_path):
             routers.append(subprocess.Popen(cmd, cwd=ROOT, stdin=subprocess.DEVNULL, stdout=log,
                                             stderr=subprocess.STDOUT))
         assert wait_port(listen), (tmp_path / f"router-{name}.log").read_text()
-    from services.tools.launcher import load_launch
-    specs = load_launch(ROOT / "deploy" / "two-hosts.toml", 4)
     host_endpoint = {"robot": a, "control": b}
-    procs: dict[str, SecureServices] = {}
     try:
         with Recorder(b, secure_dir=str(keystore), identity="observer") as rec:  # the control side
-            for spec in specs:
-                if spec.service == "logger":
-                    continue
-                s = procs.setdefault(spec.host, SecureServices(host_endpoint[spec.host], tmp_path, keystore))
-                s.start(spec.service, *(("--lockstep",) if spec.service == "sim" else ()), segment=spec.segment)
-            wait_until(lambda: planner_done(rec), 180, what="planner done across two secure routers")
-            plan = rec.get("plan")[-1]
-            for k in range(4):
-                np.testing.assert_allclose(rec.get("setpoint", k)[-1].rho, plan.segments[k].goal, atol=1e-12)
-                assert rec.get("joints/measured", k), "robot-side data reached the control side"
-            assert not rec.invalid
+            codes = run_split_over_two_routers(rec, lambda host: SecureServices(host_endpoint[host], tmp_path, keystore))
     finally:
-        codes = {}
-        for s in procs.values():
-            codes.update(s.stop_all())
         for r in routers:
             r.terminate()
             r.wait(STOP_TIMEOUT_S)
