@@ -11,6 +11,8 @@ services then run unchanged otherwise. Patches:
 - ``no-health``: ``Node(watch_peers=False)``: no :class:`common.runtime.health.PeerHealth` watcher (no
   subscription to every other node's ``@status``).
 - ``status-1hz``: Status heartbeat at 1 Hz instead of ``common.runtime.node.STATUS_HZ``.
+- ``no-owners``: publishers without Zenoh source info and inputs without the one-publisher rule
+  (:mod:`common.runtime.owners`): what telling publishers apart costs.
 """
 
 from __future__ import annotations
@@ -43,9 +45,23 @@ def _patch_node(**forced) -> None:
     bus.Node.__init__ = init
 
 
+def _no_owners() -> None:
+    """Publish without source info and admit every publisher (the one-publisher rule off)."""
+    from common.runtime import node, publisher
+
+    def put_raw(self, payload: bytes) -> None:
+        if self._latch is not None:
+            self._latch.hold_raw(payload)
+        self._pub.put(payload)
+
+    publisher.Publisher.put_raw = put_raw
+    node.is_shared = lambda key: True
+
+
 PATCHES = {
     "no-health": lambda: _patch_node(watch_peers=False),
     "status-1hz": lambda: _patch_node(status_hz=1.0),
+    "no-owners": _no_owners,
 }
 
 
