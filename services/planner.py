@@ -105,7 +105,6 @@ def run(node: Node, config: Config, seed: int, moves: int, retarget_every: float
     goal_pubs = [node.publisher(keys.goal(k), msg.Clarke, realtime=False, latched=True) for k in range(core.K)]
     plan_latch = node.latch(keys.plan, msg.Plan)  # serves the newest plan, also while the trajectory restarts
     clock: list[float] = []
-    caught_up = False
 
     def on_goal(g: msg.Clarke, key: str) -> None:
         why = core.check_goal(keys.segment_of(key), g)
@@ -115,10 +114,6 @@ def run(node: Node, config: Config, seed: int, moves: int, retarget_every: float
             core.saw_goal(g.seq)
 
     def on_plan(p: msg.Plan, key: str) -> None:
-        if caught_up and p.goal_seq > core.issued:  # at start-up a latched plan tells what was issued
-            node.reject(key, f"plan {p.seq}: goal_seq {p.goal_seq} was never issued (newest {core.issued}); ignored",
-                        p.seq)
-            return
         if core.plan is None or p.seq >= core.plan.seq:
             core.saw_plan(p)
             plan_latch.hold(p)
@@ -134,8 +129,6 @@ def run(node: Node, config: Config, seed: int, moves: int, retarget_every: float
     node.subscribe(keys.status("sim"), msg.Status, on_sim_status)
     node.set_state(msg.State.CATCHING_UP)
     node.wait_latched()
-    node.poll()  # what the latched fetch brought, before the plans that follow must match issued goals
-    caught_up = True
     node.ready()
     node.set_state(msg.State.WAITING)
     while node.running:
