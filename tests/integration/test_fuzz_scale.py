@@ -56,8 +56,9 @@ for _k in range(K):
     TARGETS.update({KEYS.goal(_k): msg.Clarke, KEYS.setpoint(_k): msg.Setpoint, KEYS.external_setpoint(_k): msg.Setpoint,
                     KEYS.source(_k): msg.Source, KEYS.measured(_k): msg.Clarke, KEYS.joints_command(_k): msg.Joints,
                     KEYS.joints_measured(_k): msg.Joints})
-RSS_GROWTH_MIB = 40.0
-"""Largest RSS growth of any service process while the payloads arrive, MiB (rings are bounded)."""
+RSS_GROWTH_MIB = 35.0
+"""Largest excess of a service process's peak RSS in the fuzzed run over the clean run, MiB (the
+inputs' ring channels are bounded)."""
 
 
 def demo(out: Path, started: threading.Event | None = None, endpoint: list | None = None) -> tuple[int, str]:
@@ -163,7 +164,7 @@ class Fuzzer:
 
 
 def service_pids() -> dict[int, str]:
-    """pid -> command of every running ``services.cli`` process but the router."""
+    """pid -> ``service[/k]`` of every running ``services.cli`` process but the router and the demo."""
     out = {}
     for d in Path("/proc").iterdir():
         if d.name.isdigit():
@@ -173,8 +174,30 @@ def service_pids() -> dict[int, str]:
                 continue
             args = [a.decode(errors="replace") for a in argv if a]
             if "services.cli" in args and args[args.index("services.cli") + 1] not in ("router", "demo"):
-                out[int(d.name)] = " ".join(args[args.index("services.cli") + 1:][:3])
+                name = args[args.index("services.cli") + 1]
+                seg = args[args.index("--segment") + 1] if "--segment" in args else None
+                out[int(d.name)] = name if seg is None else f"{name}/{seg}"
     return out
+
+
+class PeakRss:
+    """Samples the RSS of every service process every 0.25 s; the peak per ``service[/k]`` (MiB)."""
+
+    def __init__(self) -> None:
+        self.peak: dict[str, float] = {}
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, daemon=True)
+        self._thread.start()
+
+    def _run(self) -> None:
+        while not self._stop.wait(0.25):
+            for pid, name in service_pids().items():
+                self.peak[name] = max(self.peak.get(name, 0.0), rss_mib(pid))
+
+    def stop(self) -> dict[str, float]:
+        self._stop.set()
+        self._thread.join(2)
+        return self.peak
 
 
 def rss_mib(pid: int) -> float:
@@ -188,7 +211,9 @@ def rss_mib(pid: int) -> float:
 
 
 def test_100k_fuzz_messages_during_a_lockstep_demo_change_nothing(tmp_path, figure):
+    sampler = PeakRss()
     code, clean_log = demo(tmp_path / "clean")
+    clean_peak = sampler.stop()
     assert code == 0, clean_log[-3000:]
     clean = json.loads((tmp_path / "clean" / "summary.json").read_text())
 
@@ -200,17 +225,13 @@ def test_100k_fuzz_messages_during_a_lockstep_demo_change_nothing(tmp_path, figu
     fuzzer = Fuzzer(session, random.Random(2024))
     running = threading.Event()
     running.set()
+    sampler = PeakRss()
     try:
         time.sleep(1.0)  # capture real traffic to replay (the chain is starting and ticking)
-        pids = service_pids()
-        rss0 = {pid: rss_mib(pid) for pid in pids}
-        rss_peak = dict(rss0)
         sender = threading.Thread(target=fuzzer.send, args=(MESSAGES, running))
         t0 = time.monotonic()
         sender.start()
         while sender.is_alive():
-            for pid in pids:
-                rss_peak[pid] = max(rss_peak[pid], rss_mib(pid))
             sender.join(0.5)
             if not runner.is_alive():
                 running.clear()  # the run ended: stop sending
@@ -220,12 +241,13 @@ def test_100k_fuzz_messages_during_a_lockstep_demo_change_nothing(tmp_path, figu
         fuzzer.close()
         session.close()
         runner.join(300)
+        fuzzed_peak = sampler.stop()
     assert result.get("code") == 0, result.get("log", "")[-3000:]
     fuzzed = json.loads((tmp_path / "fuzzed" / "summary.json").read_text())
-    growth = {pids[pid]: round(rss_peak[pid] - rss0[pid], 1) for pid in pids if rss0[pid]}
+    growth = {name: round(peak - clean_peak[name], 1) for name, peak in fuzzed_peak.items() if name in clean_peak}
     figure("fuzz at scale", sent=fuzzer.sent, seconds=round(fuzz_s, 1), kinds=fuzzer.kinds,
            ticks=(clean["ticks"], fuzzed["ticks"]), foreign=fuzzed["foreign_messages"],
-           max_rss_growth_mib=max(growth.values(), default=0.0))
+           max_rss_over_clean_mib=max(growth.values(), default=0.0))
     assert fuzzer.sent >= MESSAGES, f"the run ended after {fuzzer.sent} payloads"
     assert fuzzed["ok"], {k: v for k, v in fuzzed["checks"].items() if not v}
     # the figures of the run as the planner defines it (up to the last move's end + settle_s) are
@@ -234,4 +256,4 @@ def test_100k_fuzz_messages_during_a_lockstep_demo_change_nothing(tmp_path, figu
     assert fuzzed["checks"] == clean["checks"]
     assert all(p["exit"] == 0 for p in fuzzed["processes"]), fuzzed["processes"]
     assert sum(fuzzed["foreign_messages"]["second_publisher"].values()) > 0
-    assert max(growth.values(), default=0.0) < RSS_GROWTH_MIB, growth
+    assert len(growth) >= 11 and max(growth.values()) < RSS_GROWTH_MIB, growth

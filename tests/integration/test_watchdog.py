@@ -39,7 +39,7 @@ def test_frozen_controller_is_replaced_by_the_watchdog_and_the_move_completes(en
         replaced_s = proc.started_at[1] - fault.at
         kill = run.sup.watchdog_events[0]
         assert kill["name"] == VICTIM and kill["pid"] == proc.pids[0], kill
-        assert kill["silent_s"] > WATCHDOG_S, kill  # not before the heartbeat was silent that long
+        assert kill["silent_s"] >= WATCHDOG_S, kill  # not before the heartbeat was silent that long (rounded to ms)
         assert replaced_s < WATCHDOG_S + 1.0, (replaced_s, run.log_text())
         item = wait_until(lambda: run.status.first(
             lambda name, st: name == VICTIM and st.get("state") in ("running", "done"),
