@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import collections
 import gc
+import os
 import signal
 import sys
 import threading
@@ -47,6 +48,8 @@ IDLE_S = 0.2
 """How long :meth:`Node.spin` waits for its trigger by default, s."""
 FOREIGN_KEYS_KEPT = 32
 """Keys listed at most in Status ``detail["foreign"]`` (counts of second publishers' samples)."""
+CLOSE_DEADLINE_S = 3.0
+"""Longest a :meth:`Node.close` may take before the process exits anyway (status 0), s."""
 LATCH_QUERY_TIMEOUT_S = 2.0
 STOPPED_GRACE_S = 0.05
 """Pause between the final Status and the token's removal, so watchers see a clean stop, s."""
@@ -129,6 +132,7 @@ class Node:
         self._fetch_threads: list[threading.Thread] = []
         self._fetches: list[threading.Event] = []
         self._status_now = threading.Event()  # before the handlers: a signal during zenoh.open calls stop()
+        self._signalled = False
         if handle_signals and threading.current_thread() is threading.main_thread():
             for sig in (signal.SIGINT, signal.SIGTERM):
                 signal.signal(sig, self._on_signal)
@@ -160,6 +164,7 @@ class Node:
         self.close()
 
     def _on_signal(self, signum: int, frame: Any) -> None:
+        self._signalled = True
         self.stop()
 
     def stop(self) -> None:
@@ -205,9 +210,22 @@ class Node:
         """Publish a final Status, undeclare everything and close the session (idempotent).
 
         A latched fetch still waiting for replies is not waited for: closing the session ends its
-        query at once (a stop never waits out the query timeout)."""
+        query at once (a stop never waits out the query timeout). A close that hangs anyway (seen
+        once in ~100 stops at start-up: undeclaring while a Zenoh callback waits) ends the process
+        with status 0 after :data:`CLOSE_DEADLINE_S` when the stop came from SIGINT/SIGTERM: a
+        stop is never left to a SIGKILL."""
         if self.session.is_closed():
             return
+        deadline = threading.Timer(CLOSE_DEADLINE_S, _exit_now)
+        deadline.daemon = True
+        if self._signalled:
+            deadline.start()
+        try:
+            self._close()
+        finally:
+            deadline.cancel()
+
+    def _close(self) -> None:
         self.stop()
         for t in self._threads:
             if t not in self._fetch_threads:
@@ -466,6 +484,13 @@ class Node:
         (False) as soon as the node is stopped, so SIGINT/SIGTERM never waits for a query."""
         wait_for(lambda: not self.running or all(e.is_set() for e in self._fetches), timeout)
         return all(e.is_set() for e in self._fetches)
+
+
+def _exit_now() -> None:
+    """The end of a close that hangs: flush what was printed and exit 0 (the stop was asked for)."""
+    print("[node] close did not finish: exiting", file=sys.stderr, flush=True)
+    sys.stdout.flush()
+    os._exit(0)
 
 
 def _peek_seq(payload: bytes) -> int:
