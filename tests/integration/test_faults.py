@@ -187,14 +187,20 @@ def test_sigkill_logger_mid_move_restarted_files_verified_and_complete(endpoint,
         ticks, _, _ = recording.scalars(f"demo/seg/{k}/joints/measured")
         assert len(set(ticks.tolist())) == len(ticks), f"segment {k}: ticks written twice"
         missing = sorted(published[k] - set(ticks.tolist()))  # what the test's own subscriber saw
-        if missing:  # one block, between the kill and the restarted logger's subscription
+        if missing:  # one block, between the kill and the restarted logger's subscription (its
+            # last few ticks may be ragged: the new subscription becomes live while they arrive)
             block = sorted(t for t in published[k] if missing[0] <= t <= missing[-1])
-            assert missing == block, missing[:20]
+            edge = missing[-1] - EDGE_TICKS
+            assert [t for t in missing if t < edge] == [t for t in block if t < edge], missing[:20]
             assert killed_at_tick - 20 <= missing[0] and missing[-1] <= alive_at_tick + 20, \
                 (missing[0], missing[-1], killed_at_tick, alive_at_tick)
         gaps.append(len(missing))
     figure("SIGKILL logger", gap_ticks=max(gaps), kill_to_alive_ticks=alive_at_tick - killed_at_tick,
            restarted_alive_s=round(fault.recovered_s, 3), ticks=max(published[0]), parts=len(parts))
+
+
+EDGE_TICKS = 5
+"""Ticks at the end of a logger's gap that may be ragged (recorded or not) around its resubscription."""
 
 
 def peers_frozen(status: dict) -> list[str]:
