@@ -49,12 +49,12 @@ class Input(Generic[msg.T]):
     def __init__(self, session: zenoh.Session, key: str, msg_type: type[msg.T], handler: Handler,
                  on_invalid: Callable[[str, str, bytes], None], depth: int, token: bytes,
                  owners: KeyOwners | None = None,
-                 on_foreign: Callable[[str, str, bytes], None] | None = None,
+                 on_foreign: Callable[[str, str, int], None] | None = None,
                  on_takeover: Callable[[str, str], None] | None = None) -> None:
         self.key, self.msg_type, self.handler = key, msg_type, handler
         self._on_invalid = on_invalid
         self.owners = owners
-        self._on_foreign = on_foreign or on_invalid
+        self._on_foreign = on_foreign or (lambda key, reason, seq: None)
         self._on_takeover = on_takeover
         self.foreign = 0
         self.closed = False
@@ -101,7 +101,7 @@ class Input(Generic[msg.T]):
             admitted, note = self.owners.admit(key, source_of(sample), self.received_at)
             if not admitted:
                 self.foreign += 1
-                self._on_foreign(key, note, payload)
+                self._on_foreign(key, note, m.seq)  # decoded already: no second parse of the payload
                 return 0
             if note and self._on_takeover is not None:
                 self._on_takeover(key, note)

@@ -410,12 +410,12 @@ class Node:
         for text in outcome.notes:
             self.log(text)
 
-    def _on_foreign(self, key: str, reason: str, payload: bytes) -> None:
+    def _on_foreign(self, key: str, reason: str, seq: int) -> None:
         """A sample of a second live publisher: rejected, and counted per key in Status ``detail["foreign"]``."""
         foreign = self.detail.setdefault("foreign", {})
         if key in foreign or len(foreign) < FOREIGN_KEYS_KEPT:
             foreign[key] = foreign.get(key, 0) + 1
-        self.reject_payload(key, reason, payload)
+        self.reject(key, reason, seq)
 
     def _on_takeover(self, key: str, note: str) -> None:
         self.log(f"{key}: {note}")
