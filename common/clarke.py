@@ -455,6 +455,24 @@ class JointLayout:
         """
         return self.encode(rho).dot(self._decoder_T)
 
+    def encode_one(self, rho: np.ndarray) -> tuple[np.ndarray, float]:
+        """One joint vector to Clarke coordinates and its distance from the manifold (the per-tick
+        path of a service, without the checks: ``rho`` is a float64 array of shape (n,) whose
+        values the caller has validated as finite).
+
+        Returns ``(encode(rho), residual(rho))``: the Clarke coordinates (m, shape (2,),
+        bit-identical to :meth:`encode`) and the Euclidean distance from the manifold (m, equal to
+        :func:`residual` up to rounding).
+        """
+        rho_bar = rho.dot(self._encoder_T)
+        off = rho - rho_bar.dot(self._decoder_T)
+        return rho_bar, math.sqrt(off.dot(off))
+
+    def decode_one(self, rho_bar: np.ndarray) -> np.ndarray:
+        """:meth:`decode` of one float64 Clarke vector (shape (2,)) known to be finite, without
+        the checks (a service's per-tick path); bit-identical to :meth:`decode`."""
+        return rho_bar.dot(self._decoder_T)
+
     def residual(self, rho) -> np.ndarray:
         """Distance of joint values from the manifold in m; see :func:`residual`."""
         x = validate_joints(rho, self.n)

@@ -86,6 +86,18 @@ class ClarkeController:
         return (f"ClarkeController(kp={kp!r}, kd={kd!r}, tau_ff={self.tau_ff!r}, "
                 f"r_max={self.r_max!r})")
 
+    def update_one(self, rho_d: np.ndarray, rho_dot_d: np.ndarray, rho_m: np.ndarray) -> np.ndarray:
+        """:meth:`update` for one step without a measured velocity, without the checks: the
+        per-tick path of a service whose inputs are float64 arrays of shape (2,) known to be
+        finite (decoded messages). Same operations, so the same command to the bit."""
+        if self._kp_m is not None:
+            return self.update(rho_d, rho_dot_d, rho_m)
+        u = rho_d + self.tau_ff * rho_dot_d + self._kp_s * (rho_d - rho_m)
+        if self.r_max is not None:
+            norm = np.hypot(u[..., 0], u[..., 1])
+            u = u * (self.r_max / np.maximum(norm, self.r_max))[..., None]
+        return u
+
     def update(self, rho_d, rho_dot_d, rho_m, rho_dot_m=None):
         """Compute the Clarke command for one (or a batch of) control step(s).
 

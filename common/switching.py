@@ -110,7 +110,12 @@ class SetpointLimiter:
 
         In the unit of x and y (m, m/s or m/s^2); the decoder rows ``r_i`` are the constructor's.
         """
-        return max(abs(a * x + b * y) for a, b in self._rows)
+        norm = 0.0
+        for a, b in self._rows:  # a loop, not max() over a generator: this runs several times a tick
+            v = abs(a * x + b * y)
+            if v > norm:
+                norm = v
+        return norm
 
     def stopping_point(self) -> np.ndarray:
         """Where the output comes to rest braking at a_max along its velocity (m, Clarke).
@@ -128,9 +133,12 @@ class SetpointLimiter:
         vx, vy = float(target_vel[0]), float(target_vel[1])
         p0x, p0y = self.pos
         v0x, v0y = self.vel
-        return (self.joint_norm(vx, vy) <= self.v_max * tol
-                and self.joint_norm(px - p0x, py - p0y) <= self.v_max * self.dt * tol
-                and self.joint_norm(vx - v0x, vy - v0y) <= self._a_hand * self.dt * tol)
+        v_lim, p_lim, a_lim = self.v_max * tol, self.v_max * self.dt * tol, self._a_hand * self.dt * tol
+        dx, dy, dvx, dvy = px - p0x, py - p0y, vx - v0x, vy - v0y
+        for a, b in self._rows:  # joint_norm(v) <= v_lim and joint_norm(dp) <= p_lim and ..., in one pass
+            if abs(a * vx + b * vy) > v_lim or abs(a * dx + b * dy) > p_lim or abs(a * dvx + b * dvy) > a_lim:
+                return False
+        return True
 
     # ------------------------------------------------------------------ control
     def reset(self, pos, vel=(0.0, 0.0)) -> None:

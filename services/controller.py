@@ -182,8 +182,8 @@ class ControllerCore:
         pos, vel, acc = self.limiter.step(target.rho, target.rho_dot, target.rho_ddot)
         self.limited_ticks += self.limiter.limited
         self.last = Desired(pos, vel, acc, target.held)
-        u = self.law.update(pos, vel, rho_m)
-        return u, self.layout.decode(u)
+        u = self.law.update_one(pos, vel, rho_m)
+        return u, self.layout.decode_one(u)
 
     def command_extras(self) -> dict:
         """The extra fields of the ``command`` message (what the controller tracked)."""

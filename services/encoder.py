@@ -15,7 +15,7 @@ import numpy as np
 from common.wire import messages as msg
 from common.runtime.node import Node
 from common.runtime.scheduling import Scheduling
-from common.clarke import JointLayout, residual
+from common.clarke import JointLayout
 from common.wire.outcome import Outcome
 from common.runtime.cli import load, service_parser
 
@@ -37,15 +37,14 @@ class MeasuredEncoder:
         out = Outcome()
         if len(joints.q) != self.layout.n:
             return out.reject(f"q: expected {self.layout.n} joint values, got {len(joints.q)}", joints.seq)
-        q = np.asarray(joints.q)
-        r = float(residual(q, self.layout))
+        rho, r = self.layout.encode_one(np.array(joints.q))  # decoded messages hold finite floats
         if r > self.tol_m:
             return out.reject(f"q: off the manifold by {r:.3e} m, tolerance {self.tol_m:.1e} m", joints.seq)
         if joints.seq < self.last_seq:
             return out.reject(f"seq: {joints.seq} is older than the last encoded {self.last_seq}", joints.seq)
         self.last_seq = joints.seq
         return out.put("measured", msg.Clarke(seq=joints.seq, t=joints.t, stamp_ns=joints.stamp_ns,
-                                              rho=msg.vec2(self.layout.encode(q))))
+                                              rho=(float(rho[0]), float(rho[1]))))
 
 
 def run(node: Node, layout: JointLayout, k: int) -> None:

@@ -59,7 +59,6 @@ from common.wire import messages as msg
 from common.actuator import PT1, UniformNoise
 from common.runtime.node import Node, alive_services
 from common.runtime.scheduling import Scheduling
-from common.clarke import residual
 from common.wire.config import Config
 from common.runtime.cli import RESTART_ENV, load, service_parser
 
@@ -220,7 +219,8 @@ class Sim:
         if len(joints.q) != self.n[k]:
             node.reject(key, f"q: expected {self.n[k]} joint values, got {len(joints.q)}", joints.seq)
             return
-        off = float(residual(joints.q, self.layouts[k]))
+        q = np.array(joints.q)  # a decoded message: finite floats
+        off = self.layouts[k].encode_one(q)[1]
         if off > COMMAND_RESIDUAL_TOL_M:
             node.reject(key, f"q: off the manifold by {off:.3e} m, tolerance {COMMAND_RESIDUAL_TOL_M:.1e} m",
                         joints.seq)
@@ -238,7 +238,7 @@ class Sim:
         if gap >= self.resume_after_ticks and self.plant.command_seq[k] >= 0:  # resume after a hold
             self.limiters[k].start()
             self.resumes += 1
-        self.plant.command(k, np.asarray(joints.q), joints.seq)
+        self.plant.command(k, q, joints.seq)
         if joints.seq == self.tick and at and self.commands_complete():
             self.latencies.append(at - self._published_at)  # joints/measured out -> all commands in
         if self.hold_reported[k]:
@@ -260,11 +260,9 @@ class Sim:
         before = [a.x for a in self.plant.actuators]
         prev = self.plant.applied
         self.plant.step(self.applied_commands())
-        for k in range(self.K):
-            self.max_applied_step[k] = max(self.max_applied_step[k],
-                                           float(np.max(np.abs(self.plant.applied[k] - prev[k]))))
-            self.max_state_step[k] = max(self.max_state_step[k],
-                                         float(np.max(np.abs(self.plant.actuators[k].x - before[k]))))
+        for k, (applied, x) in enumerate(zip(self.plant.applied, self.plant.actuators)):
+            self.max_applied_step[k] = max(self.max_applied_step[k], float(np.abs(applied - prev[k]).max()))
+            self.max_state_step[k] = max(self.max_state_step[k], float(np.abs(x.x - before[k]).max()))
         self.tick += 1
         self.node.rate.mark()
         if self.tick % 10 == 0:

@@ -458,3 +458,17 @@ def test_validators():
     with pytest.raises(ValueError, match=r"theta_max = 4.0 violates the bound theta_max <= 3.14"):
         validate_scalar("theta_max", 4.0, maximum=3.14)
     assert float(validate_scalar("t_user", 0.0, minimum=0.0)) == 0.0
+
+
+@PROPERTY
+@given(layout=any_layouts, seed=st.integers(0, 2**32 - 1), scale=st.floats(1e-6, 0.05))
+def test_encode_one_and_decode_one_are_encode_decode(layout, seed, scale):
+    """The services' per-tick encode: bit-identical Clarke coordinates, the same distance from the
+    manifold (to rounding), on and off the manifold."""
+    q = np.random.default_rng(seed).uniform(-scale, scale, layout.n)
+    rho_bar, off = layout.encode_one(q)
+    assert np.array_equal(rho_bar, layout.encode(q))
+    assert off == pytest.approx(float(residual(q, layout)), rel=1e-9, abs=1e-15)
+    on = layout.decode(rho_bar)
+    assert layout.encode_one(on)[1] <= ON_MANIFOLD_TOL_M
+    assert np.array_equal(layout.decode_one(rho_bar), on)

@@ -4,6 +4,7 @@ Contract: ARCHITECTURE.md "Messages" (msgpack maps, header v/seq/t/stamp_ns, ext
 and the bad-input list (not msgpack, wrong version, missing field, wrong length, NaN/inf).
 """
 
+import dataclasses
 import math
 import warnings
 
@@ -298,3 +299,60 @@ def test_too_few_joints_is_rejected():
 
 def test_message_error_is_a_value_error():
     assert issubclass(MessageError, ValueError)
+
+
+# ---------------------------------------------------------------- the decode fast path
+_VALUE = st.one_of(st.floats(allow_nan=True, allow_infinity=True), st.integers(-2**64, 2**64), st.booleans(),
+                   st.none(), st.text(max_size=3), st.just([]))
+_VEC = st.one_of(st.lists(st.floats(-2e6, 2e6), min_size=0, max_size=8),
+                 st.lists(_VALUE, min_size=0, max_size=6), _VALUE)
+_FIELDS = {"v": st.one_of(st.just(1), _VALUE), "seq": st.one_of(st.integers(-3, 2**54), _VALUE),
+           "t": st.one_of(st.floats(-2e10, 2e10), _VALUE), "stamp_ns": st.one_of(st.integers(0, 2**63), _VALUE),
+           "dt": st.one_of(st.floats(-1.0, 2e6), _VALUE), "lockstep": st.one_of(st.booleans(), _VALUE),
+           "rho": _VEC, "rho_dot": _VEC, "rho_ddot": _VEC, "q": _VEC, "q_dot": _VEC, "stop": _VALUE,
+           "source": st.one_of(st.sampled_from(["trajectory", "external"]), _VALUE)}
+
+
+@PROPERTY
+@given(name=st.sampled_from(["Tick", "Clarke", "Setpoint", "Joints"]), data=st.data())
+def test_fast_path_decodes_what_the_checked_path_decodes(name, data):
+    """A map the fast path accepts decodes to what Message.from_wire makes of it; any map it
+    declines is left to from_wire (valid or not). Maps start from a valid message and get fields
+    replaced or dropped."""
+    cls = msg.MESSAGE_TYPES[name]
+    m = EXAMPLES[name].to_wire()
+    if name == "Joints":
+        m.pop("layout"), m.pop("q_dot")
+    for field in data.draw(st.lists(st.sampled_from(sorted(_FIELDS)), max_size=3)):
+        if data.draw(st.booleans()):
+            m[field] = data.draw(_FIELDS[field])
+        else:
+            m.pop(field, None)
+    fast = cls._fast(m)
+    try:
+        checked = cls.from_wire(m)
+    except MessageError:
+        assert fast is None
+        return
+    if fast is not None:
+        names = [f.name for f in dataclasses.fields(cls)]
+        assert fast == checked
+        assert [type(getattr(fast, n)) for n in names] == [type(getattr(checked, n)) for n in names]
+
+
+@pytest.mark.parametrize("name", ["Tick", "Clarke", "Setpoint", "Joints"])
+def test_fast_path_takes_the_messages_services_send(name):
+    """What the chain's own publishers send each tick is decoded by the fast path."""
+    m = EXAMPLES[name].to_wire()
+    if name == "Joints":
+        m.pop("layout"), m.pop("q_dot")
+    fast = msg.MESSAGE_TYPES[name]._fast(msgpack.unpackb(msgpack.packb(m)))
+    assert fast is not None and fast == msg.MESSAGE_TYPES[name].from_wire(m)
+
+
+def test_setpoint_wire_map_is_the_generic_one():
+    """Setpoint spells its map out (four per tick); it is Message.to_wire's, in the same order."""
+    sp = EXAMPLES["Setpoint"]
+    assert list(sp.to_wire().items()) == list(msg.Message.to_wire(sp).items())
+    np_sp = msg.Setpoint(seq=1, t=0.01, rho=tuple(np.array([1e-3, 2e-3])))
+    assert encode(np_sp) == msgpack.packb(msg.Message.to_wire(np_sp), use_bin_type=True)

@@ -117,6 +117,23 @@ def _vector(name: str, value: Any, length: int | None = None) -> tuple[float, ..
     return tuple(_finite(f"{name}[{i}]", x) for i, x in enumerate(value))
 
 
+def _floats(value: Any, length: int) -> bool:
+    """True if ``value`` is a list of ``length`` plain finite floats within +-MAX_MAGNITUDE: the
+    well-formed vector of the decode fast path (anything else takes the checked path)."""
+    return (type(value) is list and len(value) == length and _FLOAT_ONLY.issuperset(map(type, value))
+            and math.isfinite(sum(value)) and -MAX_MAGNITUDE <= min(value) and max(value) <= MAX_MAGNITUDE)
+
+
+def _header_ok(m: Any) -> bool:
+    """True if ``m`` is a map with a well-formed header: ``v`` = the schema version, an int ``seq``
+    in [0, MAX_SEQ], a float ``t`` within +-MAX_TIME_S and an int ``stamp_ns`` (the fast path)."""
+    if type(m) is not dict:
+        return False
+    v, seq, t, stamp = m.get("v"), m.get("seq"), m.get("t"), m.get("stamp_ns", 0)
+    return (type(v) is int and v == SCHEMA_VERSION and type(seq) is int and 0 <= seq <= MAX_SEQ
+            and type(t) is float and -MAX_TIME_S <= t <= MAX_TIME_S and type(stamp) is int)
+
+
 def _int(name: str, value: Any, minimum: int | None = None, maximum: int | None = None) -> int:
     if isinstance(value, bool) or not isinstance(value, int):
         raise MessageError(f"{name}: expected an int, got {type(value).__name__} {value!r:.40}")
@@ -163,6 +180,15 @@ class Message:
     @classmethod
     def _body(cls, m: dict[str, Any]) -> dict[str, Any]:  # overridden per type
         return {}
+
+    @classmethod
+    def _fast(cls: type[T], m: Any) -> T | None:
+        """The message of a well-formed map of the chain's per-tick types, without the
+        field-by-field checks; None when anything differs from the common case (extra optional
+        fields, ints for floats, any invalid value), which then takes :meth:`from_wire` and its
+        error messages. Overridden by Tick, Clarke, Setpoint and Joints; the result equals
+        :meth:`from_wire`'s (tested)."""
+        return None
 
     @classmethod
     def from_wire(cls: type[T], m: Any) -> T:
@@ -247,6 +273,15 @@ class Tick(Message):
             raise MessageError(f"lockstep: expected a bool, got {type(lockstep).__name__} {lockstep!r:.40}")
         return {"dt": dt, "lockstep": lockstep}
 
+    @classmethod
+    def _fast(cls, m):
+        if not _header_ok(m):
+            return None
+        dt, lockstep = m.get("dt"), m.get("lockstep", False)
+        if type(dt) is not float or not 0.0 < dt <= MAX_MAGNITUDE or type(lockstep) is not bool:
+            return None
+        return cls(m["seq"], m["t"], m.get("stamp_ns", 0), dt, lockstep)
+
 
 @dataclass(frozen=True, slots=True)
 class Clarke(Message):
@@ -275,6 +310,15 @@ class Clarke(Message):
             raise MessageError(f"stop: expected a bool, got {type(stop).__name__} {stop!r:.40}")
         return {"rho": _vector("rho", m["rho"], 2), "stop": stop}
 
+    @classmethod
+    def _fast(cls, m):
+        if not _header_ok(m) or "stop" in m:
+            return None
+        rho = m.get("rho")
+        if not _floats(rho, 2):
+            return None
+        return cls(m["seq"], m["t"], m.get("stamp_ns", 0), tuple(rho))
+
 
 @dataclass(frozen=True, slots=True)
 class Setpoint(Message):
@@ -286,6 +330,11 @@ class Setpoint(Message):
     source: SetpointSource = SetpointSource.TRAJECTORY
     TYPE: ClassVar[str] = "Setpoint"
 
+    def to_wire(self) -> dict[str, Any]:  # Message.to_wire's map, spelt out (four per tick)
+        return {"v": SCHEMA_VERSION, "seq": self.seq, "t": self.t, "stamp_ns": self.stamp_ns,
+                "rho": _plain(self.rho), "rho_dot": _plain(self.rho_dot), "rho_ddot": _plain(self.rho_ddot),
+                "source": _plain(self.source)}
+
     @classmethod
     def _body(cls, m):
         return {
@@ -294,6 +343,17 @@ class Setpoint(Message):
             "rho_ddot": _vector("rho_ddot", m["rho_ddot"], 2),
             "source": _choice("source", m["source"], SetpointSource),
         }
+
+    @classmethod
+    def _fast(cls, m):
+        if not _header_ok(m):
+            return None
+        rho, rho_dot, rho_ddot = m.get("rho"), m.get("rho_dot"), m.get("rho_ddot")
+        source = m.get("source")
+        member = SetpointSource._value2member_map_.get(source) if type(source) is str else None
+        if member is None or not (_floats(rho, 2) and _floats(rho_dot, 2) and _floats(rho_ddot, 2)):
+            return None
+        return cls(m["seq"], m["t"], m.get("stamp_ns", 0), tuple(rho), tuple(rho_dot), tuple(rho_ddot), member)
 
 
 @dataclass(frozen=True, slots=True)
@@ -335,6 +395,15 @@ class Joints(Message):
         if q_dot is not None:
             q_dot = _vector("q_dot", q_dot, len(q))
         return {"q": q, "layout": layout, "q_dot": q_dot}
+
+    @classmethod
+    def _fast(cls, m):
+        if not _header_ok(m) or "layout" in m or "q_dot" in m:
+            return None
+        q = m.get("q")
+        if type(q) is not list or not 3 <= len(q) <= MAX_JOINTS or not _floats(q, len(q)):
+            return None
+        return cls(m["seq"], m["t"], m.get("stamp_ns", 0), tuple(q))
 
 
 _ZERO2 = (0.0, 0.0)
@@ -541,4 +610,5 @@ def decode(cls: type[T], payload: bytes | bytearray | memoryview) -> T:
         raise MessageError(f"{cls.TYPE}: not msgpack ({type(e).__name__}: {e})") from None
     except Exception as e:  # msgpack raises a few more (UnpackValueError, OutOfData, ...)
         raise MessageError(f"{cls.TYPE}: not msgpack ({type(e).__name__})") from None
-    return cls.from_wire(m)
+    fast = cls._fast(m)
+    return fast if fast is not None else cls.from_wire(m)

@@ -58,7 +58,97 @@ def _no_owners() -> None:
     node.is_shared = lambda key: True
 
 
+def _fifo() -> None:
+    """Inputs on Zenoh FIFO channels instead of ring channels."""
+    import zenoh
+    zenoh.handlers.RingChannel = zenoh.handlers.FifoChannel
+
+
+def _no_schema() -> None:
+    """Publishers encoded ``application/msgpack`` without the per-type schema suffix."""
+    import zenoh
+    from common.runtime import publisher
+    from common.wire.keys import ENCODING
+    publisher.encoding_of = lambda msg_type: zenoh.Encoding(ENCODING)
+
+
+def _no_command() -> None:
+    """Controllers publish ``joints/command`` only (not the Clarke ``command`` for observers)."""
+    from common.runtime import publisher
+    original = publisher.Publisher.put
+
+    def put(self, message, extra=None):
+        if self.key.endswith("/command") and not self.key.endswith("joints/command"):
+            return b""
+        return original(self, message, extra)
+
+    publisher.Publisher.put = put
+
+
+def _bare_encoder() -> None:
+    """The encoder's loop replaced by the minimal chain's forwarder, inside the real Node (its session,
+    heartbeat and health threads): what the Node's surroundings cost per message. ``BARE_STEPS``
+    (comma-separated) puts parts of the real path back: ``decode`` (msg.decode), ``encode`` (the
+    layout's encode_one), ``publisher`` (Publisher.put of a Clarke), ``owners`` (source_of + admit)."""
+    import time
+    import msgpack
+    import numpy as np
+    import zenoh
+    from common.runtime.owners import KeyOwners, source_of
+    from common.wire import messages as msg
+    from services import encoder
+    steps = set(os.environ.get("BARE_STEPS", "").split(","))
+
+    def run(node, layout, k):
+        key = node.keys.joints_measured(k)
+        sub = node.session.declare_subscriber(key, zenoh.handlers.FifoChannel(64))
+        raw = node.session.declare_publisher(node.keys.measured(k), express=True, priority=zenoh.Priority.REAL_TIME)
+        pub = node.publisher(node.keys.measured(k), msg.Clarke) if "publisher" in steps else None
+        owners = KeyOwners(0.5)
+        node.ready()
+        node.set_state("running")
+        while node.running:
+            sample = sub.recv()
+            payload = sample.payload.to_bytes()
+            if "owners" in steps:
+                owners.admit(str(sample.key_expr), source_of(sample), time.perf_counter())
+            if "decode" in steps:
+                j = msg.decode(msg.Joints, payload)
+                seq, t = j.seq, j.t
+                q = j.q
+            else:
+                m = msgpack.unpackb(payload)
+                seq, t, q = m["seq"], m["t"], m["q"]
+            rho = (0.0, 0.001)
+            if "encode" in steps:
+                r, off = layout.encode_one(np.array(q))
+                rho = (float(r[0]), float(r[1]))
+            if pub is not None:
+                pub.put(msg.Clarke(seq=seq, t=t, stamp_ns=time.time_ns(), rho=rho))
+            else:
+                raw.put(msgpack.packb({"v": 1, "seq": seq, "t": t, "stamp_ns": time.time_ns(), "rho": list(rho)}))
+
+    encoder.run = run
+
+
+def _pin() -> None:
+    """Each chain process (all its threads) on one CPU: segment k's encoder and controller on CPU
+    k % 2, the sim on 0, the trajectory on 1 (fewer migrations, warm caches per hop)."""
+    import sys as _sys
+    argv = _sys.argv
+    seg = int(argv[argv.index("--segment") + 1]) if "--segment" in argv else 0
+    service = argv[2] if len(argv) > 2 else ""
+    cpus = os.cpu_count() or 1
+    cpu = {"sim": 0, "trajectory": 1 % cpus, "planner": 0}.get(service, seg % cpus)
+    os.sched_setaffinity(0, {cpu})
+
+
 PATCHES = {
+    "pin": _pin,
+    "bare-encoder": _bare_encoder,
+    "fifo": _fifo,
+    "no-schema": _no_schema,
+    "no-command": _no_command,
     "no-health": lambda: _patch_node(watch_peers=False),
     "status-1hz": lambda: _patch_node(status_hz=1.0),
     "no-owners": _no_owners,
