@@ -92,10 +92,13 @@ def test_check_is_pure_on_time(pair):
         tok = a.liveliness().declare_token(f"{ROOT}/@alive/sim")
         assert wait_for(lambda: health.alive() == ["sim"], 5.0)
         now = time.monotonic()
+        # the checker sleeps until the peer's deadline (its token's arrival + the timeout), no polling
+        assert now - 5.0 < health.next_deadline(now) - 10.0 <= now
         assert health.check(now + 5.0) == []
         found = health.check(now + 10.5)
         assert [e.peer for e in found] == ["sim"] and found[0].silent_s > 10.0
         assert health.check(now + 20.0) == []  # reported once
+        assert health.next_deadline(now + 20.0) == now + 30.0  # nobody due: one timeout ahead
         assert 5.0 <= health.silent_s("sim", now + 5.0) < 6.0  # counted from the token (no Status yet)
         assert health.silent_s("planner") is None  # never seen
         tok.undeclare()

@@ -11,7 +11,7 @@ GIL) keeps it until the link lease expires (10 s by default, middleware.md §1.6
 - a peer whose token comes back is **restarted**, one whose heartbeat comes back **resumed**.
 
 Zenoh callbacks only stamp arrival times (O(µs), no decoding); one checker thread turns silence into
-"frozen" every ``timeout_s / 10``. Every change calls ``on_change(event)`` and is kept in
+"frozen", waking at the earliest deadline of a watched peer (about once per timeout, not polling). Every change calls ``on_change(event)`` and is kept in
 :attr:`PeerHealth.events` (bounded). The watcher needs nothing but a session, so a :class:`Node`,
 the launcher and the logger can all use it.
 """
@@ -32,6 +32,8 @@ from common.wire.messages import State
 
 EVENT_HISTORY = 256
 """Events kept in :attr:`PeerHealth.events`."""
+CHECK_SLACK_S = 0.002
+"""The checker wakes this long after a peer's deadline (a heartbeat due right then still counts)."""
 
 __all__ = ["HEARTBEAT_TIMEOUT_S", "HealthEvent", "PeerHealth"]
 
@@ -147,9 +149,21 @@ class PeerHealth:
 
     # ---- checker thread
     def _check_loop(self) -> None:
-        period = self.timeout_s / 10
-        while not self._stop.wait(period):
+        """Sleep until the earliest moment a watched peer could turn frozen, then check: a wake-up
+        per heartbeat timeout or so, not a polling period (idle CPU), and a freeze is declared
+        within :data:`CHECK_SLACK_S` of its deadline."""
+        while not self._stop.wait(max(0.0, self.next_deadline() - time.monotonic()) + CHECK_SLACK_S):
             self.check()
+
+    def next_deadline(self, now: float | None = None) -> float:
+        """The earliest time.monotonic() at which a live, not yet frozen peer exceeds the timeout
+        unless it is heard from; ``now + timeout_s`` at the latest (a peer that joins meanwhile
+        cannot be due earlier)."""
+        now = time.monotonic() if now is None else now
+        with self._lock:
+            due = [max(p.heard_at, p.alive_at) + self.timeout_s for p in self._peers.values()
+                   if p.alive and not p.frozen]
+        return min(due + [now + self.timeout_s])
 
     def check(self, now: float | None = None) -> list[HealthEvent]:
         """Declare peers frozen whose token is up but whose heartbeat is older than the timeout."""
