@@ -37,8 +37,8 @@ class MeasuredEncoder:
         out = Outcome()
         if len(joints.q) != self.layout.n:
             return out.reject(f"q: expected {self.layout.n} joint values, got {len(joints.q)}", joints.seq)
-        rho, r = self.layout.encode_one(np.array(joints.q))  # decoded messages hold finite floats
-        if r > self.tol_m:
+        rho, r = self.layout.encode_one(np.array(joints.q))
+        if not r <= self.tol_m:  # a NaN residual (no decoded message has one) is off the manifold too
             return out.reject(f"q: off the manifold by {r:.3e} m, tolerance {self.tol_m:.1e} m", joints.seq)
         if joints.seq < self.last_seq:
             return out.reject(f"seq: {joints.seq} is older than the last encoded {self.last_seq}", joints.seq)

@@ -219,9 +219,9 @@ class Sim:
         if len(joints.q) != self.n[k]:
             node.reject(key, f"q: expected {self.n[k]} joint values, got {len(joints.q)}", joints.seq)
             return
-        q = np.array(joints.q)  # a decoded message: finite floats
+        q = np.array(joints.q)
         off = self.layouts[k].encode_one(q)[1]
-        if off > COMMAND_RESIDUAL_TOL_M:
+        if not off <= COMMAND_RESIDUAL_TOL_M:  # NaN included (no decoded message has one)
             node.reject(key, f"q: off the manifold by {off:.3e} m, tolerance {COMMAND_RESIDUAL_TOL_M:.1e} m",
                         joints.seq)
             return
@@ -260,9 +260,9 @@ class Sim:
         before = [a.x for a in self.plant.actuators]
         prev = self.plant.applied
         self.plant.step(self.applied_commands())
-        for k, (applied, x) in enumerate(zip(self.plant.applied, self.plant.actuators)):
+        for k, (applied, actuator) in enumerate(zip(self.plant.applied, self.plant.actuators)):
             self.max_applied_step[k] = max(self.max_applied_step[k], float(np.abs(applied - prev[k]).max()))
-            self.max_state_step[k] = max(self.max_state_step[k], float(np.abs(x.x - before[k]).max()))
+            self.max_state_step[k] = max(self.max_state_step[k], float(np.abs(actuator.x - before[k]).max()))
         self.tick += 1
         self.node.rate.mark()
         if self.tick % 10 == 0:

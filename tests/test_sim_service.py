@@ -371,6 +371,7 @@ def test_encoder_projects_measurement_noise():
 @pytest.mark.parametrize("q,expected", [
     ([0.0] * 4, "expected 5 joint values, got 4"),
     ([2e-3] * 5, "off the manifold"),
+    ([float("nan")] + [0.0] * 4, "off the manifold"),  # never decoded from the wire; rejected anyway
 ])
 def test_encoder_rejects_wrong_length_and_off_manifold(q, expected):
     enc = MeasuredEncoder(LAYOUT)
