@@ -13,6 +13,14 @@ services then run unchanged otherwise. Patches:
 - ``status-1hz``: Status heartbeat at 1 Hz instead of ``common.runtime.node.STATUS_HZ``.
 - ``no-owners``: publishers without Zenoh source info and inputs without the one-publisher rule
   (:mod:`common.runtime.owners`): what telling publishers apart costs.
+- ``fifo``: inputs on FIFO instead of ring channels; ``no-schema``: encodings without the per-type
+  schema; ``no-command``: controllers without the Clarke ``command`` for observers.
+- ``bare-encoder``: the encoder's loop replaced by the minimal chain's forwarder inside the real
+  Node; ``BARE_STEPS`` puts parts of the real path back (used by :mod:`services.tools.bench.forwarder`).
+- ``pin``: each process on one CPU (segment k's encoder and controller on k mod CPUs).
+- ``gc-log``: every garbage collection of 0.5 ms or more logged to the service's stderr.
+
+Results: README, "Benchmarks".
 """
 
 from __future__ import annotations
@@ -143,7 +151,27 @@ def _pin() -> None:
     os.sched_setaffinity(0, {cpu})
 
 
+def _gc_log() -> None:
+    """Log every garbage collection that takes 0.5 ms or more (generation, duration, objects) to stderr."""
+    import gc
+    import sys as _sys
+    import time
+    started = [0.0]
+
+    def watch(phase, info):
+        if phase == "start":
+            started[0] = time.perf_counter()
+        else:
+            ms = 1e3 * (time.perf_counter() - started[0])
+            if ms >= 0.5:
+                print(f"[gc] generation {info['generation']}: {ms:.2f} ms, collected {info['collected']}",
+                      file=_sys.stderr, flush=True)
+
+    gc.callbacks.append(watch)
+
+
 PATCHES = {
+    "gc-log": _gc_log,
     "pin": _pin,
     "bare-encoder": _bare_encoder,
     "fifo": _fifo,
