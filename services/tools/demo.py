@@ -125,7 +125,10 @@ def run_demo(config_path: str, out: Path, lockstep: bool, seed: int | None, move
     try:
         if not wait_port(endpoint):
             raise RuntimeError(f"the router did not come up on {endpoint} (see {log_path})")
-        with Recorder(endpoint, config.robot.name, secure_dir=secure_dir) as rec, \
+        # the recorder is a peer (direct links: the router relays nothing to it) unless secure mode
+        # routes everything through the router
+        with Recorder(endpoint, config.robot.name, mode="client" if secure_dir else "peer",
+                      secure_dir=secure_dir) as rec, \
                 Node("demo", BusSettings(mode="client", connect=(endpoint,), robot=config.robot.name,
                                          secure_dir=secure_dir, identity="launcher"),
                      handle_signals=True, watch_peers=False) as node:
