@@ -11,9 +11,9 @@ GIL) keeps it until the link lease expires (10 s by default, middleware.md §1.6
 - a peer whose token comes back is **restarted**, one whose heartbeat comes back **resumed**.
 
 Zenoh callbacks only stamp arrival times (O(µs), no decoding); one checker thread turns silence into
-"frozen", waking at the earliest deadline of a watched peer (about once per timeout, not polling). Every change calls ``on_change(event)`` and is kept in
-:attr:`PeerHealth.events` (bounded). The watcher needs nothing but a session, so a :class:`Node`,
-the launcher and the logger can all use it.
+"frozen", waking at the earliest deadline of a watched peer (about once per timeout, not polling).
+Every change calls ``on_change(event)`` and is kept in :attr:`PeerHealth.events` (bounded). The
+watcher needs nothing but a session, so a :class:`Node`, the launcher and the logger can all use it.
 """
 
 from __future__ import annotations
