@@ -90,13 +90,7 @@ class ClarkeController:
         """:meth:`update` for one step without a measured velocity, without the checks: the
         per-tick path of a service whose inputs are float64 arrays of shape (2,) known to be
         finite (decoded messages). Same operations, so the same command to the bit."""
-        if self._kp_m is not None:
-            return self.update(rho_d, rho_dot_d, rho_m)
-        u = rho_d + self.tau_ff * rho_dot_d + self._kp_s * (rho_d - rho_m)
-        if self.r_max is not None:
-            norm = np.hypot(u[..., 0], u[..., 1])
-            u = u * (self.r_max / np.maximum(norm, self.r_max))[..., None]
-        return u
+        return self._law(rho_d, rho_dot_d, rho_m, None)
 
     def update(self, rho_d, rho_dot_d, rho_m, rho_dot_m=None):
         """Compute the Clarke command for one (or a batch of) control step(s).
@@ -133,23 +127,28 @@ class ClarkeController:
                     raise _shape_error(name, x, "(..., 2) (last axis = [re, im])")
                 _check_finite(name, x)
         try:
-            err = rd - rm
-            if self._kp_m is None:
-                u = rd + self.tau_ff * vd + self._kp_s * err
-            else:
-                k = self._kp_m
-                u = rd + self.tau_ff * vd + (err[..., 0:1] * k[:, 0] + err[..., 1:2] * k[:, 1])
-            if vm is not None:
-                derr = vd - vm
-                if self._kd_m is None:
-                    u = u + self._kd_s * derr
-                else:
-                    k = self._kd_m
-                    u = u + (derr[..., 0:1] * k[:, 0] + derr[..., 1:2] * k[:, 1])
+            return self._law(rd, vd, rm, vm)
         except ValueError:
             shapes = [np.shape(x) for x in (rd, vd, rm, vm) if x is not None]
             raise ValueError(f"rho_d, rho_dot_d, rho_m[, rho_dot_m] with shapes {shapes} do not "
                              f"broadcast") from None
+
+    def _law(self, rd: np.ndarray, vd: np.ndarray, rm: np.ndarray, vm: np.ndarray | None) -> np.ndarray:
+        """The control law and the radial saturation on validated float64 arrays (shared by
+        :meth:`update` and :meth:`update_one`)."""
+        err = rd - rm
+        if self._kp_m is None:
+            u = rd + self.tau_ff * vd + self._kp_s * err
+        else:
+            k = self._kp_m
+            u = rd + self.tau_ff * vd + (err[..., 0:1] * k[:, 0] + err[..., 1:2] * k[:, 1])
+        if vm is not None:
+            derr = vd - vm
+            if self._kd_m is None:
+                u = u + self._kd_s * derr
+            else:
+                k = self._kd_m
+                u = u + (derr[..., 0:1] * k[:, 0] + derr[..., 1:2] * k[:, 1])
         if self.r_max is not None:
             norm = np.hypot(u[..., 0], u[..., 1])
             u = u * (self.r_max / np.maximum(norm, self.r_max))[..., None]

@@ -107,21 +107,25 @@ def _vector(name: str, value: Any, length: int | None = None) -> tuple[float, ..
         raise MessageError(f"{name}: expected {length} values, got {len(value)}")
     if len(value) > MAX_JOINTS:
         raise MessageError(f"{name}: {len(value)} values exceed the bound {MAX_JOINTS}")
-    # Fast path (what every well-formed message takes): only plain floats, a finite sum (no NaN/inf;
-    # a Python float sum of at most MAX_JOINTS values below 1e308 cannot overflow into a warning)
-    # and all within +-MAX_MAGNITUDE. Anything else goes through the element-wise check, which
-    # names the first bad index; the result is the same either way.
-    if _FLOAT_ONLY.issuperset(map(type, value)) and math.isfinite(sum(value)) \
-            and (not value or -MAX_MAGNITUDE <= min(value) and max(value) <= MAX_MAGNITUDE):
+    # Fast path (what every well-formed message takes); anything else goes through the element-wise
+    # check, which names the first bad index; the result is the same either way.
+    if _plain_floats(value):
         return tuple(value)
     return tuple(_finite(f"{name}[{i}]", x) for i, x in enumerate(value))
+
+
+def _plain_floats(value: list | tuple) -> bool:
+    """True if every entry is a plain float, their sum is finite (no NaN/inf; a Python float sum of
+    at most MAX_JOINTS values below 1e308 cannot overflow into a warning) and all lie within
+    +-MAX_MAGNITUDE (an empty vector passes)."""
+    return (_FLOAT_ONLY.issuperset(map(type, value)) and math.isfinite(sum(value))
+            and (not value or -MAX_MAGNITUDE <= min(value) and max(value) <= MAX_MAGNITUDE))
 
 
 def _floats(value: Any, length: int) -> bool:
     """True if ``value`` is a list of ``length`` plain finite floats within +-MAX_MAGNITUDE: the
     well-formed vector of the decode fast path (anything else takes the checked path)."""
-    return (type(value) is list and len(value) == length and _FLOAT_ONLY.issuperset(map(type, value))
-            and math.isfinite(sum(value)) and -MAX_MAGNITUDE <= min(value) and max(value) <= MAX_MAGNITUDE)
+    return type(value) is list and len(value) == length and _plain_floats(value)
 
 
 def _header_ok(m: Any) -> bool:
