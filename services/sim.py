@@ -47,7 +47,6 @@ Faults (README, "Faults and recovery"):
 
 from __future__ import annotations
 
-import collections
 import math
 import os
 import time
@@ -57,6 +56,7 @@ import numpy as np
 
 from common.wire import messages as msg
 from common.actuator import PT1, UniformNoise
+from common.runtime.latency import LatencyHistogram
 from common.runtime.node import Node, alive_services
 from common.runtime.scheduling import Scheduling
 from common.wire.config import Config
@@ -64,8 +64,6 @@ from common.runtime.cli import RESTART_ENV, load, service_parser
 
 COMMAND_RESIDUAL_TOL_M = 1e-9
 """A joint command farther than this (m, Euclidean) from its segment's manifold is rejected."""
-LATENCY_SAMPLES = 100_000
-"""Loop latencies kept for Status ``detail["latency_ms"]`` (1000 s at 100 Hz)."""
 
 MISSED_AT_KEPT = 20
 """Status ``detail["missed_at"]`` lists the [tick, segment] of the first this many missed deadlines."""
@@ -173,13 +171,12 @@ class Sim:
         self.max_applied_step = [0.0] * self.K
         self.max_state_step = [0.0] * self.K
         self.layouts = config.layouts()
-        self.latencies: collections.deque[float] = collections.deque(maxlen=LATENCY_SAMPLES)
+        self.latencies = LatencyHistogram()  # constant memory over hours (not every sample)
         self._published_at = 0.0
         self.missed_at: list[list[int]] = []  # [tick, segment] of the first missed deadlines
         self._late: list[tuple[msg.Joints, str, float]] = []  # realtime: arrived after their tick's deadline
         self.deadline = math.inf  # realtime: perf_counter() by which this tick's commands count
         self._detail_due = self._latency_due = False
-        np.percentile(np.zeros(2), [50, 99])  # numpy imports percentile's code lazily: not mid-run
 
     # ---- publishing
     def publish_tick(self) -> None:
@@ -240,7 +237,7 @@ class Sim:
             self.resumes += 1
         self.plant.command(k, q, joints.seq)
         if joints.seq == self.tick and at and self.commands_complete():
-            self.latencies.append(at - self._published_at)  # joints/measured out -> all commands in
+            self.latencies.add(at - self._published_at)  # joints/measured out -> all commands in
         if self.hold_reported[k]:
             node.log(f"segment {k}: commands resumed at tick {joints.seq} (rate-limited)")
             self.hold_reported[k] = False
@@ -284,11 +281,8 @@ class Sim:
 
     def latency_detail(self) -> None:
         """Status ``detail["latency_ms"]``: joints/measured published -> every command of the tick in."""
-        if self.latencies:
-            ms = np.asarray(self.latencies) * 1e3
-            p50, p99 = np.percentile(ms, [50, 99])
-            self.node.detail["latency_ms"] = {"p50": round(float(p50), 4), "p99": round(float(p99), 4),
-                                              "max": round(float(ms.max()), 4), "n": int(ms.size)}
+        if self.latencies.n:
+            self.node.detail["latency_ms"] = self.latencies.summary_ms()
 
     def update_detail(self) -> None:
         d = self.node.detail

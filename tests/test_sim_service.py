@@ -221,7 +221,7 @@ def test_lockstep_latency_is_recorded_per_complete_tick(sim):
     q = LAYOUT.decode([1e-3, 0.0])
     t0 = sim._published_at
     take_commands(sim, [command_event(k, 0, q, at=t0 + 0.001 * (k + 1)) for k in range(4)])
-    assert list(sim.latencies) == [pytest.approx(0.004)]
+    assert sim.latencies.n == 1 and sim.latencies.max_s == pytest.approx(0.004)
     sim.latency_detail()
     assert sim.node.detail["latency_ms"]["p50"] == pytest.approx(4.0) and sim.node.detail["latency_ms"]["n"] == 1
 
