@@ -24,7 +24,7 @@ from tests.integration.system import K, stop_and_check_all
 pytestmark = [pytest.mark.integration, pytest.mark.slow]
 TICKS = 3000  # 30 s at dt = 10 ms
 MISSED_FRACTION = 0.05
-"""Bound on missed segment-ticks. Looser than the demo's 1 % check (services.tools.summary): this machine's
+"""Bound on missed segment-ticks. Looser than the demo's check of none (services.tools.summary): this machine's
 two cores are shared, and the test reports the figures rather than racing other jobs for them."""
 
 

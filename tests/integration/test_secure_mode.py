@@ -216,8 +216,8 @@ def test_demo_secure_lockstep(keystore, tmp_path):
 
 @pytest.mark.slow
 def test_demo_secure_realtime(keystore, tmp_path):
-    """The demo's checks in realtime. Those that depend on keeping up with wall time (at most 1 %
-    missed deadlines, and the final error, which missed commands spoil) are, like test_realtime.py,
+    """The demo's checks in realtime. Those that depend on keeping up with wall time (no missed
+    deadline, and the final error, which missed commands spoil) are, like test_realtime.py,
     an expected failure when other jobs oversubscribed the cores before the run started."""
     load_before = os.getloadavg()[0]
     summary = run_demo(str(DEMO_CONFIG), tmp_path / "out", lockstep=False, seed=4, moves=1,
