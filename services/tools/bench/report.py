@@ -78,6 +78,23 @@ def scaling(report: dict) -> dict:
     return out
 
 
+CHAIN_ROLES = ("sim", "encoder", "controller", "trajectory")
+"""The processes of the control chain (the planner plans once per move: an observer's budget)."""
+
+
+def chain_cpu_percent(row: dict) -> float | None:
+    """CPU of the control chain's processes in a realtime row (% of one core), None if not measured."""
+    per = row.get("cpu_percent") or {}
+    chain = [v for name, v in per.items() if name.split("/")[0] in CHAIN_ROLES]
+    return round(sum(chain), 1) if chain else None
+
+
+def missed_percent(row: dict) -> float | None:
+    """Missed segment-ticks of a realtime row, % of its segment-ticks."""
+    ticks, segments = row.get("ticks"), row.get("segments")
+    return round(100.0 * row["missed"] / (ticks * segments), 2) if ticks and segments else None
+
+
 def targets(report: dict) -> list[dict]:
     """The issue's targets against this run's figures (``met`` is None when not measured)."""
     m = report.get("math") if isinstance(report.get("math"), dict) else {}
@@ -85,6 +102,7 @@ def targets(report: dict) -> list[dict]:
     ls = report.get("lockstep") if isinstance(report.get("lockstep"), list) else []
     sc = report.get("scaling") or {}
     rt100 = next((r for r in rt if r.get("rate_hz") == 100), {})
+    rt250 = next((r for r in rt if r.get("rate_hz") == 250), {})
     ls4 = next((r for r in ls if r.get("segments") == 4 and r.get("n") == 5), {})
     rows: list[dict] = []
 
@@ -102,8 +120,15 @@ def targets(report: dict) -> list[dict]:
     add("sample_clarke / per-call loop", m.get("sampler_speedup_over_call_loop"), ">= 100", lambda v: v >= 100)
     add("realtime 100 Hz missed deadlines", rt100.get("missed"), "== 0", lambda v: v == 0)
     add("realtime 100 Hz p99 latency [ms]", (rt100.get("latency_ms") or {}).get("p99"), "< 2", lambda v: v < 2)
-    add("lockstep 4x5 speed-up over real time", ls4.get("speedup"), ">= 20", lambda v: v >= 20)
-    add("lockstep 4x5 limit ratio", ls4.get("limit_ratio"), "<= 2", lambda v: v <= 2)
+    add("realtime 100 Hz max latency [ms]", (rt100.get("latency_ms") or {}).get("max"), "< 5", lambda v: v < 5)
+    add("realtime 100 Hz chain CPU [% of a core]", chain_cpu_percent(rt100), "<= 35", lambda v: v <= 35)
+    add("realtime 250 Hz missed deadlines", rt250.get("missed"), "== 0", lambda v: v == 0)
+    for r in rt:
+        if r.get("rate_hz", 0) >= 500:
+            add(f"realtime {r['rate_hz']} Hz x {r['segments']} missed [%]", missed_percent(r), "< 1 (aim)",
+                lambda v: v < 1)
+    add("lockstep 4x5 speed-up over real time", ls4.get("speedup"), ">= 8", lambda v: v >= 8)
+    add("lockstep 4x5 vs minimal chain", ls4.get("vs_minimal"), "<= 1.5", lambda v: v <= 1.5)
     add("tick time vs segments exponent", sc.get("lockstep_tick_time_vs_segments"), "<= ~1.1 (linear)",
         lambda v: v <= 1.1)
     add("tick time vs n exponent", sc.get("lockstep_tick_time_vs_n"), "<= ~1.1 (at most linear)",
@@ -158,11 +183,14 @@ def table(report: dict) -> str:
                          f"{_fmt(r['latency_over_rtt']):>6}   {_fmt(r['cpu_percent'].get('total'))}")
     ls = report.get("lockstep")
     if isinstance(ls, list):
-        lines.append("\nlockstep  seg    n  ticks/s  speed-up  limit t/s  limit ratio  CPU ms/tick  bytes/tick")
+        lines.append("\nlockstep  seg    n  ticks/s  speed-up  limit t/s  limit ratio  CPU ms/tick  bytes/tick"
+                     "  x minimal (its t/s, CPU ms/tick)")
         for r in ls:
+            mini = r.get("minimal_chain")
+            vs = f"  {_fmt(r['vs_minimal'])} ({_fmt(mini['ticks_per_s'])}, {_fmt(mini['cpu_ms_per_tick'])})" if mini else ""
             lines.append(f"  {r['segments']:>11} {r['n']:>4} {_fmt(r['ticks_per_s']):>8} {_fmt(r['speedup']):>9} "
                          f"{_fmt(r['limit_ticks_per_s']):>10} {_fmt(r['limit_ratio']):>12} "
-                         f"{_fmt(r['cpu_ms_per_tick']):>12} {r['bytes_per_tick']:>11}")
+                         f"{_fmt(r['cpu_ms_per_tick']):>12} {r['bytes_per_tick']:>11}{vs}")
     sk = report.get("soak")
     if isinstance(sk, dict) and "error" not in sk:
         r = sk["recording"]

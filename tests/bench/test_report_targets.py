@@ -1,0 +1,38 @@
+"""The bench report's targets (issue 11) from given figures: which are met, which are not, which are missing."""
+
+from services.tools.bench.report import chain_cpu_percent, missed_percent, targets
+
+
+def realtime_row(rate: int, segments: int, ticks: int, missed: int, **extra) -> dict:
+    return {"rate_hz": rate, "segments": segments, "ticks": ticks, "missed": missed, **extra}
+
+
+def test_targets_judge_the_figures_given():
+    report = {
+        "realtime": [
+            realtime_row(100, 4, 6000, 0, latency_ms={"p50": 1.0, "p99": 1.9, "max": 6.0},
+                         cpu_percent={"sim": 12.0, "encoder/0": 4.0, "controller/0": 8.0, "trajectory": 5.0,
+                                      "planner": 9.0, "router": 9.0, "total": 47.0}),
+            realtime_row(250, 4, 7500, 2),
+            realtime_row(500, 4, 15000, 300),
+            realtime_row(1000, 1, 30000, 100),
+        ],
+        "lockstep": [{"segments": 4, "n": 5, "speedup": 8.5, "vs_minimal": 1.6}],
+    }
+    got = {t["target"]: (t["value"], t["met"]) for t in targets(report)}
+    assert got["realtime 100 Hz missed deadlines"] == (0, True)
+    assert got["realtime 100 Hz p99 latency [ms]"] == (1.9, True)
+    assert got["realtime 100 Hz max latency [ms]"] == (6.0, False)
+    assert got["realtime 100 Hz chain CPU [% of a core]"] == (29.0, True)  # planner, router, total left out
+    assert got["realtime 250 Hz missed deadlines"] == (2, False)
+    assert got["realtime 500 Hz x 4 missed [%]"] == (0.5, True)
+    assert got["realtime 1000 Hz x 1 missed [%]"] == (0.33, True)
+    assert got["lockstep 4x5 speed-up over real time"] == (8.5, True)
+    assert got["lockstep 4x5 vs minimal chain"] == (1.6, False)
+    assert got["JointLayout.encode batch 1 [us]"] == (None, None)  # not measured in this report
+
+
+def test_helpers_without_figures():
+    assert chain_cpu_percent({}) is None
+    assert chain_cpu_percent({"cpu_percent": {"router": 3.0, "total": 3.0}}) is None
+    assert missed_percent({"missed": 0}) is None
