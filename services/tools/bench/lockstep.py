@@ -22,7 +22,11 @@ config copy (``[robot] segments``/``n``) run with ``sim --lockstep --max-ticks N
 - ``bytes_per_tick`` / ``messages_per_tick`` on the bus (:func:`services.tools.bench.messages.tick_traffic`);
 - for 4 x 5 (the demo's robot), the baseline measured in the same run: ``minimal_chain`` (ticks/s
   and CPU ms per tick of :mod:`services.tools.bench.minimal_chain`, the same 3 hops with nothing
-  but msgpack and Zenoh) and ``vs_minimal`` = its ticks/s / the chain's (the issue's target: <= 1.5).
+  but msgpack and Zenoh) and ``vs_minimal`` = its ticks/s / the chain's (the issue's target: <= 1.5);
+  ``minimal_chain_same_messages`` / ``vs_minimal_same_messages``: the same with the chain's other
+  messages (clock, the trajectory's setpoints, the controllers' ``command``), 21 puts and 17
+  deliveries per tick like the chain's: the part of ``vs_minimal`` that is clarkeflow's code, not
+  its message pattern.
 """
 
 from __future__ import annotations
@@ -70,6 +74,7 @@ def run(quick: bool = False, rtt_us: dict | None = None, log_dir: Path | None = 
         base = Path(log_dir) if log_dir else Path(tmp)
         base.mkdir(parents=True, exist_ok=True)
         minimal = minimal_chain.run(4, ticks_for(4, quick), base / "minimal-4")
+        same = minimal_chain.run(4, ticks_for(4, quick), base / "minimal-4-same", same_messages=True)
         for segments, n in robots(quick):
             name = f"lockstep-{segments}x{n}"
             cfg = config_copy(base, name, robot={"segments": segments, "n": n})
@@ -99,5 +104,7 @@ def run(quick: bool = False, rtt_us: dict | None = None, log_dir: Path | None = 
                 "nonzero_exits": {k: v for k, v in r.exit_codes.items() if v not in (0, None)},
             })
             if (segments, n) == (4, 5):
-                rows[-1].update(minimal_chain=minimal, vs_minimal=round(minimal["ticks_per_s"] / tps, 2) if tps else None)
+                rows[-1].update(minimal_chain=minimal, vs_minimal=round(minimal["ticks_per_s"] / tps, 2) if tps else None,
+                                minimal_chain_same_messages=same,
+                                vs_minimal_same_messages=round(same["ticks_per_s"] / tps, 2) if tps else None)
     return rows

@@ -11,6 +11,12 @@ when every command of tick k is in). Nothing is validated, planned, controlled o
 costs is the floor of the transport and of Python's hand-offs for the chain's 3 hops per tick
 (``shared/reference/realtime_floor.md`` measured such a chain at about 1000 ticks/s here). The sim
 writes its tick rate to ``--out``; :func:`run` starts everything and returns the figures.
+
+``--same-messages`` adds what clarkeflow's chain sends besides the 3 hops, so that the two send the
+same messages per tick (21 puts, 17 deliveries for 4 segments): the sim also publishes a ``clock``
+tick, a trajectory process answers it with one setpoint per segment (for the next tick, as
+clarkeflow's does), and each controller waits for the setpoint of its tick too and publishes a
+second, Clarke-sized message (clarkeflow's ``command``, which only observers read).
 """
 
 from __future__ import annotations
@@ -43,6 +49,11 @@ def _publisher(session: zenoh.Session, key: str) -> zenoh.Publisher:
     return session.declare_publisher(key, priority=zenoh.Priority.REAL_TIME, express=True)
 
 
+def _message(seq: int, t: float, n: int) -> bytes:
+    return msgpack.packb({"v": 1, "seq": seq, "t": t, "stamp_ns": time.time_ns(),
+                          "q" if n > 2 else "rho": [0.001 * i for i in range(n)]})
+
+
 def _forward(session: zenoh.Session, k: int, inp: str, out: str, n: int) -> None:
     """Receive a message on ``inp``, publish one of ``n`` values with its seq on ``out``; forever."""
     sub = session.declare_subscriber(f"{ROOT_KEY}/{k}/{inp}", zenoh.handlers.FifoChannel(64))
@@ -50,15 +61,43 @@ def _forward(session: zenoh.Session, k: int, inp: str, out: str, n: int) -> None
     token = session.liveliness().declare_token(f"{ROOT_KEY}/@alive/{inp}-{out}/{k}")  # noqa: F841 (kept alive)
     while True:
         m = msgpack.unpackb(sub.recv().payload.to_bytes())
-        pub.put(msgpack.packb({"v": 1, "seq": m["seq"], "t": m["t"], "stamp_ns": time.time_ns(),
-                               "q" if n > 2 else "rho": [0.001 * i for i in range(n)]}))
+        pub.put(_message(m["seq"], m["t"], n))
 
 
-def _sim(session: zenoh.Session, segments: int, ticks: int, out: Path) -> None:
+def _controller(session: zenoh.Session, k: int) -> None:
+    """``--same-messages``: wait for the measurement and the setpoint of a tick, publish two messages."""
+    measured = session.declare_subscriber(f"{ROOT_KEY}/{k}/measured", zenoh.handlers.FifoChannel(64))
+    setpoints = session.declare_subscriber(f"{ROOT_KEY}/{k}/setpoint", zenoh.handlers.FifoChannel(64))
+    joints, clarke = (_publisher(session, f"{ROOT_KEY}/{k}/{out}") for out in ("command", "clarke_command"))
+    token = session.liveliness().declare_token(f"{ROOT_KEY}/@alive/measured-command/{k}")  # noqa: F841
+    ready: set[int] = set()
+    while True:
+        m = msgpack.unpackb(measured.recv().payload.to_bytes())
+        while m["seq"] not in ready:
+            ready.add(msgpack.unpackb(setpoints.recv().payload.to_bytes())["seq"])
+        ready = {s for s in ready if s > m["seq"]}
+        joints.put(_message(m["seq"], m["t"], N_JOINTS))
+        clarke.put(_message(m["seq"], m["t"], 2))
+
+
+def _trajectory(session: zenoh.Session, segments: int) -> None:
+    """``--same-messages``: on tick k, one setpoint per segment for tick k + 1 (tick 0: for 0 as well)."""
+    clock = session.declare_subscriber(f"{ROOT_KEY}/clock", zenoh.handlers.FifoChannel(64))
+    pubs = [_publisher(session, f"{ROOT_KEY}/{k}/setpoint") for k in range(segments)]
+    token = session.liveliness().declare_token(f"{ROOT_KEY}/@alive/clock-setpoint/0")  # noqa: F841
+    while True:
+        m = msgpack.unpackb(clock.recv().payload.to_bytes())
+        for seq in ((0, 1) if m["seq"] == 0 else (m["seq"] + 1,)):
+            for pub in pubs:
+                pub.put(_message(seq, seq * 0.01, 2))
+
+
+def _sim(session: zenoh.Session, segments: int, ticks: int, out: Path, same_messages: bool = False) -> None:
     pubs = [_publisher(session, f"{ROOT_KEY}/{k}/joints") for k in range(segments)]
+    clock = _publisher(session, f"{ROOT_KEY}/clock") if same_messages else None
     sub = session.declare_subscriber(f"{ROOT_KEY}/*/command", zenoh.handlers.FifoChannel(256))
     alive = f"{ROOT_KEY}/@alive/**"
-    while len([r for r in session.liveliness().get(alive, timeout=0.5) if r.ok]) < 2 * segments:
+    while len([r for r in session.liveliness().get(alive, timeout=0.5) if r.ok]) < 2 * segments + same_messages:
         time.sleep(0.1)
     time.sleep(0.5)
     Path(f"{out}.started").write_text(str(time.time_ns()))
@@ -69,6 +108,9 @@ def _sim(session: zenoh.Session, segments: int, ticks: int, out: Path) -> None:
                                  "q": [0.0] * N_JOINTS})
         for pub in pubs:
             pub.put(payload)
+        if clock is not None:
+            clock.put(msgpack.packb({"v": 1, "seq": tick, "t": tick * 0.01, "stamp_ns": time.time_ns(),
+                                     "dt": 0.01, "lockstep": True}))
         got = 0
         while got < segments:
             if msgpack.unpackb(sub.recv().payload.to_bytes())["seq"] == tick:
@@ -78,8 +120,9 @@ def _sim(session: zenoh.Session, segments: int, ticks: int, out: Path) -> None:
     out.write_text(json.dumps({"ticks": ticks, "ticks_per_s": (len(steady) - 1) / (steady[-1] - steady[0])}))
 
 
-def run(segments: int = 4, ticks: int = 3000, log_dir: Path | None = None) -> dict:
-    """Start the minimal chain (own router), run ``ticks`` lockstep ticks; ticks/s and CPU ms per tick."""
+def run(segments: int = 4, ticks: int = 3000, log_dir: Path | None = None, same_messages: bool = False) -> dict:
+    """Start the minimal chain (own router), run ``ticks`` lockstep ticks; ticks/s and CPU ms per tick
+    (``same_messages``: the variant with clarkeflow's messages per tick, see the module docstring)."""
     with tempfile.TemporaryDirectory(prefix="bench-minimal-") as tmp:
         base = Path(log_dir) if log_dir else Path(tmp)
         out = base / "minimal.json"
@@ -87,12 +130,16 @@ def run(segments: int = 4, ticks: int = 3000, log_dir: Path | None = None) -> di
             stale.unlink(missing_ok=True)
         with System(base) as system:
             me = "services.tools.bench.minimal_chain"
+            same = ("--same-messages",) if same_messages else ()
             for k in range(segments):
                 system.start_module(f"encoder/{k}", me, "encoder", "--connect", system.endpoint, "--segment", str(k))
                 system.start_module(f"controller/{k}", me, "controller", "--connect", system.endpoint,
-                                    "--segment", str(k))
+                                    "--segment", str(k), *same)
+            if same_messages:
+                system.start_module("trajectory", me, "trajectory", "--connect", system.endpoint,
+                                    "--segments", str(segments))
             system.start_module("sim", me, "sim", "--connect", system.endpoint, "--segments", str(segments),
-                                "--ticks", str(ticks), "--out", str(out))
+                                "--ticks", str(ticks), "--out", str(out), *same)
             if not wait_file(Path(f"{out}.started"), 120.0, system):
                 raise RuntimeError(f"the minimal chain did not start: {system.tail('sim')}")
             cpu = CpuMeter(system.pids())  # over the ticks only (start-up, imports excluded)
@@ -102,26 +149,31 @@ def run(segments: int = 4, ticks: int = 3000, log_dir: Path | None = None) -> di
             cpu.stop()
             data = json.loads(out.read_text())
         total_cpu = sum(v for name, v in cpu.seconds.items() if name != "router")
-        return {"segments": segments, "ticks": ticks, "ticks_per_s": round(data["ticks_per_s"], 1),
-                "cpu_ms_per_tick": round(1e3 * total_cpu / ticks, 3)}
+        return {"segments": segments, "ticks": ticks, "same_messages": same_messages,
+                "ticks_per_s": round(data["ticks_per_s"], 1), "cpu_ms_per_tick": round(1e3 * total_cpu / ticks, 3)}
 
 
 def main(argv: list[str]) -> int:
     p = argparse.ArgumentParser(prog="python -m services.tools.bench.minimal_chain")
-    p.add_argument("role", choices=("sim", "encoder", "controller"))
+    p.add_argument("role", choices=("sim", "encoder", "controller", "trajectory"))
     p.add_argument("--connect", required=True)
     p.add_argument("--segment", type=int, default=0)
     p.add_argument("--segments", type=int, default=4)
     p.add_argument("--ticks", type=int, default=3000)
     p.add_argument("--out", type=Path)
+    p.add_argument("--same-messages", action="store_true", help="clarkeflow's messages per tick (module docstring)")
     args = p.parse_args(argv)
     signal.signal(signal.SIGTERM, lambda *_: sys.exit(0))
     session = _session(args.connect)
     try:
         if args.role == "sim":
-            _sim(session, args.segments, args.ticks, args.out)
+            _sim(session, args.segments, args.ticks, args.out, args.same_messages)
         elif args.role == "encoder":
             _forward(session, args.segment, "joints", "measured", 2)
+        elif args.role == "trajectory":
+            _trajectory(session, args.segments)
+        elif args.same_messages:
+            _controller(session, args.segment)
         else:
             _forward(session, args.segment, "measured", "command", N_JOINTS)
     except (KeyboardInterrupt, SystemExit, zenoh.ZError):

@@ -184,10 +184,14 @@ def table(report: dict) -> str:
     ls = report.get("lockstep")
     if isinstance(ls, list):
         lines.append("\nlockstep  seg    n  ticks/s  speed-up  limit t/s  limit ratio  CPU ms/tick  bytes/tick"
-                     "  x minimal (its t/s, CPU ms/tick)")
+                     "  x minimal (its t/s, CPU ms/tick); same messages")
         for r in ls:
-            mini = r.get("minimal_chain")
-            vs = f"  {_fmt(r['vs_minimal'])} ({_fmt(mini['ticks_per_s'])}, {_fmt(mini['cpu_ms_per_tick'])})" if mini else ""
+            vs = ""
+            for name in ("", "_same_messages"):
+                mini = r.get(f"minimal_chain{name}")
+                if mini:
+                    vs += (f"{';' if name else ''}  {_fmt(r['vs_minimal' + name])} ({_fmt(mini['ticks_per_s'])}, "
+                           f"{_fmt(mini['cpu_ms_per_tick'])})")
             lines.append(f"  {r['segments']:>11} {r['n']:>4} {_fmt(r['ticks_per_s']):>8} {_fmt(r['speedup']):>9} "
                          f"{_fmt(r['limit_ticks_per_s']):>10} {_fmt(r['limit_ratio']):>12} "
                          f"{_fmt(r['cpu_ms_per_tick']):>12} {r['bytes_per_tick']:>11}{vs}")
