@@ -19,6 +19,8 @@ services then run unchanged otherwise. Patches:
   Node; ``BARE_STEPS`` puts parts of the real path back (used by :mod:`services.tools.bench.forwarder`).
 - ``pin``: each process on one CPU (segment k's encoder and controller on k mod CPUs).
 - ``gc-log``: every garbage collection of 0.5 ms or more logged to the service's stderr.
+- ``rx1``: Zenoh's receive runtime with one worker thread instead of two (``ZENOH_RUNTIME``);
+  ``rt1``: every Zenoh runtime (app, acc, tx, rx, net) with one worker thread.
 
 Results: README, "Benchmarks".
 """
@@ -170,7 +172,15 @@ def _gc_log() -> None:
     gc.callbacks.append(watch)
 
 
+def _zenoh_runtime(spec: str):
+    """Set ``ZENOH_RUNTIME`` (read by Zenoh when its runtimes start, at the first session) unless set."""
+    return lambda: os.environ.setdefault("ZENOH_RUNTIME", spec)
+
+
 PATCHES = {
+    "rx1": _zenoh_runtime("(rx: (worker_threads: 1))"),
+    "rt1": _zenoh_runtime("(app: (worker_threads: 1), acc: (worker_threads: 1), tx: (worker_threads: 1), "
+                          "rx: (worker_threads: 1), net: (worker_threads: 1))"),
     "gc-log": _gc_log,
     "pin": _pin,
     "bare-encoder": _bare_encoder,
