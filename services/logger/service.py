@@ -50,7 +50,6 @@ from common.wire.messages import State
 from common.runtime.cli import load, service_parser
 from services.logger.blueprint import blueprint, service_style, static_entities
 from services.logger.geometry import RobotShape, robot_geometry
-from services.logger.heap import release_free_heap
 from services.logger.parts import RESTART_ENV, Journal, Recovered, clean, journal_path, part_path, recover
 from services.logger.rows import DERIVED_EVERY, Columns, LogModel
 
@@ -344,8 +343,6 @@ class Logger:
         self.unknown = 0
         self.parts = 1
         self.replayed = 0
-        self.trims = 0
-        self.trim_max_ms = 0.0
 
     def subscribe(self) -> None:
         """Data subscriptions with Zenoh FIFO channels (filled by Zenoh without taking the GIL, drained
@@ -429,9 +426,8 @@ class Logger:
         self.flushes += 1
 
     def sync(self, now: float) -> None:
-        """After a full flush: every sink flushed (the rows are in the file), the journal emptied, the C
-        heap's free pages returned to the OS (:mod:`services.logger.heap`), and a full part closed (it
-        gets its footer) for the next one."""
+        """After a full flush: every sink flushed (the rows are in the file), the journal emptied, and a
+        full part closed (it gets its footer) for the next one."""
         try:
             self.rec.flush(timeout_sec=2.0)
         except RuntimeError as e:
@@ -441,10 +437,6 @@ class Logger:
         if files is None:
             return
         files.journal.clear()
-        trim_s = release_free_heap()
-        if trim_s is not None:
-            self.trims += 1
-            self.trim_max_ms = max(self.trim_max_ms, round(1e3 * trim_s, 2))
         if files.due(now):
             done = files.path
             self.rec.set_sinks(files.next(now), default_blueprint=blueprint(self.config, self.root))
@@ -458,8 +450,7 @@ class Logger:
         cpu, wall = time.process_time() - cpu0, time.monotonic() - wall0
         self.node.detail.update(messages=self.model.count, duplicates=self.model.duplicates,
                                 rejected=self.rejected, rows=self.writer.rows, flushes=self.flushes,
-                                parts=self.parts, replayed=self.replayed, heap_trims=self.trims,
-                                heap_trim_max_ms=self.trim_max_ms, cpu_s=round(cpu, 3),
+                                parts=self.parts, replayed=self.replayed, cpu_s=round(cpu, 3),
                                 cpu_share=round(cpu / wall, 4) if wall > 0 else 0.0)
         return cpu, wall
 
