@@ -97,11 +97,14 @@ class Node:
         control chain, ``"observer"`` for observers; None leaves the process as it is). An observer's
         is applied before the session opens; a real-time one once :meth:`clock_mode` says realtime.
         The outcome is in Status ``detail["scheduling"]``.
+    transport : Zenoh transport settings beside the defaults
+        (:data:`common.runtime.session.OBSERVER_TRANSPORT` for observers that subscribe to everything).
     """
 
     def __init__(self, service: str, settings: BusSettings, segment: int | None = None,
                  status_hz: float = STATUS_HZ, handle_signals: bool = True,
-                 watch_peers: bool | Sequence[str] = True, scheduling: Scheduling | None = None) -> None:
+                 watch_peers: bool | Sequence[str] = True, scheduling: Scheduling | None = None,
+                 transport: dict[str, str] | None = None) -> None:
         self.service = service
         self.segment = segment
         self.name = service_id(service, segment)
@@ -140,7 +143,7 @@ class Node:
         self._mode_known = False
         if scheduling is not None and not scheduling.realtime_only:
             self._apply(scheduling)
-        self.session = open_session(settings)
+        self.session = open_session(settings, transport)
         self._status_pub = Publisher(self, self.keys.status(service, segment), msg.Status,
                                      realtime=False, latched=False)
         self._error_pub = Publisher(self, self.keys.errors(service, segment), msg.Error,

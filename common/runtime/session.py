@@ -25,9 +25,22 @@ TRANSPORT_DEFAULTS = {
 }
 """Transport settings applied unless a Zenoh config file sets them (README, "Faults and recovery")."""
 
+OBSERVER_TRANSPORT = {
+    # A received sample keeps the link's whole receive batch buffer alive until the application takes
+    # it: while an observer that subscribes to everything (logger, recorder) falls behind, each queued
+    # sample held 8-25 KiB with Zenoh's default batch size (measured: a logger slowed down grew by
+    # 1.9 GB per minute), 3 KiB with 2 KiB batches (254 MB per minute). The batch size of a link is the
+    # smaller of its two ends', so this changes the observer's links only; larger messages are
+    # fragmented and reassembled by Zenoh.
+    "transport/link/tx/batch_size": "2048",
+}
+"""Transport settings of observers with deep receive queues (README, "Long runs")."""
 
-def zenoh_config(settings: BusSettings) -> zenoh.Config:
+
+def zenoh_config(settings: BusSettings, transport: dict[str, str] | None = None) -> zenoh.Config:
     """Build the Zenoh config; multicast scouting is off unless a config file turns it on.
+    ``transport`` adds to :data:`TRANSPORT_DEFAULTS` (e.g. :data:`OBSERVER_TRANSPORT`), with the same
+    precedence.
 
     Precedence for mode and endpoints: command-line flags (``settings.explicit``), then the Zenoh
     config file (``--zenoh-config`` or ``$ZENOH_CONFIG``), then the TOML values in ``settings``.
@@ -54,7 +67,7 @@ def zenoh_config(settings: BusSettings) -> zenoh.Config:
         # rmw_zenoh layout: peers listen on an ephemeral loopback port and, told of each other by the
         # router's gossip, link directly; the router then only brokers discovery.
         conf.insert_json5("listen/endpoints", json.dumps(["tcp/127.0.0.1:0"]))
-    for key, value in TRANSPORT_DEFAULTS.items():
+    for key, value in {**TRANSPORT_DEFAULTS, **(transport or {})}.items():
         if not file or conf.get_json(key) == unset.get_json(key):
             conf.insert_json5(key, value)
     if settings.secure_dir:
@@ -98,14 +111,14 @@ class BusConnectError(RuntimeError):
     """A session that could not be opened; the message says where it tried to go and as whom."""
 
 
-def open_session(settings: BusSettings) -> zenoh.Session:
-    """``zenoh.open(zenoh_config(settings))``, with a clear :class:`BusConnectError` when it fails.
+def open_session(settings: BusSettings, transport: dict[str, str] | None = None) -> zenoh.Session:
+    """``zenoh.open(zenoh_config(settings, transport))``, with a clear :class:`BusConnectError` when it fails.
 
     A client (so every secure session) fails at once when no router accepts it: in secure mode
     because the router is not there, or one of the two refused the other's certificate (a router
     of another keystore, a certificate re-issued since).
     """
-    conf = zenoh_config(settings)
+    conf = zenoh_config(settings, transport)
     try:
         return zenoh.open(conf)
     except zenoh.ZError as e:

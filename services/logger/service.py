@@ -43,6 +43,7 @@ import zenoh
 
 from common.runtime.node import Node
 from common.runtime.scheduling import Scheduling
+from common.runtime.session import OBSERVER_TRANSPORT
 from common.wire import messages as msg
 from common.wire.keys import key_kind, message_type
 from common.wire.config import Config
@@ -544,7 +545,8 @@ def main(argv: list[str], prog: str = "clarkeflow logger") -> int:
     viewer_up = bool(args.connect_viewer) and _reachable(args.connect_viewer)
     path = file_sink_path(args, viewer_up)
     viewers = args.serve_web or viewer_up
-    with Node("logger", settings, scheduling=Scheduling.from_config(config, "observer")) as node:
+    with Node("logger", settings, scheduling=Scheduling.from_config(config, "observer"),
+              transport=OBSERVER_TRANSPORT) as node:
         flush_s = args.flush_s or (FLUSH_S if viewers else FLUSH_FILE_S)
         logger = Logger(node, config, flush_s=flush_s, robot_every=args.robot_every, derived_every=args.derived_every)
         logger.subscribe()  # before taking over the files: the channels buffer meanwhile

@@ -24,7 +24,7 @@ import zenoh
 
 from common.wire import messages as msg
 from common.runtime.owners import ANONYMOUS, KeyOwners, source_of
-from common.runtime.session import zenoh_config
+from common.runtime.session import OBSERVER_TRANSPORT, zenoh_config
 from common.wire.config import HEARTBEAT_TIMEOUT_S, BusSettings
 from common.wire.keys import Keys, is_shared, key_kind, message_type
 
@@ -52,7 +52,8 @@ class Recorder:
                  identity: str = "observer") -> None:
         self.keys = Keys(robot)
         self.session = zenoh.open(zenoh_config(BusSettings(mode=mode, connect=(endpoint,), robot=robot,
-                                                           secure_dir=secure_dir, identity=identity)))
+                                                           secure_dir=secure_dir, identity=identity),
+                                               OBSERVER_TRANSPORT))
         self._lock = threading.Lock()
         self._arrived: list[tuple[str, bytes, bool]] = []  # (key, payload, anonymous), not yet sorted
         self._raw: dict[tuple[str, int | None], list[tuple[str, bytes, bool]]] = collections.defaultdict(list)
