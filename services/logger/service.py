@@ -53,6 +53,7 @@ from services.logger.blueprint import blueprint, service_style, static_entities
 from services.logger.geometry import RobotShape, robot_geometry
 from services.logger.parts import RESTART_ENV, Journal, Recovered, clean, journal_path, part_path, recover
 from services.logger.rows import DERIVED_EVERY, Columns, LogModel
+from services.logger.sinks import BlueprintSinks
 
 APPLICATION_ID = "clarkeflow"
 DEFAULT_RRD = "out/run.rrd"
@@ -287,9 +288,11 @@ class RrdFiles:
 
 
 def open_recording(args, config: Config, root: str, recording_id: str, files: RrdFiles | None,
-                   viewer_up: bool, say=print) -> rr.RecordingStream:
-    """A recording stream with the sinks the flags ask for (see the module docstring)."""
+                   viewer_up: bool, say=print) -> tuple[rr.RecordingStream, BlueprintSinks]:
+    """A recording stream with the sinks the flags ask for (see the module docstring), and what sets
+    its sinks again (a new part) with the blueprint."""
     rec = rr.RecordingStream(APPLICATION_ID, recording_id=recording_id, send_properties=True)
+    setter = BlueprintSinks(rec, blueprint(config, root), APPLICATION_ID)
     sinks = [files.sink()] if files else []
     server = None
     if args.serve_web:
@@ -300,7 +303,7 @@ def open_recording(args, config: Config, root: str, recording_id: str, files: Rr
             sinks.append(rr.GrpcSink(args.connect_viewer))
         else:
             say(f"no viewer at {args.connect_viewer}: not streaming there (start `rerun` first)")
-    rec.set_sinks(*sinks, default_blueprint=blueprint(config, root))
+    setter.set(*sinks)
     rec.send_recording_name(recording_name(root))
     if server is not None:
         grpc_url = f"rerun+http://{'127.0.0.1' if args.bind in ('0.0.0.0', '::') else args.bind}:{args.grpc_port}/proxy"
@@ -308,7 +311,7 @@ def open_recording(args, config: Config, root: str, recording_id: str, files: Rr
         say(f"web viewer: {web_viewer_url(args.web_port, grpc_url)}  (native: rerun --connect {grpc_url})")
     if files:
         say(f"recording {recording_id} to {files.path}  (view it with: rerun {files.path})")
-    return rec
+    return rec, setter
 
 
 def recording_name(root: str) -> str:
@@ -335,6 +338,7 @@ class Logger:
         self.root = node.keys.robot
         self.model = LogModel(config, self.root, robot_every=robot_every, derived_every=derived_every)
         self.rec: rr.RecordingStream | None = None
+        self.sinks: BlueprintSinks | None = None
         self.writer: RerunWriter | None = None
         self.files: RrdFiles | None = None
         self._subs: list = []
@@ -440,7 +444,7 @@ class Logger:
         files.journal.clear()
         if files.due(now):
             done = files.path
-            self.rec.set_sinks(files.next(now), default_blueprint=blueprint(self.config, self.root))
+            self.sinks.set(files.next(now))
             self.rec.send_recording_name(recording_name(self.root))
             self.writer.write_static()
             self.parts += 1
@@ -455,10 +459,12 @@ class Logger:
                                 cpu_share=round(cpu / wall, 4) if wall > 0 else 0.0)
         return cpu, wall
 
-    def run(self, rec: rr.RecordingStream, files: RrdFiles | None = None, recovered: Recovered | None = None) -> None:
-        """Record until the node stops; ``recovered`` is what a killed predecessor left (replayed first)."""
+    def run(self, rec: rr.RecordingStream, sinks: BlueprintSinks, files: RrdFiles | None = None,
+            recovered: Recovered | None = None) -> None:
+        """Record until the node stops; ``sinks`` sets the sinks of a new part; ``recovered`` is what a
+        killed predecessor left (replayed first)."""
         node = self.node
-        self.rec, self.files = rec, files
+        self.rec, self.sinks, self.files = rec, sinks, files
         self.writer = RerunWriter(rec, self.config, self.root)
         self.writer.write_static()
         if recovered is not None:
@@ -561,10 +567,10 @@ def main(argv: list[str], prog: str = "clarkeflow logger") -> int:
                              max_bytes=int(args.rrd_max_mb * 1e6), rotate_s=args.rrd_rotate_s, rotate=not viewers)
         recording_id = (args.recording_id or os.environ.get("CLARKEFLOW_RUN_ID")
                         or (recovered.recording_id if recovered else None) or default_recording_id(settings.robot))
-        rec = open_recording(args, config, settings.robot, recording_id, files, viewer_up, say)
+        rec, sinks = open_recording(args, config, settings.robot, recording_id, files, viewer_up, say)
         complete = False
         try:
-            logger.run(rec, files, recovered)
+            logger.run(rec, sinks, files, recovered)
             complete = True
         finally:
             close_recording(rec, say)
