@@ -2,8 +2,9 @@
 
 Each variant runs in a fresh process: a recording gets a new file sink (a new part), with
 the default blueprint, through :class:`BlueprintSinks` and through rerun's own
-``set_sinks(default_blueprint=...)``, 40 times; the resident memory parts 20-39 add is compared (the
-first 20 parts warm up: about 10 MiB either way), and every part read back must hold the blueprint.
+``set_sinks(default_blueprint=...)``, 60 times; the resident memory per part is the least-squares slope
+over parts 20-59 (the first 20 warm up: about 10 MiB either way), and every part read back must hold
+the blueprint.
 """
 
 import json
@@ -30,7 +31,7 @@ PROBE = textwrap.dedent('''
     setter = BlueprintSinks(rec, blueprint(config, "demo"), "clarkeflow")
     d = tempfile.mkdtemp()
     rss = {}
-    for i in range(40):
+    for i in range(60):
         sink = rr.FileSink(f"{d}/part{i}.rrd")
         if ours:
             setter.set(sink)
@@ -40,8 +41,11 @@ PROBE = textwrap.dedent('''
         rec.flush(timeout_sec=5.0)
         rss[i] = rss_mib()
     rec.disconnect()
-    with_blueprint = [i for i in (0, 1, 39) if RrdReader(f"{d}/part{i}.rrd").blueprints()]
-    print(json.dumps({"growth_mib": rss[39] - rss[19], "with_blueprint": with_blueprint}))
+    with_blueprint = [i for i in (0, 1, 59) if RrdReader(f"{d}/part{i}.rrd").blueprints()]
+    parts = list(range(20, 60))
+    mean_x, mean_y = sum(parts) / len(parts), sum(rss[i] for i in parts) / len(parts)
+    slope = (sum((i - mean_x) * (rss[i] - mean_y) for i in parts) / sum((i - mean_x) ** 2 for i in parts))
+    print(json.dumps({"mib_per_part": slope, "with_blueprint": with_blueprint}))
 ''')
 
 
@@ -53,9 +57,9 @@ def probe(variant: str) -> dict:
 
 def test_new_parts_get_the_blueprint_and_memory_stays_flat():
     ours, rerun_own = probe("ours"), probe("rerun")
-    print(f"memory of 20 new parts: BlueprintSinks {ours['growth_mib']:.1f} MiB, "
-          f"rerun's set_sinks(default_blueprint=...) {rerun_own['growth_mib']:.1f} MiB")
-    assert ours["with_blueprint"] == [0, 1, 39] == rerun_own["with_blueprint"]
-    assert ours["growth_mib"] < 4.0, ours
+    print(f"resident memory per new part (slope over parts 20-59): BlueprintSinks {ours['mib_per_part']:.2f} MiB, "
+          f"rerun's set_sinks(default_blueprint=...) {rerun_own['mib_per_part']:.2f} MiB")
+    assert ours["with_blueprint"] == [0, 1, 59] == rerun_own["with_blueprint"]
+    assert ours["mib_per_part"] < 0.5, ours  # a jump of the allocator's of a few MiB moves it by ~0.2
     # the leak the workaround exists for; if a rerun-sdk release fixes it, drop services.logger.sinks
-    assert rerun_own["growth_mib"] > 4 * max(ours["growth_mib"], 1.0), rerun_own
+    assert rerun_own["mib_per_part"] > 1.5, rerun_own
