@@ -160,3 +160,18 @@ def test_soak_figures_from_samples():
     assert f["rss_mib"]["logger"]["start"] == 130.0 and f["rss_slope_max_mib_per_h"] == 36.0
     assert f["recording"]["bytes_per_min"] == 60_000 and f["recording"]["mb_per_h"] == 3.6
     assert f["missed_per_min"] == 10.0 and f["restarts"] == {"sim": 1} and f["samples"] == 21
+    assert f["rss_mib"]["sim"]["slope_whole_parts_mib_per_h"] is None and f["whole_parts"] == 0  # one part
+
+
+def test_soak_slope_over_whole_parts_ignores_the_sawtooth():
+    """A logger whose RSS rises by 10 MiB within each 600 s part and falls back at the rotation is
+    flat over whole parts, whatever the plain slope of a window that ends mid-part says."""
+    from services.tools.bench.soak import figures
+
+    samples = [{"t": t, "rss": {"logger": 150.0 + 10.0 * (t % 600) / 600, "sim": 60.0 + t / 3600},
+                "pids": {"logger": 9, "sim": 7}, "bytes": 0, "parts": 1 + t // 600, "missed": 0}
+               for t in range(0, 2251, 5)]
+    f = figures(samples, warmup=60.0, minutes=37.5)
+    logger, sim = f["rss_mib"]["logger"], f["rss_mib"]["sim"]
+    assert abs(logger["slope_whole_parts_mib_per_h"]) < 0.2 < abs(logger["slope_mib_per_h"])
+    assert abs(sim["slope_whole_parts_mib_per_h"] - 1.0) < 0.05 and f["whole_parts"] == 2

@@ -200,9 +200,11 @@ def table(report: dict) -> str:
         r = sk["recording"]
         lines.append(f"\nsoak ({sk['minutes']:g} min, after {sk['warmup_s']:g} s warm-up)   recording "
                      f"{_fmt(r['mb_per_h'])} MB/h in {r['parts']} part(s), missed {_fmt(sk['missed_per_min'])}/min")
-        lines.append("  process          RSS MiB start -> end   slope MiB/h")
+        lines.append("  process          RSS MiB start -> end   slope MiB/h   of part means "
+                     f"({sk.get('whole_parts', 0)} whole parts)")
         for name, v in sk["rss_mib"].items():
-            lines.append(f"  {name:<16} {_fmt(v['start']):>9} -> {_fmt(v['end']):<8} {_fmt(v['slope_mib_per_h']):>10}")
+            lines.append(f"  {name:<16} {_fmt(v['start']):>9} -> {_fmt(v['end']):<8} {_fmt(v['slope_mib_per_h']):>10}"
+                         f"   {_fmt(v.get('slope_whole_parts_mib_per_h')):>10}")
     sec = report.get("secure")
     if isinstance(sec, list):
         lines.append("\nsecure     variant  missed  latency ms p50 / p99 / max  (x plain)   CPU %   lockstep t/s (x plain)")

@@ -7,7 +7,12 @@ size of the recording's parts and the sim's Status. Figures, each after a warm-u
 ``min(60 s, M/4)``:
 
 - ``rss_mib``: per process ``start`` (after the warm-up), ``end``, ``max`` (MiB) and
-  ``slope_mib_per_h`` (least-squares slope of RSS over wall time, MiB per hour);
+  ``slope_mib_per_h`` (least-squares slope of RSS over wall time, MiB per hour), and
+  ``slope_whole_parts_mib_per_h``: the slope of the mean RSS of every recording part that began and
+  ended after the warm-up (``whole_parts`` of them; None with fewer than two). The logger's RSS rises
+  within a part (Rerun's file sink keeps its chunk index until the footer) and falls at the
+  rotation: part means do not see that sawtooth, whereas the plain slope of a 30-minute run depends
+  on where in a part it ends;
 - ``recording``: ``bytes_per_min`` (slope of the parts' total size), ``mb_per_h``, ``parts``,
   ``bytes`` at the end;
 - ``missed_per_min``: the sim's missed deadlines (segment-ticks) per minute after the warm-up;
@@ -161,18 +166,46 @@ def run(quick: bool = False, minutes: float | None = None, log_dir: Path | None 
     return figures(samples, warmup, minutes, up_exit=codes.get("up"), final_bytes=size, final_parts=parts)
 
 
+def whole_parts(samples: list[dict]) -> list[list[dict]]:
+    """The samples of every recording part that began and ended within ``samples``, part by part."""
+    groups: list[list[dict]] = []
+    for s in samples:
+        if groups and groups[-1][0]["parts"] == s["parts"]:
+            groups[-1].append(s)
+        else:
+            groups.append([s])
+    return groups[1:-1]
+
+
+def _slope_mib_per_h(pts: list[tuple[float, float]]) -> float | None:
+    slope = slope_per_s([t for t, _ in pts], [v for _, v in pts]) if pts else None
+    return None if slope is None else round(slope * 3600.0, 1)
+
+
+def _part_means(parts: list[list[dict]], name: str) -> list[tuple[float, float]]:
+    """(mean time, mean RSS of ``name``) of every part in which ``name`` was sampled throughout."""
+    out = []
+    for part in parts:
+        vals = [s["rss"].get(name) for s in part]
+        if vals and None not in vals:
+            out.append((sum(s["t"] for s in part) / len(part), sum(vals) / len(vals)))
+    return out
+
+
 def figures(samples: list[dict], warmup: float, minutes: float, up_exit: int | None = None,
             final_bytes: int | None = None, final_parts: int | None = None) -> dict:
     """The section's figures from the samples (see the module docstring)."""
     steady = [s for s in samples if s["t"] >= warmup] or samples[-1:]
+    parts = whole_parts(steady)
     rss: dict[str, dict] = {}
     for name in sorted({n for s in steady for n in s["rss"]}):
         pts = [(s["t"], s["rss"][name]) for s in steady if s["rss"].get(name) is not None]
         if not pts:
             continue
-        slope = slope_per_s([t for t, _ in pts], [v for _, v in pts])
+        means = _part_means(parts, name)
         rss[name] = {"start": round(pts[0][1], 1), "end": round(pts[-1][1], 1), "max": round(max(v for _, v in pts), 1),
-                     "slope_mib_per_h": None if slope is None else round(slope * 3600.0, 1)}
+                     "slope_mib_per_h": _slope_mib_per_h(pts),
+                     "slope_whole_parts_mib_per_h": _slope_mib_per_h(means) if len(means) >= 2 else None}
     bps = slope_per_s([s["t"] for s in steady], [float(s["bytes"]) for s in steady])
     missed = [(s["t"], s["missed"]) for s in steady if s["missed"] is not None]
     span = (missed[-1][0] - missed[0][0]) / 60.0 if len(missed) >= 2 else 0.0
@@ -182,6 +215,7 @@ def figures(samples: list[dict], warmup: float, minutes: float, up_exit: int | N
             pids.setdefault(name, set()).add(pid)
     return {
         "minutes": minutes, "warmup_s": round(warmup, 1), "samples": len(samples),
+        "whole_parts": len(parts),
         "rss_mib": rss,
         "rss_slope_max_mib_per_h": max((r["slope_mib_per_h"] for r in rss.values()
                                         if r["slope_mib_per_h"] is not None), default=None),
