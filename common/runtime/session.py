@@ -28,13 +28,13 @@ TRANSPORT_DEFAULTS = {
 OBSERVER_TRANSPORT = {
     # A received sample keeps the link's whole receive batch buffer alive until the application takes
     # it: while an observer that subscribes to everything (logger, recorder) falls behind, each queued
-    # sample held 8-25 KiB with Zenoh's default batch size (measured: a logger slowed down grew by
-    # 1.9 GB per minute), 3 KiB with 2 KiB batches (254 MB per minute). The batch size of a link is the
-    # smaller of its two ends', so this changes the observer's links only; larger messages are
-    # fragmented and reassembled by Zenoh.
+    # express sample held 8.4 KiB with Zenoh's default batch size, 2.3 KiB with 2 KiB batches
+    # (tests/test_observer_transport.py; a logger slowed down grew by 1.9 GB, now 254 MB, per minute).
+    # The batch size of a link is the smaller of its two ends', so this changes the observer's links
+    # only; larger messages are fragmented and reassembled by Zenoh.
     "transport/link/tx/batch_size": "2048",
 }
-"""Transport settings of observers with deep receive queues (README, "Long runs")."""
+"""Transport settings of observers with deep receive queues (README, "Viewing a run in Rerun", soaks)."""
 
 
 def zenoh_config(settings: BusSettings, transport: dict[str, str] | None = None) -> zenoh.Config:
