@@ -56,9 +56,12 @@ for _k in range(K):
     TARGETS.update({KEYS.goal(_k): msg.Clarke, KEYS.setpoint(_k): msg.Setpoint, KEYS.external_setpoint(_k): msg.Setpoint,
                     KEYS.source(_k): msg.Source, KEYS.measured(_k): msg.Clarke, KEYS.joints_command(_k): msg.Joints,
                     KEYS.joints_measured(_k): msg.Joints})
-RSS_GROWTH_MIB = 35.0
+RSS_GROWTH_MIB = 64.0
 """Largest excess of a service process's peak RSS in the fuzzed run over the clean run, MiB (the
-inputs' ring channels are bounded)."""
+inputs' ring channels are bounded). Measured: 20-22.5 alone; in a CI run at load 5 the planner and
+the trajectory generator (the goal and plan inputs, which take the 10^4-element payloads whole)
+peaked 40 MiB over their clean run while every other service stayed at 20. The bound catches
+unbounded growth (100,000 payloads kept would be hundreds of MiB), not a few MiB more at the peak."""
 
 
 def demo(out: Path, started: threading.Event | None = None, endpoint: list | None = None) -> tuple[int, str]:
