@@ -59,8 +59,7 @@ for _k in range(K):
 RSS_GROWTH_MIB = 64.0
 """Largest excess of a service process's peak RSS in the fuzzed run over the clean run, MiB (the
 inputs' ring channels are bounded). Measured: 20-22.5 alone; in a CI run at load 5 the planner and
-the trajectory generator (the goal and plan inputs, which take the 10^4-element payloads whole)
-peaked 40 MiB over their clean run while every other service stayed at 20. The bound catches
+one other process peaked 40 MiB over their clean run while the other nine stayed at 20. The bound catches
 unbounded growth (100,000 payloads kept would be hundreds of MiB), not a few MiB more at the peak."""
 
 
