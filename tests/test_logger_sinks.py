@@ -13,17 +13,13 @@ import sys
 import textwrap
 
 PROBE = textwrap.dedent('''
-    import json, sys, tempfile
+    import json, os, sys, tempfile
     import rerun as rr
     from rerun.chunk import RrdReader
     from common.wire.config import load_config
     from services.logger.blueprint import blueprint
     from services.logger.sinks import BlueprintSinks
-
-    def rss_mib():
-        for line in open("/proc/self/status"):
-            if line.startswith("VmRSS"):
-                return int(line.split()[1]) / 1024
+    from services.tools.bench.soak import rss_mib
 
     config = load_config("deploy/demo.toml")
     rec = rr.RecordingStream("clarkeflow", recording_id="sinks-test")
@@ -39,7 +35,7 @@ PROBE = textwrap.dedent('''
             rec.set_sinks(sink, default_blueprint=blueprint(config, "demo"))
         rec.log("x", rr.Scalars([float(i)]))
         rec.flush(timeout_sec=5.0)
-        rss[i] = rss_mib()
+        rss[i] = rss_mib(os.getpid())
     rec.disconnect()
     with_blueprint = [i for i in (0, 1, 59) if RrdReader(f"{d}/part{i}.rrd").blueprints()]
     parts = list(range(20, 60))

@@ -16,14 +16,10 @@ from common.runtime.session import OBSERVER_TRANSPORT, TRANSPORT_DEFAULTS, zenoh
 from common.wire.config import BusSettings
 
 PROBE = textwrap.dedent('''
-    import json, sys, time, zenoh
+    import json, os, sys, time, zenoh
     from common.runtime.session import OBSERVER_TRANSPORT, zenoh_config
     from common.wire.config import BusSettings
-
-    def rss_kib():
-        for line in open("/proc/self/status"):
-            if line.startswith("VmRSS"):
-                return int(line.split()[1])
+    from services.tools.bench.soak import rss_mib
 
     port, observer = int(sys.argv[1]), sys.argv[2] == "observer"
     ep = f"tcp/127.0.0.1:{port}"
@@ -33,17 +29,17 @@ PROBE = textwrap.dedent('''
     sub = sub_session.declare_subscriber("probe/x", zenoh.handlers.FifoChannel(100000))
     pub = pub_session.declare_publisher("probe/x", express=True, priority=zenoh.Priority.REAL_TIME)
     time.sleep(1.0)
-    before = rss_kib()
+    before = rss_mib(os.getpid())
     for i in range(12000):
         pub.put(b"x" * 120)
         if i % 100 == 0:
             time.sleep(0.002)
     time.sleep(1.0)
-    after = rss_kib()
+    after = rss_mib(os.getpid())
     queued = 0
     while sub.try_recv() is not None:
         queued += 1
-    print(json.dumps({"queued": queued, "kib": after - before}))
+    print(json.dumps({"queued": queued, "kib": 1024 * (after - before)}))
     sub.undeclare(); pub.undeclare(); sub_session.close(); pub_session.close()
 ''')
 

@@ -29,15 +29,19 @@ class LatencyHistogram:
         if latency_s > self.max_s:
             self.max_s = latency_s
 
-    def percentile_s(self, q: float) -> float:
-        """The ``q``-th percentile (0-100, s): the upper edge of the bin that holds it, at most the max."""
+    def percentiles_s(self, qs: list[float]) -> list[float]:
+        """The ``qs``-th percentiles (0-100, s): the upper edge of the bin that holds each, at most the max."""
         if not self.n:
-            return float("nan")
-        rank = max(1, int(np.ceil(q / 100.0 * self.n)))
-        i = int(np.searchsorted(np.cumsum(self.counts), rank))
-        return min((i + 1) * self.resolution_s, self.max_s)
+            return [float("nan")] * len(qs)
+        cumulative = np.cumsum(self.counts)
+        ranks = [max(1, int(np.ceil(q / 100.0 * self.n))) for q in qs]
+        return [min((int(i) + 1) * self.resolution_s, self.max_s) for i in np.searchsorted(cumulative, ranks)]
+
+    def percentile_s(self, q: float) -> float:
+        """The ``q``-th percentile (0-100, s); see :meth:`percentiles_s`."""
+        return self.percentiles_s([q])[0]
 
     def summary_ms(self) -> dict:
         """``{"p50", "p99", "max", "n"}``, latencies in ms (rounded to 0.1 µs)."""
-        return {"p50": round(1e3 * self.percentile_s(50), 4), "p99": round(1e3 * self.percentile_s(99), 4),
-                "max": round(1e3 * self.max_s, 4), "n": self.n}
+        p50, p99 = self.percentiles_s([50, 99])
+        return {"p50": round(1e3 * p50, 4), "p99": round(1e3 * p99, 4), "max": round(1e3 * self.max_s, 4), "n": self.n}
