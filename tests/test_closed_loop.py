@@ -84,3 +84,20 @@ def test_tracking_error_with_noise_stays_small_in_exact_mode():
         705, tau_ff=TAU, noise_amplitude=NOISE_AMPLITUDE_M, mode=PlanMode.EXACT)
     assert np.hypot(*(actual - desired).T).max() < NOISE_AMPLITUDE_M
     assert np.hypot(*(actual[-1] - goal)) < NOISE_AMPLITUDE_M
+
+
+def test_state_steps_stay_within_the_fault_tests_sup():
+    """The fault tests bound the actuator-state step by ``state_step_sup_m`` (derived in its
+    docstring, for the demo's parameters, which are this file's): the pure chain stays below it over
+    several moves, and noise-free it steps at most ``v_max dt`` (+ ``a_max dt^2``)."""
+    from tests.integration.faults import CONFIG, STATE_STEP_SUP_M
+    assert (CONFIG.sim.dt, CONFIG.sim.tau, CONFIG.sim.noise, CONFIG.controller.kp, CONFIG.limits.v_max) == \
+        (DT, TAU, NOISE_AMPLITUDE_M, KP, V_MAX)
+    assert {s.n for s in CONFIG.segments} == {N}
+    steps = []
+    for seed in range(710, 720):
+        *_, joints, _, layout, _ = run_closed_loop(seed, tau_ff=TAU, noise_amplitude=NOISE_AMPLITUDE_M)
+        steps.append(np.abs(np.diff(joints, axis=0)).max())
+    assert max(steps) <= STATE_STEP_SUP_M, (max(steps), STATE_STEP_SUP_M)
+    *_, quiet, _, _, _ = run_closed_loop(710, tau_ff=TAU, noise_amplitude=0.0)
+    assert np.abs(np.diff(quiet, axis=0)).max() <= V_MAX * DT + A_MAX * DT ** 2

@@ -22,9 +22,8 @@ import zenoh
 
 from common.runtime.node import Node, alive_services
 from common.runtime.session import zenoh_config
-from common.wire.config import BusSettings
+from common.wire.config import BusSettings, Config, load_config
 from common.wire.keys import Keys
-from common.wire.config import load_config
 from services.tools.launcher import WATCHDOG_S, ProcessSpec, Supervisor
 from services.tools.recorder import Recorder
 from tests.integration.harness import DEMO_CONFIG, ROOT, planner_done, wait_until
@@ -32,6 +31,41 @@ from tests.integration.harness import DEMO_CONFIG, ROOT, planner_done, wait_unti
 K = 4
 CONFIG = load_config(DEMO_CONFIG)
 V_MAX, DT = CONFIG.limits.v_max, CONFIG.sim.dt
+
+
+def state_step_sup_m(config: Config) -> float:
+    """The largest actuator-state step (m, any joint, one tick) a fault-free lockstep run can make.
+
+    Why a bound and not a fault-free run's own largest step: that step is where a noise extreme meets
+    the top speed, and where the move starts among the noise samples depends on when the planner's
+    goals arrive (a wall-clock matter), so one fault-free run gave 0.1015 mm and the next 0.118 mm.
+
+    In joint space (the decode is linear; the state stays on the manifold), with the PT1 share
+    ``alpha = 1 - exp(-dt/tau)``, the tracking error ``e = q_d - x`` and the measured noise after the
+    encoder and decoder ``p = P n`` (``P`` the projection onto the manifold, ``|p| <= |P|_inf noise``),
+    the controller's command gives the step::
+
+        x_{k+1} - x_k = alpha (tau_ff qdot_d + (1 + kp) e_k - kp p_k)
+
+    At a steady speed it is ``qdot_d dt <= v_max dt``; acceleration adds under ``a_max dt^2``. The
+    noise moves ``e`` by ``e_{k+1} = beta e_k + alpha kp p_k`` (``beta = 1 - alpha (1 + kp)``), so
+    ``|e| <= max(|P| noise, alpha kp |P| noise / (1 - |beta|))`` (the first: the controller starts at
+    the measured pose), and the noise adds at most ``alpha ((1 + kp) |e| + kp |P| noise)``. For the
+    demo: 0.1 + 0.001 + 0.133 = 0.234 mm. A sup, reached only by adversarial noise; what it is for is
+    what a fault could add: a sim integrating the wall time of a freeze, or a command jump, steps
+    the state by a share of millimetres.
+    """
+    c, s = config.controller, config.sim
+    if c.kd != 0.0 or c.r_max != 0.0:
+        raise ValueError("the bound is derived for the proportional law without saturation (kd = r_max = 0)")
+    alpha = 1.0 - np.exp(-s.dt / s.tau)
+    beta = 1.0 - alpha * (1.0 + c.kp)
+    p = s.noise * max(np.abs(layout.project(np.eye(layout.n))).sum(axis=1).max() for layout in config.layouts())
+    e = max(p, alpha * c.kp * p / (1.0 - abs(beta)))
+    return float(config.limits.v_max * s.dt + config.limits.a_max * s.dt ** 2 + alpha * ((1.0 + c.kp) * e + c.kp * p))
+
+
+STATE_STEP_SUP_M = state_step_sup_m(CONFIG)
 
 
 class StatusLog:

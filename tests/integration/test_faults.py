@@ -9,14 +9,17 @@ Every test runs the whole lockstep chain under :class:`services.tools.launcher.S
 - the move completes at the goal, with exactly one plan and one goal set (nothing re-issued);
 - the recording holds every tick (clock, joints/measured, measured, setpoint, joints/command);
 - the sim's applied joint commands never step more than in the fault-free run (+10 %), and the
-  actuator state never more than ``v_max dt`` + the fault-free noise share.
+  actuator state never more than the fault-free closed loop can (``STATE_STEP_SUP_M``).
 
 Why these bounds: the controller's K_P = 10 turns the 0.1 mm measurement noise into a command
 jitter of about a millimetre per tick, far above ``v_max dt`` = 0.1 mm, so "the command never moves
 faster than v_max" is false even without faults. In lockstep a fault only pauses the clock, so a
-fault must add *nothing* to the fault-free step: that is what is checked. The PT1 filters the
-jitter (factor 1 - exp(-dt/tau) = 0.049), so the actuator state is checked against ``v_max dt``
-plus the fault-free run's own largest state step.
+fault must add *nothing* to the fault-free step: that is what is checked. The largest command step
+is a noise extreme against the opposite one (2.49-2.51 mm in every run). The PT1 filters the jitter
+(factor 1 - exp(-dt/tau) = 0.049), and the largest state step is where a noise extreme meets the
+top speed, which varies from run to run (0.10-0.12 mm: the move's start tick depends on when the
+goals arrive); it is checked against the sup of :func:`tests.integration.faults.state_step_sup_m`
+(0.234 mm), far below what a fault could add.
 """
 
 from __future__ import annotations
@@ -32,7 +35,7 @@ from common.runtime.node import alive_services
 from services.logger.parts import existing_parts, rerun_cli
 from services.logger.read import read_recording
 
-from tests.integration.faults import DT, V_MAX, FaultRun
+from tests.integration.faults import STATE_STEP_SUP_M, FaultRun
 from tests.integration.harness import wait_until
 
 DETECT_DEAD_S = 0.2
@@ -58,14 +61,14 @@ def check_steps(run: FaultRun, base: dict[str, float]) -> dict:
     d = run.sim_detail()
     applied, state = d["max_applied_step_m"], d["max_state_step_m"]
     assert applied <= 1.1 * base["applied"], (applied, base)
-    assert state <= max(V_MAX * DT, base["state"]) * 1.1, (state, base)
+    assert state <= STATE_STEP_SUP_M, (state, STATE_STEP_SUP_M, base)
     assert d.get("resumes", 0) == 0  # lockstep never holds a command across ticks
     return {"max_applied_step_m": applied, "max_state_step_m": state}
 
 
 def test_fault_free_baseline(endpoint, tmp_path, figure):
     base = baseline(endpoint, tmp_path)
-    assert 0 < base["state"] < 2 * V_MAX * DT, base
+    assert 0 < base["state"] <= STATE_STEP_SUP_M, (base, STATE_STEP_SUP_M)
     figure("fault-free", **base)
 
 

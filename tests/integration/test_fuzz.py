@@ -31,7 +31,7 @@ from common.wire import messages as msg
 from common.runtime.session import zenoh_config
 from common.wire.config import BusSettings
 from common.wire.keys import Keys
-from tests.integration.faults import CONFIG, K, FaultRun
+from tests.integration.faults import CONFIG, K, STATE_STEP_SUP_M, FaultRun
 from tests.integration.harness import wait_until
 
 KEYS = Keys("demo")
@@ -229,7 +229,7 @@ def test_flood_and_stale_replay(endpoint, tmp_path):
             # the flooder is a second live publisher of joints/command/0: its samples never reach the core
             assert d.get("foreign", {}).get(KEYS.joints_command(0), 0) > 0, d
             # a stale wild command applied even once would step the actuators by millimetres
-            assert d["max_state_step_m"] < 1.3e-4, d
+            assert d["max_state_step_m"] <= STATE_STEP_SUP_M, (d, STATE_STEP_SUP_M)
             run.check_no_crash()
             ctl = (run.status.latest("controller/0") or {}).get("detail") or {}
             print(f"FIGURE flood: {sent} msgs in {flood_s:.1f} s ({sent / flood_s:.0f}/s), lockstep "
