@@ -160,3 +160,51 @@ def test_an_input_dropped_from_its_own_handler_receives_nothing_more(node):
     assert got == [1] and inp.closed
     with pytest.raises(ValueError, match="trigger"):
         node.unsubscribe(node._trigger)
+
+
+HANGING_STOP = """
+import sys, time
+from common.runtime.node import Node
+from common.wire.config import BusSettings
+with Node("test", BusSettings(mode="peer", connect=(), robot="unit"), watch_peers=False,
+          stop_deadline_s={deadline}) as node:
+    print("ready", flush=True)
+    node.stop_event.wait()
+    print("stopping", flush=True)
+    time.sleep(60)  # a stop path that hangs (as an undeclare waiting on a Zenoh callback once did)
+print("not reached", flush=True)
+"""
+
+
+@pytest.mark.parametrize("deadline", [0.5, None])
+def test_a_stop_that_hangs_ends_in_exit_0_at_the_deadline(deadline):
+    """SIGTERM, then a stop path that never returns: the process exits 0 ``stop_deadline_s`` after
+    the signal (``None``: no deadline, it is still running 3 s later, when the test kills it)."""
+    import signal
+    import subprocess
+    import sys
+    from pathlib import Path
+    p = subprocess.Popen([sys.executable, "-c", HANGING_STOP.format(deadline=deadline)],
+                         cwd=Path(__file__).resolve().parents[1], stdout=subprocess.PIPE,
+                         stderr=subprocess.STDOUT, text=True)
+    try:
+        assert p.stdout.readline().strip() == "ready"
+        sent = time.monotonic()
+        p.send_signal(signal.SIGTERM)
+        assert p.stdout.readline().strip() == "stopping"
+        try:
+            code = p.wait(timeout=deadline + 10.0 if deadline else 3.0)
+        except subprocess.TimeoutExpired:
+            code = None
+        took = time.monotonic() - sent
+        rest = p.stdout.read() if code is not None else ""
+    finally:
+        if p.poll() is None:
+            p.kill()
+            p.wait()
+        p.stdout.close()
+    if deadline is None:
+        assert code is None, (code, rest)
+    else:
+        assert code == 0 and took >= deadline, (code, took, rest)
+        assert "the stop did not finish in time" in rest and "not reached" not in rest, rest

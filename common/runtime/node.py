@@ -48,8 +48,8 @@ IDLE_S = 0.2
 """How long :meth:`Node.spin` waits for its trigger by default, s."""
 FOREIGN_KEYS_KEPT = 32
 """Keys listed at most in Status ``detail["foreign"]`` (counts of second publishers' samples)."""
-CLOSE_DEADLINE_S = 3.0
-"""Longest a :meth:`Node.close` may take before the process exits anyway (status 0), s."""
+STOP_DEADLINE_S = 3.0
+"""Longest a process takes from SIGINT/SIGTERM to its exit before it exits anyway (status 0), s."""
 LATCH_QUERY_TIMEOUT_S = 2.0
 STOPPED_GRACE_S = 0.05
 """Pause between the final Status and the token's removal, so watchers see a clean stop, s."""
@@ -99,12 +99,15 @@ class Node:
         The outcome is in Status ``detail["scheduling"]``.
     transport : Zenoh transport settings beside the defaults
         (:data:`common.runtime.session.OBSERVER_TRANSPORT` for observers that subscribe to everything).
+    stop_deadline_s : after SIGINT/SIGTERM the process exits with status 0 this many seconds later
+        at the latest, whatever its stop path is doing (a Zenoh undeclare waiting on a callback, a
+        sink's flush); None: no deadline (a supervisor whose own stop waits for its children).
     """
 
     def __init__(self, service: str, settings: BusSettings, segment: int | None = None,
                  status_hz: float = STATUS_HZ, handle_signals: bool = True,
                  watch_peers: bool | Sequence[str] = True, scheduling: Scheduling | None = None,
-                 transport: dict[str, str] | None = None) -> None:
+                 transport: dict[str, str] | None = None, stop_deadline_s: float | None = STOP_DEADLINE_S) -> None:
         self.service = service
         self.segment = segment
         self.name = service_id(service, segment)
@@ -135,7 +138,7 @@ class Node:
         self._fetch_threads: list[threading.Thread] = []
         self._fetches: list[threading.Event] = []
         self._status_now = threading.Event()  # before the handlers: a signal during zenoh.open calls stop()
-        self._signalled = False
+        self._deadline = StopDeadline(stop_deadline_s, self.name) if handle_signals and stop_deadline_s else None
         if handle_signals and threading.current_thread() is threading.main_thread():
             for sig in (signal.SIGINT, signal.SIGTERM):
                 signal.signal(sig, self._on_signal)
@@ -167,7 +170,8 @@ class Node:
         self.close()
 
     def _on_signal(self, signum: int, frame: Any) -> None:
-        self._signalled = True
+        if self._deadline is not None:
+            self._deadline.arm()
         self.stop()
 
     def stop(self) -> None:
@@ -213,22 +217,12 @@ class Node:
         """Publish a final Status, undeclare everything and close the session (idempotent).
 
         A latched fetch still waiting for replies is not waited for: closing the session ends its
-        query at once (a stop never waits out the query timeout). A close that hangs anyway (seen
-        once in ~100 stops at start-up: undeclaring while a Zenoh callback waits) ends the process
-        with status 0 after :data:`CLOSE_DEADLINE_S` when the stop came from SIGINT/SIGTERM: a
-        stop is never left to a SIGKILL."""
+        query at once (a stop never waits out the query timeout). A stop by SIGINT/SIGTERM that
+        hangs anyway, here or before, ends the process with status 0 at ``stop_deadline_s``."""
         if self.session.is_closed():
             return
-        deadline = threading.Timer(CLOSE_DEADLINE_S, _exit_now)
-        deadline.daemon = True
-        if self._signalled:
-            deadline.start()
-        try:
-            self._close()
-        finally:
-            deadline.cancel()
-
-    def _close(self) -> None:
+        if self._deadline is not None:
+            self._deadline.cancel()  # armed already if a signal stopped the node
         self.stop()
         for t in self._threads:
             if t not in self._fetch_threads:
@@ -489,9 +483,37 @@ class Node:
         return all(e.is_set() for e in self._fetches)
 
 
+class StopDeadline:
+    """After :meth:`arm` (the first SIGINT/SIGTERM) the process exits with status 0 ``after_s`` later
+    at the latest, whatever its stop path is doing: a stop is never left to a SIGKILL (a hang seen
+    about once in 100 stops: undeclaring while a Zenoh callback waits).
+
+    The watching thread is started up front and waits on an Event: a signal handler only sets it
+    (starting a thread there could wait on a lock the interrupted main thread holds). :meth:`cancel`
+    ends the watch of a node closed without a signal."""
+
+    def __init__(self, after_s: float, name: str) -> None:
+        self._event = threading.Event()
+        self._armed = False
+        threading.Thread(target=self._watch, args=(after_s,), name=f"{name}:stop-deadline", daemon=True).start()
+
+    def arm(self) -> None:
+        self._armed = True
+        self._event.set()
+
+    def cancel(self) -> None:
+        self._event.set()
+
+    def _watch(self, after_s: float) -> None:
+        self._event.wait()
+        if self._armed:
+            time.sleep(after_s)
+            _exit_now()
+
+
 def _exit_now() -> None:
-    """The end of a close that hangs: flush what was printed and exit 0 (the stop was asked for)."""
-    print("[node] close did not finish: exiting", file=sys.stderr, flush=True)
+    """The end of a stop that hangs: flush what was printed and exit 0 (the stop was asked for)."""
+    print("[node] the stop did not finish in time: exiting", file=sys.stderr, flush=True)
     sys.stdout.flush()
     os._exit(0)
 

@@ -82,6 +82,10 @@ ROBOT_EVERY = 10
 bytes, at 20 Hz still ~25 %."""
 RRD_MAX_MB = 100.0
 """Default ``--rrd-max-mb``: a part this large is closed and the next one started."""
+STOP_DEADLINE_S = 4.0
+"""After SIGINT/SIGTERM the logger exits (status 0) by this time at the latest, whatever its stop is
+doing: room for the final flush and the file's footer on a loaded machine, within ``clarkeflow up``'s
+5-s grace. A stop cut short leaves the journal beside the file, which a restarted logger replays, s."""
 KEY_CACHE = 4096
 """Keys whose message type is remembered (bounded: garbage keys must not grow memory)."""
 
@@ -552,7 +556,7 @@ def main(argv: list[str], prog: str = "clarkeflow logger") -> int:
     path = file_sink_path(args, viewer_up)
     viewers = args.serve_web or viewer_up
     with Node("logger", settings, scheduling=Scheduling.from_config(config, "observer"),
-              transport=OBSERVER_TRANSPORT) as node:
+              transport=OBSERVER_TRANSPORT, stop_deadline_s=STOP_DEADLINE_S) as node:
         flush_s = args.flush_s or (FLUSH_S if viewers else FLUSH_FILE_S)
         logger = Logger(node, config, flush_s=flush_s, robot_every=args.robot_every, derived_every=args.derived_every)
         logger.subscribe()  # before taking over the files: the channels buffer meanwhile

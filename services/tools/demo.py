@@ -25,7 +25,8 @@ from common.wire.permissions import default_identity
 from common.wire.config import BusSettings
 from common.wire.config import ConfigError, default_config_path, load_config
 from common.wire.messages import ClockMode, State
-from services.tools.launcher import ProcessSpec, Supervisor, default_launch_path, load_launch, secure_args
+from services.tools.launcher import (SUPERVISOR_STOP_DEADLINE_S, ProcessSpec, Supervisor, default_launch_path,
+                                     load_launch, secure_args)
 from services.tools.recorder import Recorder
 from services.tools.summary import summarize
 
@@ -131,7 +132,7 @@ def run_demo(config_path: str, out: Path, lockstep: bool, seed: int | None, move
                       secure_dir=secure_dir) as rec, \
                 Node("demo", BusSettings(mode="client", connect=(endpoint,), robot=config.robot.name,
                                          secure_dir=secure_dir, identity="launcher"),
-                     handle_signals=True, watch_peers=False) as node:
+                     handle_signals=True, watch_peers=False, stop_deadline_s=SUPERVISOR_STOP_DEADLINE_S) as node:
             sup.watch(node)  # the watchdog replaces a frozen service (launch key watchdog_s)
             try:  # the logger first (recording from tick 0), the planner until its first goals are out, the rest
                 started = sup.start_ordered(node)

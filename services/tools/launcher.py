@@ -27,7 +27,7 @@ from pathlib import Path
 from typing import Callable, ClassVar, Sequence
 
 from common.wire import messages as msg
-from common.runtime.node import Node, alive_services
+from common.runtime.node import STOP_DEADLINE_S, Node, alive_services
 from common.wire.keys import service_id
 from common.wire.config import HEARTBEAT_TIMEOUT_S, ConfigError, read_toml
 from common.runtime.health import PeerHealth
@@ -39,6 +39,9 @@ SERVICES = ("sim", "encoder", "controller", "trajectory", "planner", "logger")
 PER_SEGMENT = ("encoder", "controller")
 RESTART_POLICIES = ("never", "on-failure", "always")
 STOP_GRACE_S = 5.0
+SUPERVISOR_STOP_DEADLINE_S = 2 * STOP_GRACE_S + STOP_DEADLINE_S
+"""A supervisor's own stop deadline (``Node(stop_deadline_s=...)``): it waits up to two graces for its
+children (:meth:`Supervisor.stop_all`: the ordered ones, then the rest), then closes, s."""
 MAX_BACKOFF_S = 8.0
 WATCHDOG_S = 10 * HEARTBEAT_TIMEOUT_S
 """Default ``watchdog_s``: a process whose Status heartbeat has been silent this long (ten heartbeat
@@ -538,7 +541,7 @@ def main(argv: list[str], prog: str = "clarkeflow up") -> int:
         return 0
     sup = Supervisor(specs, args.config, args.robot)
     failed = False
-    with Node("launcher", settings) as node:
+    with Node("launcher", settings, stop_deadline_s=SUPERVISOR_STOP_DEADLINE_S) as node:
         sup.watch(node)
         try:
             started = sup.start_ordered(node)
