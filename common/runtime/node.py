@@ -282,6 +282,7 @@ class Node:
                 detail["errors_suppressed"] = self.errors_suppressed
             if self.rejected:
                 detail["rejected"] = self.rejected
+                detail["errors_published"] = self._errors_seq
             status = msg.Status(seq=self._status_seq, t=self.sim_time, stamp_ns=msg.now_ns(),
                                 service=self.service, segment=self.segment, state=self._state,
                                 rate_hz=round(self.rate.hz, 3), missed=self.missed,

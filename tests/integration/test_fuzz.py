@@ -4,7 +4,8 @@
   wrong schema version, valid messages with one required field poisoned) and sends them to every
   key a service subscribes to, while the chain runs. No process exits; every service's ``rejected``
   count grows by (at least) the payloads it was sent, and rejected = Errors published on
-  ``@errors`` + ``errors_suppressed`` (the rate limiter drops reports, never counts); the clock keeps
+  ``@errors`` + ``errors_suppressed`` (the rate limiter drops reports, never counts; Errors lost on
+  a congested link show as gaps in their ``seq`` and are printed); the clock keeps
   ticking while the payloads arrive (the rates before and during are printed, not asserted).
 - ``test_flood_and_stale_replay``: 10,000 messages/s for 3 s on a controller's ``measured`` and the
   sim's ``joints/command`` (garbage plus *valid* stale messages: old seq, wild on-manifold values):
@@ -85,14 +86,18 @@ def _accidentally_valid(typ, payload: bytes) -> bool:
 
 
 class ErrorCount:
-    """Errors seen on ``@errors/<service>`` per service instance."""
+    """Errors received on ``@errors/<service>`` per service instance, and their ``seq`` (the
+    service's count of Errors published: a gap is a report lost on the way)."""
 
     def __init__(self, session: zenoh.Session) -> None:
         self.counts: collections.Counter[str] = collections.Counter()
+        self.seqs: dict[str, set[int]] = collections.defaultdict(set)
         prefix = f"{KEYS.root}/@errors/"
 
         def on_sample(sample):
-            self.counts[str(sample.key_expr)[len(prefix):]] += 1
+            name = str(sample.key_expr)[len(prefix):]
+            self.counts[name] += 1
+            self.seqs[name].add(msg.decode(msg.Error, sample.payload.to_bytes()).seq)
 
         self.sub = session.declare_subscriber(KEYS.errors(), on_sample)
 
@@ -102,7 +107,7 @@ def counters(run: FaultRun, names) -> dict[str, dict]:
     for n in names:
         d = (run.status.latest(n) or {}).get("detail") or {}
         out[n] = {"rejected": d.get("rejected", 0), "dropped": d.get("inbox_dropped", 0),
-                  "suppressed": d.get("errors_suppressed", 0)}
+                  "suppressed": d.get("errors_suppressed", 0), "published": d.get("errors_published", 0)}
     return out
 
 
@@ -167,16 +172,27 @@ def test_fuzz_every_key(endpoint, tmp_path):
             for n in names:
                 got = after[n]["rejected"] - base[n]["rejected"] + after[n]["dropped"] - base[n]["dropped"]
                 assert got <= expected[n] + 8, (n, got, expected[n])  # + the sim's own hold reports
-            # every reject is either an Error on @errors or counted as suppressed by the rate limiter
-            wait_until(lambda: all(errors.counts[n] + counters(run, [n])[n]["suppressed"]
-                                   == counters(run, [n])[n]["rejected"] for n in names), 10,
-                       what=f"errors published + suppressed == rejected: {dict(errors.counts)} {counters(run, names)}")
+            # every reject is either an Error published on @errors or counted as suppressed by the
+            # rate limiter; the Errors are sent best-effort (like every sample: congestion control
+            # DROP), so a few may be lost on a congested link: received ones are distinct reports
+            # of the published ones, and the loss is a figure
+            def accounted():
+                now = counters(run, names)
+                return all(now[n]["published"] + now[n]["suppressed"] == now[n]["rejected"] for n in names) and now
+            final = wait_until(accounted, 10, what=f"errors published + suppressed == rejected: {counters(run, names)}")
+            lost = {}
+            for n in names:
+                seqs = errors.seqs[n]
+                assert errors.counts[n] == len(seqs), (n, "an Error received twice")
+                assert seqs and max(seqs) <= final[n]["published"], (n, sorted(seqs)[-3:], final[n])
+                lost[n] = final[n]["published"] - len(seqs)
             rate_during = rate_samples[0] if rate_samples else 0.0
             assert ticking_during(run, tick_before) > 0, "the clock stopped while the payloads arrived"
             run.check_no_crash()
             total = sum(expected.values())
             print(f"FIGURE fuzz: {sent[0]} payloads to {len(TARGETS)} keys in {fuzz_s:.1f} s, {total} rejects "
-                  f"expected and counted, {sum(errors.counts.values())} Errors published, lockstep "
+                  f"expected and counted, {sum(errors.counts.values())} Errors received "
+                  f"({sum(lost.values())} lost on the way), lockstep "
                   f"{rate_before:.0f} ticks/s before, {rate_during:.0f} during, crashes 0")
         finally:
             pub_session.close()
