@@ -86,7 +86,7 @@ def test_subscriptions_the_services_declare_are_granted():
         "sim": ["clarke/demo/seg/*/joints/command", "clarke/demo/@status/controller/*"],
         "controller-2": ["clarke/demo/clock", "clarke/demo/seg/2/measured", "clarke/demo/seg/2/setpoint",
                          "clarke/demo/seg/2/external/setpoint", "clarke/demo/seg/2/source"],
-        "encoder-3": ["clarke/demo/seg/3/joints/measured"],
+        "encoder-3": ["clarke/demo/seg/3/joints/measured", "clarke/demo/clock"],
         "external-1": ["clarke/demo/seg/1/joints/external", "clarke/demo/clock"],
         "trajectory": ["clarke/demo/plan", "clarke/demo/seg/*/goal", "clarke/demo/clock"],
         "planner": ["clarke/demo/seg/*/goal", "clarke/demo/plan", "clarke/demo/clock"],

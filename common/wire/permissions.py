@@ -71,8 +71,8 @@ class KeyRule:
 
 
 KEY_RULES: tuple[KeyRule, ...] = (
-    KeyRule("clock", ("sim",), ("controller-{k}", "external-{k}", "trajectory", "planner"),
-            why="the sim owns the clock"),
+    KeyRule("clock", ("sim",), ("encoder-{k}", "controller-{k}", "external-{k}", "trajectory", "planner"),
+            why="the sim owns the clock (encoders and controllers read its mode once, for real-time scheduling)"),
     KeyRule("plan", ("trajectory",), ("trajectory", "planner"), answer=("trajectory", "planner"),
             why="latched; the planner keeps the newest plan for a restarted trajectory"),
     KeyRule("seg/{k}/goal", ("planner", "operator"), ("trajectory", "planner"), answer=("planner",),

@@ -90,6 +90,21 @@ def segment_figures(rec, config: Config, k: int) -> dict:
             "max_constraint_residual": float(np.max(res))}
 
 
+def chain_scheduling(rec, config: Config) -> dict[str, str]:
+    """The CPU policy each service of the control chain reports (Status ``detail.scheduling``;
+    ``other`` where it applied none, as in lockstep): the sim, the trajectory generator, every encoder
+    and controller. One policy for all is the healthy case: a chain service left at the default
+    policy while the rest runs real-time waits behind them for a core."""
+    names = [("sim", None), ("trajectory", None)] + [(s, k) for k in range(config.K) for s in ("encoder", "controller")]
+    out = {}
+    for service, k in names:
+        status = rec.latest_status(service, k)
+        if status is not None:
+            applied = (status.detail or {}).get("scheduling") or {}
+            out[service if k is None else f"{service}/{k}"] = applied.get("policy", "other")
+    return out
+
+
 def synchronised(per: list[dict], plans, dt: float) -> bool:
     """Every segment's trajectory lasts the plan's T and the moving ones stop at the same tick."""
     if not plans or len({p["T"] for p in per}) != 1:
@@ -107,6 +122,7 @@ def summarize(rec, config: Config, *, mode: ClockMode, seed: int, moves: int, wa
               processes: list[dict], missed: int) -> dict:
     """The ``summary.json`` document (see README, "The demo")."""
     per = [segment_figures(rec, config, k) for k in range(config.K)]
+    scheduling = chain_scheduling(rec, config)
     clock = rec.get("clock", services_only=True)
     ticks = len({m.seq for m in clock})
     sim_time = max((m.t for m in clock), default=0.0)
@@ -128,6 +144,7 @@ def summarize(rec, config: Config, *, mode: ClockMode, seed: int, moves: int, wa
         "deadlines": missed == 0,
         "processes_exited_0": all(r["exit"] == 0 for r in processes),
         "published_messages_valid": not rec.invalid,
+        "chain_scheduling_uniform": len(set(scheduling.values())) <= 1,
     }
     return {
         "ok": all(checks.values()),
@@ -148,5 +165,6 @@ def summarize(rec, config: Config, *, mode: ClockMode, seed: int, moves: int, wa
         "foreign_messages": {"second_publisher": dict(rec.foreign), "invalid_without_source": len(rec.invalid_foreign)},
         "recorded_ticks_missing": (max((m.seq for m in clock), default=-1) + 1) - ticks,
         "processes": processes,
+        "chain_scheduling": scheduling,
         "per_segment": per,
     }
