@@ -27,6 +27,7 @@ from common.wire.config import ConfigError, default_config_path, load_config
 from common.wire.messages import ClockMode, State
 from services.tools.launcher import (SUPERVISOR_STOP_DEADLINE_S, ProcessSpec, Supervisor, default_launch_path,
                                      load_launch, secure_args)
+from services.tools.host_cpu import HostMeter
 from services.tools.recorder import Recorder
 from services.tools.summary import summarize
 
@@ -117,6 +118,7 @@ def run_demo(config_path: str, out: Path, lockstep: bool, seed: int | None, move
                                                           for s in specs]:
             check_identity(secure_dir, name)
     t_start = time.monotonic()
+    host = HostMeter()
     say = (lambda text: None) if quiet else (lambda text: print(text, file=sys.stderr, flush=True))
     # secure mode: every service is the router's client, so the chain's hops pass through it
     router = start_router(config_path, endpoint, log_file, secure_dir, realtime=bool(secure_dir) and not lockstep)
@@ -187,12 +189,17 @@ def run_demo(config_path: str, out: Path, lockstep: bool, seed: int | None, move
                                  "restart": 0})
     summary["checks"]["processes_exited_0"] = all(r["exit"] == 0 for r in summary["processes"])
     summary["ok"] = all(summary["checks"].values())
+    summary["machine"] = host.figures()
     summary["endpoint"] = endpoint
     summary["secure"] = bool(secure_dir)
     if rrd and (out / "demo.rrd").exists():
         summary["recording"] = str(out / "demo.rrd")
     (out / "summary.json").write_text(json.dumps(summary, indent=2))
     return summary
+
+
+STEAL_NOTE_PERCENT = 2.0
+"""Host steal (% of the run's CPU time) from which a failed deadline check points at the hypervisor."""
 
 
 def print_summary(summary: dict, out: Path) -> None:
@@ -212,6 +219,14 @@ def print_summary(summary: dict, out: Path) -> None:
     failed = [k for k, v in summary["checks"].items() if not v]
     if failed:
         print(f"  failed checks: {', '.join(failed)}")
+    mach = summary.get("machine", {})
+    if mach:
+        load, steal = mach["load_avg_1min"], mach["steal_percent"]
+        print(f"  machine: {mach['cpus']} CPUs, load {load[0]} -> {load[1]}, "
+              f"host steal {'unknown' if steal is None else f'{steal} %'} of its CPU time")
+        if summary["missed_deadlines"] and (steal or 0.0) >= STEAL_NOTE_PERCENT:
+            print(f"  the hypervisor took {steal} % of this machine's CPU time during the run: "
+                  f"with that much taken, missed deadlines say more about the host than about the chain (README, Benchmarks)")
     print(f"  summary: {out / 'summary.json'}")
     if "recording" in summary:
         viewer = shutil.which("rerun") or str(Path(sys.executable).with_name("rerun"))

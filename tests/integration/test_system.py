@@ -144,6 +144,11 @@ def test_demo_summary(demo_runs):
     assert (s["v_max"], s["a_max"]) == (0.01, 0.01)
     assert s["missed_deadlines"] == 0 and s["max_constraint_residual"] <= 1e-9
     assert s["ticks"] >= 0.99 * round(s["sim_time_s"] / DT) and s["wall_time_s"] > 0
+    # lockstep: the chain keeps the default policy (real-time scheduling is for realtime runs only)
+    assert s["chain_scheduling"] == {name: "other" for name in ["sim", "trajectory"] + [
+        f"{n}/{k}" for k in range(K) for n in ("encoder", "controller")]}
+    assert s["machine"]["cpus"] >= 1 and len(s["machine"]["load_avg_1min"]) == 2
+    assert s["machine"]["steal_percent"] is None or s["machine"]["steal_percent"] >= 0.0
     services = {(p["service"], p["segment"]) for p in s["processes"]}
     assert services == {(n, None) for n in ("sim", "trajectory", "planner", "router")} | \
         {(n, k) for n in ("encoder", "controller") for k in range(K)}

@@ -17,8 +17,9 @@ Runs the suite of :mod:`services.tools.bench` (it ships with the package):
 and writes ``DIR/bench.json`` (format: README "Benchmarks"), ``DIR/bench.png`` (scaling curves) and
 prints a table. ``--quick`` is the same report from tiny counts (seconds; for CI's smoke test).
 Benchmarks report figures, they do not pass or fail on them: the exit status is non-zero only when
-a section could not be measured. The machine section records the load average around each
-section: figures taken while other work runs on the machine are noisy.
+a section could not be measured. The machine section records the load average and the CPU time
+a hypervisor took (steal, :mod:`services.tools.host_cpu`) around each section: figures taken while
+other work runs on the machine, or on its host, are noisy.
 """
 
 from __future__ import annotations
@@ -33,6 +34,7 @@ from pathlib import Path
 from typing import Any, Callable
 
 from services.tools.bench import lockstep, math_core, messages, realtime, secure, soak, system, transport
+from services.tools.host_cpu import HostMeter
 
 SECTIONS = ("math", "messages", "transport", "realtime", "lockstep", "secure", "soak")
 ON_REQUEST = ("soak",)
@@ -152,7 +154,9 @@ def table(report: dict) -> str:
     lines = []
     mach = report.get("machine", {})
     lines.append(f"clarkeflow bench ({'quick' if report.get('quick') else 'full'}) on {mach.get('cores')} cores, "
-                 f"load {mach.get('loadavg_start')} -> {mach.get('loadavg_end')}")
+                 f"load {mach.get('loadavg_start')} -> {mach.get('loadavg_end')}, host steal "
+                 f"{mach.get('steal_percent')} % of the CPU time (per section: "
+                 + ", ".join(f"{k} {v.get('steal_percent')} %" for k, v in mach.get("sections", {}).items()) + ")")
     m = report.get("math")
     if isinstance(m, dict) and "error" not in m:
         lines.append("\nmath")
@@ -303,6 +307,7 @@ def run_bench(quick: bool, only: list[str], out: Path, log_dir: Path | None = No
     (also written to ``out``). ``minutes``: the soak's duration."""
     chosen = [s for s in SECTIONS if (s in only if only else (quick or s not in ON_REQUEST))]
     report: dict[str, Any] = {"version": 1, "quick": quick, "machine": system.machine_info()}
+    whole = HostMeter()
     report["machine"]["sections"] = {}
     rtt_peer: dict | None = None
 
@@ -310,13 +315,15 @@ def run_bench(quick: bool, only: list[str], out: Path, log_dir: Path | None = No
         say(f"[bench] {name} ...")
         t0 = time.monotonic()
         load0 = system.loadavg()
+        host = HostMeter()
         try:
             value = fn()
         except Exception:  # noqa: BLE001 - one failed section must not lose the others
             value = {"error": traceback.format_exc()}
             say(f"[bench] {name} FAILED:\n{value['error']}")
         report["machine"]["sections"][name] = {"seconds": round(time.monotonic() - t0, 1),
-                                               "loadavg_start": load0, "loadavg_end": system.loadavg()}
+                                               "loadavg_start": load0, "loadavg_end": system.loadavg(),
+                                               "steal_percent": host.figures()["steal_percent"]}
         return value
 
     def logs(name: str) -> Path | None:
@@ -346,6 +353,7 @@ def run_bench(quick: bool, only: list[str], out: Path, log_dir: Path | None = No
     if isinstance(report.get("messages"), dict) and "Joints" in report["messages"]:
         report["messages_chain_codec_us_per_tick"] = messages.chain_codec_us_per_tick(report["messages"])
     report["machine"]["loadavg_end"] = system.loadavg()
+    report["machine"]["steal_percent"] = whole.figures()["steal_percent"]
     report["machine"]["finished"] = time.strftime("%Y-%m-%dT%H:%M:%S%z")
     out.mkdir(parents=True, exist_ok=True)
     (out / "bench.json").write_text(json.dumps(report, indent=1))
