@@ -50,6 +50,9 @@ def contract_problems(report: dict) -> list[str]:
         return bad
     if not isinstance(report["machine"], dict) or not report["machine"].get("loadavg_start"):
         bad.append("machine: no loadavg_start")
+    elif "steal_percent" not in report["machine"] or any(
+            "steal_percent" not in v for v in report["machine"].get("sections", {}).values()):
+        bad.append("machine: no steal_percent (the whole run and each section)")
     m = report["math"]
     bad += [f"math.{k} = {m.get(k)!r}" for k in MATH_FIELDS if not number(m.get(k))]
     enc = m.get("encode_per_s")
@@ -89,6 +92,13 @@ def contract_problems(report: dict) -> list[str]:
         for r in ls:
             bad += [f"lockstep[{r.get('segments')}x{r.get('n')}].{k} = {r.get(k)!r}" for k in LOCKSTEP_FIELDS
                     if not number(r.get(k))]
+            groups = r.get("cpu_ms_per_tick_by_group") or {}
+            if not (number(groups.get("main")) and number(groups.get("zenoh"))):
+                bad.append(f"lockstep[{r.get('segments')}x{r.get('n')}].cpu_ms_per_tick_by_group = {groups!r}")
+            if (r.get("segments"), r.get("n")) == (4, 5):
+                same = (r.get("minimal_chain_same_messages") or {}).get("cpu_ms_per_tick_by_group") or {}
+                if not (number(same.get("main")) and number(same.get("zenoh"))):
+                    bad.append(f"lockstep[4x5].minimal_chain_same_messages.cpu_ms_per_tick_by_group = {same!r}")
     sk = report.get("soak")
     if not isinstance(sk, dict) or "error" in sk:
         bad.append(f"soak: {sk!r:.400}")

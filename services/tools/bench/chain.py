@@ -16,7 +16,7 @@ from pathlib import Path
 from typing import Callable
 
 from common.wire.config import load_config
-from services.tools.bench.system import CpuMeter, System, summary, wait_file
+from services.tools.bench.system import CpuMeter, System, by_group_ms_per_tick, by_role_ms_per_tick, summary, wait_file
 
 START_TIMEOUT_S = 120.0
 
@@ -95,15 +95,11 @@ class ChainRun:
     def cpu_by_role_ms_per_tick(self) -> dict[str, dict[str, float]]:
         """CPU ms per tick per service role (mean over the K encoders / controllers), split into
         the service loop (``main``), other Python threads (``python``) and Zenoh (``zenoh``)."""
-        ticks = max(1, len(self.pub_ns))
-        roles: dict[str, list[dict[str, float]]] = {}
-        for name, groups in self.thread_seconds.items():
-            roles.setdefault(name.split("/")[0], []).append(groups)
-        out = {}
-        for role, rows in roles.items():
-            out[role] = {g: round(1e3 * sum(r[g] for r in rows) / len(rows) / ticks, 3) for g in rows[0]}
-            out[role]["total"] = round(sum(out[role].values()), 3)
-        return out
+        return by_role_ms_per_tick(self.thread_seconds, len(self.pub_ns))
+
+    def cpu_by_group_ms_per_tick(self) -> dict[str, float]:
+        """CPU ms per tick of the whole chain per thread group (``main``, ``python``, ``zenoh``), the router left out."""
+        return by_group_ms_per_tick({n: g for n, g in self.thread_seconds.items() if n != "router"}, len(self.pub_ns))
 
     def cpu_ms_per_tick_by_service(self) -> dict[str, float]:
         """CPU ms per tick per service (process level, summed over the K encoders / controllers)."""

@@ -97,6 +97,7 @@ def run(quick: bool = False, rtt_us: dict | None = None, log_dir: Path | None = 
                 "cpu_bound_ticks_per_s": round(CORES * 1000.0 / cpu["total"], 1) if cpu["total"] else None,
                 "cpu_ms_per_tick_by_service": r.cpu_ms_per_tick_by_service(),
                 "cpu_ms_per_tick_by_role": r.cpu_by_role_ms_per_tick(),
+                "cpu_ms_per_tick_by_group": r.cpu_by_group_ms_per_tick(),
                 "cpu_percent_total": r.cpu_percent.get("total"),
                 "idle_cpu_percent_total": r.idle_cpu_percent.get("total"),
                 "messages_per_tick": traffic["messages"], "bytes_per_tick": traffic["payload_bytes"],

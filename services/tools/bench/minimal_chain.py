@@ -32,7 +32,7 @@ from pathlib import Path
 import msgpack
 import zenoh
 
-from services.tools.bench.system import CpuMeter, System, wait_file
+from services.tools.bench.system import CpuMeter, System, by_group_ms_per_tick, by_role_ms_per_tick, wait_file
 
 ROOT_KEY = "bench/minimal"
 N_JOINTS = 5
@@ -121,8 +121,9 @@ def _sim(session: zenoh.Session, segments: int, ticks: int, out: Path, same_mess
 
 
 def run(segments: int = 4, ticks: int = 3000, log_dir: Path | None = None, same_messages: bool = False) -> dict:
-    """Start the minimal chain (own router), run ``ticks`` lockstep ticks; ticks/s and CPU ms per tick
-    (``same_messages``: the variant with clarkeflow's messages per tick, see the module docstring)."""
+    """Start the minimal chain (own router), run ``ticks`` lockstep ticks; ticks/s and CPU ms per tick,
+    also per role and thread group as the chain's (``same_messages``: the variant with clarkeflow's
+    messages per tick, see the module docstring)."""
     with tempfile.TemporaryDirectory(prefix="bench-minimal-") as tmp:
         base = Path(log_dir) if log_dir else Path(tmp)
         out = base / "minimal.json"
@@ -149,8 +150,11 @@ def run(segments: int = 4, ticks: int = 3000, log_dir: Path | None = None, same_
             cpu.stop()
             data = json.loads(out.read_text())
         total_cpu = sum(v for name, v in cpu.seconds.items() if name != "router")
+        threads = {name: groups for name, groups in cpu.thread_seconds.items() if name != "router"}
         return {"segments": segments, "ticks": ticks, "same_messages": same_messages,
-                "ticks_per_s": round(data["ticks_per_s"], 1), "cpu_ms_per_tick": round(1e3 * total_cpu / ticks, 3)}
+                "ticks_per_s": round(data["ticks_per_s"], 1), "cpu_ms_per_tick": round(1e3 * total_cpu / ticks, 3),
+                "cpu_ms_per_tick_by_role": by_role_ms_per_tick(threads, ticks),
+                "cpu_ms_per_tick_by_group": by_group_ms_per_tick(threads, ticks)}
 
 
 def main(argv: list[str]) -> int:

@@ -199,6 +199,13 @@ def table(report: dict) -> str:
             lines.append(f"  {r['segments']:>11} {r['n']:>4} {_fmt(r['ticks_per_s']):>8} {_fmt(r['speedup']):>9} "
                          f"{_fmt(r['limit_ticks_per_s']):>10} {_fmt(r['limit_ratio']):>12} "
                          f"{_fmt(r['cpu_ms_per_tick']):>12} {r['bytes_per_tick']:>11}{vs}")
+        for r in ls:
+            same = r.get("minimal_chain_same_messages") or {}
+            if r.get("cpu_ms_per_tick_by_group") and same.get("cpu_ms_per_tick_by_group"):
+                split = lambda g: f"{_fmt(g.get('main'))} / {_fmt(g.get('zenoh'))}"  # noqa: E731
+                lines.append(f"  {r['segments']} x {r['n']}, CPU ms/tick in the service loops / Zenoh's threads: chain "
+                             f"{split(r['cpu_ms_per_tick_by_group'])}, minimal chain (same messages) "
+                             f"{split(same['cpu_ms_per_tick_by_group'])}")
     sk = report.get("soak")
     if isinstance(sk, dict) and "error" not in sk:
         r = sk["recording"]

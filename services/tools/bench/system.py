@@ -127,6 +127,29 @@ def thread_cpu_seconds(pid: int) -> dict[str, float]:
     return out
 
 
+def by_role_ms_per_tick(thread_seconds: dict[str, dict[str, float]], ticks: int) -> dict[str, dict[str, float]]:
+    """CPU ms per tick per service role (``encoder/2`` -> ``encoder``; the mean over a role's
+    processes), split as :func:`thread_cpu_seconds` groups them (``main``: the service loop,
+    ``python``: other Python threads, ``zenoh``: Zenoh's), plus ``total``."""
+    roles: dict[str, list[dict[str, float]]] = {}
+    for name, groups in thread_seconds.items():
+        roles.setdefault(name.split("/")[0], []).append(groups)
+    out = {}
+    for role, rows in roles.items():
+        out[role] = {g: round(1e3 * sum(r[g] for r in rows) / len(rows) / max(1, ticks), 3) for g in rows[0]}
+        out[role]["total"] = round(sum(out[role].values()), 3)
+    return out
+
+
+def by_group_ms_per_tick(thread_seconds: dict[str, dict[str, float]], ticks: int) -> dict[str, float]:
+    """CPU ms per tick of all processes together per thread group (``main``, ``python``, ``zenoh``)."""
+    out: dict[str, float] = {}
+    for groups in thread_seconds.values():
+        for g, secs in groups.items():
+            out[g] = out.get(g, 0.0) + secs
+    return {g: round(1e3 * secs / max(1, ticks), 3) for g, secs in out.items()}
+
+
 class CpuMeter:
     """CPU percent (of one core) per named process over a window: ``start()``, then ``stop()``."""
 
