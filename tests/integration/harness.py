@@ -24,7 +24,7 @@ from common.runtime.session import zenoh_config
 from common.wire.config import BusSettings
 from common.wire.messages import State
 from common.wire.keys import Keys
-from services.tools.demo import free_port, wait_port
+from services.tools.demo import STEAL_NOTE_PERCENT, free_port, wait_port
 from services.tools.recorder import Recorder
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -172,6 +172,18 @@ def session(endpoint: str):
 @pytest.fixture
 def keys() -> Keys:
     return Keys("demo")
+
+
+def machine_busy(load_before: float, steal_percent: float | None) -> str | None:
+    """Why a realtime figure says more about the machine than about the chain, or None: other jobs
+    held more than every core before the run started, or the hypervisor took a share of the CPU
+    time during it that explains missed deadlines (the demo's own criterion)."""
+    why = []
+    if load_before > (os.cpu_count() or 1):
+        why.append(f"machine oversubscribed by other jobs (load average {load_before:.2f} before the run)")
+    if steal_percent is not None and steal_percent >= STEAL_NOTE_PERCENT:
+        why.append(f"the hypervisor took {steal_percent} % of this machine's CPU time during the run")
+    return "; ".join(why) or None
 
 
 def wait_until(predicate, timeout: float, poll: float = 0.05, what: str = "condition"):

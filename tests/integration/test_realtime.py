@@ -18,7 +18,8 @@ import numpy as np
 import pytest
 
 from common.wire.messages import ClockMode
-from tests.integration.harness import wait_until
+from services.tools.host_cpu import HostMeter
+from tests.integration.harness import machine_busy, wait_until
 from tests.integration.system import K, stop_and_check_all
 
 pytestmark = [pytest.mark.integration, pytest.mark.slow]
@@ -35,6 +36,7 @@ def sim_ticks(rec) -> int:
 
 def test_realtime_30s_at_100hz_with_4_segments(services, recorder, endpoint, capsys):
     load_before = os.getloadavg()[0]
+    host = HostMeter()
     services.start_system(lockstep=False, planner_args=("--moves", "0"), sim_args=("--max-ticks", str(TICKS)))
     wait_until(lambda: sim_ticks(recorder) >= 1, 120, what="the sim ticking")
     t0 = time.monotonic()
@@ -62,6 +64,7 @@ def test_realtime_30s_at_100hz_with_4_segments(services, recorder, endpoint, cap
             "n": int(chain_ms.size)},
         "plans": len(recorder.get("plan")),
         "load_average_1min (before, after)": (round(load_before, 2), round(os.getloadavg()[0], 2)),
+        "host steal %": host.figures()["steal_percent"],
     }
     with capsys.disabled():
         print("\nrealtime 100 Hz x 4 segments:", json.dumps(report, indent=1))
@@ -70,7 +73,8 @@ def test_realtime_30s_at_100hz_with_4_segments(services, recorder, endpoint, cap
     assert lat["n"] + sim.missed >= TICKS, "every tick is either measured or counted missed"
     assert lat["p50"] < 10.0, "the median loop latency must fit in one tick"
     if sim.missed > MISSED_FRACTION * K * TICKS:
-        if load_before > (os.cpu_count() or 1):  # other jobs held the cores before ours even started
-            pytest.xfail(f"machine oversubscribed by other jobs: {report}")
+        busy = machine_busy(load_before, report["host steal %"])
+        if busy:
+            pytest.xfail(f"{busy}: {report}")
         pytest.fail(f"too many missed deadlines: {report}")
     assert len(recorder.get("plan")) >= 2, "moves kept coming during the run"
