@@ -27,7 +27,7 @@ from common.wire.config import ConfigError, default_config_path, load_config
 from common.wire.messages import ClockMode, State
 from services.tools.launcher import (SUPERVISOR_STOP_DEADLINE_S, ProcessSpec, Supervisor, default_launch_path,
                                      load_launch, secure_args)
-from services.tools.host_cpu import HostMeter
+from services.tools.host_cpu import STEAL_NOTE_PERCENT, HostMeter
 from services.tools.recorder import Recorder
 from services.tools.summary import summarize
 
@@ -196,10 +196,6 @@ def run_demo(config_path: str, out: Path, lockstep: bool, seed: int | None, move
         summary["recording"] = str(out / "demo.rrd")
     (out / "summary.json").write_text(json.dumps(summary, indent=2))
     return summary
-
-
-STEAL_NOTE_PERCENT = 2.0
-"""Host steal (% of the run's CPU time) from which a failed deadline check points at the hypervisor."""
 
 
 def print_summary(summary: dict, out: Path) -> None:

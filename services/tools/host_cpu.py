@@ -16,6 +16,9 @@ import time
 from pathlib import Path
 
 USER_HZ = os.sysconf("SC_CLK_TCK") if hasattr(os, "sysconf") else 100
+STEAL_NOTE_PERCENT = 2.0
+"""Host steal (% of a run's CPU time) from which missed deadlines point at the hypervisor: the demo
+says so, the benchmark's targets note it, the realtime tests count such a run as an expected failure."""
 
 
 def steal_seconds(stat: Path = Path("/proc/stat")) -> float | None:

@@ -1,6 +1,6 @@
 """The bench report's targets (issue 11) from given figures: which are met, which are not, which are missing."""
 
-from services.tools.bench.report import chain_cpu_percent, missed_percent, targets
+from services.tools.bench.report import chain_cpu_percent, missed_percent, table, targets
 
 
 def realtime_row(rate: int, segments: int, ticks: int, missed: int, **extra) -> dict:
@@ -36,3 +36,19 @@ def test_helpers_without_figures():
     assert chain_cpu_percent({}) is None
     assert chain_cpu_percent({"cpu_percent": {"router": 3.0, "total": 3.0}}) is None
     assert missed_percent({"missed": 0}) is None
+
+
+def test_targets_carry_the_host_steal_of_their_section():
+    report = {
+        "machine": {"cores": 2, "sections": {"realtime": {"steal_percent": 21.4}, "lockstep": {"steal_percent": 0.1}}},
+        "realtime": [realtime_row(100, 4, 6000, 900)],
+        "lockstep": [{"segments": 4, "n": 5, "speedup": 5.6, "vs_minimal": 2.8}],
+    }
+    rows = {t["target"]: t for t in targets(report)}
+    assert rows["realtime 100 Hz missed deadlines"]["host_steal_percent"] == 21.4
+    assert rows["lockstep 4x5 speed-up over real time"]["host_steal_percent"] == 0.1
+    assert rows["JointLayout.encode batch 1 [us]"]["host_steal_percent"] is None  # math has no wall-time deadline
+    text = table({"machine": report["machine"], "targets": list(rows.values())})
+    line = next(x for x in text.splitlines() if "realtime 100 Hz missed deadlines" in x)
+    assert "host steal 21.4 %" in line
+    assert "host steal" not in next(x for x in text.splitlines() if "lockstep 4x5 speed-up" in x)

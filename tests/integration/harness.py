@@ -24,7 +24,8 @@ from common.runtime.session import zenoh_config
 from common.wire.config import BusSettings
 from common.wire.messages import State
 from common.wire.keys import Keys
-from services.tools.demo import STEAL_NOTE_PERCENT, free_port, wait_port
+from services.tools.demo import free_port, wait_port
+from services.tools.host_cpu import STEAL_NOTE_PERCENT
 from services.tools.recorder import Recorder
 
 ROOT = Path(__file__).resolve().parents[2]

@@ -34,7 +34,7 @@ from pathlib import Path
 from typing import Any, Callable
 
 from services.tools.bench import lockstep, math_core, messages, realtime, secure, soak, system, transport
-from services.tools.host_cpu import HostMeter
+from services.tools.host_cpu import STEAL_NOTE_PERCENT, HostMeter
 
 SECTIONS = ("math", "messages", "transport", "realtime", "lockstep", "secure", "soak")
 ON_REQUEST = ("soak",)
@@ -107,10 +107,13 @@ def targets(report: dict) -> list[dict]:
     rt250 = next((r for r in rt if r.get("rate_hz") == 250), {})
     ls4 = next((r for r in ls if r.get("segments") == 4 and r.get("n") == 5), {})
     rows: list[dict] = []
+    sections = (report.get("machine") or {}).get("sections") or {}
 
     def add(name: str, value: Any, bound: str, ok: Callable[[Any], bool]) -> None:
+        section = name.split()[0] if name.split()[0] in ("realtime", "lockstep") else None
         rows.append({"target": name, "value": value, "bound": bound,
-                     "met": None if value is None else bool(ok(value))})
+                     "met": None if value is None else bool(ok(value)),
+                     "host_steal_percent": (sections.get(section) or {}).get("steal_percent") if section else None})
 
     add("JointLayout.encode batch 1 [us]", m.get("encode_us_batch1"), "< 10", lambda v: v < 10)
     add("JointLayout.decode batch 1 [us]", m.get("decode_us_batch1"), "< 10", lambda v: v < 10)
@@ -230,7 +233,10 @@ def table(report: dict) -> str:
         lines.append("\ntargets")
         for t in tg:
             mark = {True: "met", False: "NOT met", None: "n/a"}[t["met"]]
-            lines.append(f"  {t['target']:<40} {_fmt(t['value']):>10}  {t['bound']:<18} {mark}")
+            steal = t.get("host_steal_percent")
+            busy = steal is not None and steal >= STEAL_NOTE_PERCENT
+            note = f"  (host steal {steal} % in that section)" if busy else ""
+            lines.append(f"  {t['target']:<40} {_fmt(t['value']):>10}  {t['bound']:<18} {mark}{note}")
     errors = {k: v["error"] for k, v in report.items() if isinstance(v, dict) and "error" in v}
     for k, e in errors.items():
         lines.append(f"\n{k}: FAILED: {e.splitlines()[-1] if e else e}")
