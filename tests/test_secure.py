@@ -330,3 +330,26 @@ def test_a_keystore_for_another_robot_or_fewer_segments_is_refused(keystore):
     r = subprocess.run([sys.executable, "-m", "services.cli", "sim", "--robot", "arm", "--secure", str(keystore)],
                        cwd=ROOT, capture_output=True, text=True, timeout=60)
     assert r.returncode == 2 and "would deny this robot's keys" in r.stderr, r.stderr
+
+
+def test_a_keystore_from_an_older_permission_table_is_refused_until_its_policy_is_rewritten(keystore, tmp_path):
+    """A router.json5 generated from another version of the table (here: the keystore description of
+    a keystore written before the table recorded its digest, as before the encoders could read the
+    clock) is found before a run; ``secure policy`` rewrites it and keeps every key and certificate."""
+    import shutil
+    old = tmp_path / "old"
+    shutil.copytree(keystore, old)
+    (old / "keystore.json").write_text(json.dumps({"robot": "demo", "segments": CONFIG.K}) + "\n")
+    with pytest.raises(SecureConfigError, match=r"another version of the permission table.*secure policy"):
+        check_keystore(old, "demo", CONFIG.K)
+    keys_before = {p.name: p.read_bytes() for p in old.glob("*.key")}
+    r = subprocess.run([sys.executable, "-m", "services.cli", "secure", "policy", str(old), "--config",
+                        str(ROOT / "deploy" / "demo.toml")], cwd=ROOT, capture_output=True, text=True, timeout=60)
+    assert r.returncode == 0, r.stderr
+    check_keystore(old, "demo", CONFIG.K)
+    assert {p.name: p.read_bytes() for p in old.glob("*.key")} == keys_before
+    router = json.loads(re.sub(r"^//.*$", "", (old / ROUTER_CONFIG_FILE).read_text(), flags=re.M))
+    assert router["access_control"] == access_control(CONFIG.K, "demo")
+    r = subprocess.run([sys.executable, "-m", "services.cli", "secure", "policy", str(tmp_path / "none")],
+                       cwd=ROOT, capture_output=True, text=True, timeout=60)
+    assert r.returncode == 2 and "no keystore there" in r.stderr

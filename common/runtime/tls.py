@@ -23,6 +23,8 @@ from cryptography.exceptions import InvalidSignature
 from cryptography.hazmat.primitives import serialization
 from cryptography.x509.oid import NameOID
 
+from common.wire.permissions import policy_digest
+
 CA_FILE = "ca.pem"
 CA_KEY_FILE = "ca.key"
 ROUTER_CONFIG_FILE = "router.json5"
@@ -140,13 +142,14 @@ def secure_endpoint(endpoint: str) -> str:
     raise SecureConfigError(f"endpoint {endpoint!r}: secure mode links over tls/ (or tcp/, turned into tls/) only")
 
 
-
 def check_keystore(directory: str | Path, robot: str, K: int) -> None:
     """Check that the keystore's access control covers robot ``robot`` with ``K`` segments.
 
     The router's rules name the robot's keys and every segment's identities; a config with another
-    robot name or more segments would find its messages silently denied. Raises
-    :class:`SecureConfigError` saying what the keystore was written for.
+    robot name or more segments would find its messages silently denied, and so would services run
+    against rules generated from an older permission table (the keystore records the rules'
+    :func:`~common.wire.permissions.policy_digest`). Raises :class:`SecureConfigError` saying what
+    the keystore was written for.
     """
     path = Path(directory) / KEYSTORE_FILE
     try:
@@ -158,3 +161,8 @@ def check_keystore(directory: str | Path, robot: str, K: int) -> None:
                                 f"{meta.get('segments')} segments, the config has robot {robot!r} with {K}: "
                                 f"its access control would deny this robot's keys (run `clarkeflow secure init` "
                                 f"with this config)")
+    if meta.get("policy") != policy_digest(meta["segments"], robot):
+        raise SecureConfigError(f"keystore {directory}: its access control ({ROUTER_CONFIG_FILE}) was generated from "
+                                f"another version of the permission table (common/wire/permissions.py) and may deny "
+                                f"what the services now need: run `clarkeflow secure policy {directory}` to rewrite "
+                                f"it (keys and certificates stay)")

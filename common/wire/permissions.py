@@ -24,6 +24,8 @@ receive. No Zenoh here: the output is plain JSON-able data.
 
 from __future__ import annotations
 
+import hashlib
+import json
 from dataclasses import dataclass
 
 from common.wire.keys import Keys
@@ -185,6 +187,13 @@ def grant(identity: Identity, keys: Keys) -> Grant:
 
 def _rule(rule_id: str, messages: list[str], flow: str, key_exprs: tuple[str, ...]) -> dict:
     return {"id": rule_id, "messages": messages, "flows": [flow], "key_exprs": list(key_exprs), "permission": "allow"}
+
+
+def policy_digest(K: int, robot: str) -> str:
+    """A short digest of :func:`access_control` for ``K`` segments of ``robot``: a keystore records it,
+    so a router config generated from another version of this table is found before a run."""
+    text = json.dumps(access_control(K, robot), sort_keys=True)
+    return hashlib.sha256(text.encode()).hexdigest()[:16]
 
 
 def access_control(K: int, robot: str) -> dict:

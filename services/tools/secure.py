@@ -5,11 +5,16 @@
 and launch descriptor connect to), one certificate per identity (``<identity>.pem``/``.key``, the
 common name being the identity, :func:`common.wire.permissions.identities`), the router's complete
 Zenoh config ``router.json5`` (mTLS listener, default-deny access control generated from the key
-contract), ``permissions.md`` and ``keystore.json`` (the robot and segment count it was written for). Keys are EC P-256, private keys mode 0600. An existing non-empty
-DIR is never overwritten without ``--force``.
+contract), ``permissions.md`` and ``keystore.json`` (the robot and segment count it was written for,
+and the digest of its access control). Keys are EC P-256, private keys mode 0600. An existing
+non-empty DIR is never overwritten without ``--force``.
 
 ``clarkeflow secure renew DIR NAME...`` re-issues the named certificates (new key pair, same CA):
 rotating one identity's certificate needs no other change anywhere.
+
+``clarkeflow secure policy DIR`` rewrites ``router.json5``, ``permissions.md`` and ``keystore.json``
+from this version's permission table, keeping the CA, keys and certificates: what a keystore
+needs after the table changed (every secure process refuses a keystore whose digest differs).
 """
 
 from __future__ import annotations
@@ -30,7 +35,7 @@ from cryptography.x509.oid import ExtendedKeyUsageOID, NameOID
 from common.runtime.tls import (CA_FILE, CA_KEY_FILE, KEYSTORE_FILE, PERMISSIONS_FILE, ROUTER_CONFIG_FILE, SecureConfigError,
                                 identity_files, load_certificate, router_tls_settings, secure_endpoint)
 from common.wire.config import Config, ConfigError, default_config_path, load_config
-from common.wire.permissions import ROUTER_IDENTITY, access_control, identity_names, permissions_markdown
+from common.wire.permissions import ROUTER_IDENTITY, access_control, identity_names, permissions_markdown, policy_digest
 
 DEFAULT_HOSTS = ("localhost", "127.0.0.1")
 DEFAULT_DAYS = 365
@@ -182,11 +187,32 @@ def init(directory: Path, config: Config, hosts: list[str], force: bool = False,
         write_private(key_path, key)
         write_certificate(pem, cert)
         written += [pem, key_path]
-    written.append(write_router_config(directory, config))
+    return written + write_policy(directory, config)
+
+
+def write_policy(directory: Path, config: Config) -> list[Path]:
+    """Write what the permission table generates: ``router.json5``, ``permissions.md`` and the
+    keystore description with the rules' digest (``init``, and ``policy`` after the table changed)."""
+    written = [write_router_config(directory, config)]
     (directory / PERMISSIONS_FILE).write_text(permissions_markdown(config.K, config.robot.name))
-    (directory / KEYSTORE_FILE).write_text(json.dumps({"robot": config.robot.name, "segments": config.K}) + "\n")
-    written += [directory / PERMISSIONS_FILE, directory / KEYSTORE_FILE]
-    return written
+    (directory / KEYSTORE_FILE).write_text(json.dumps({
+        "robot": config.robot.name, "segments": config.K,
+        "policy": policy_digest(config.K, config.robot.name)}) + "\n")
+    return written + [directory / PERMISSIONS_FILE, directory / KEYSTORE_FILE]
+
+
+def rewrite_policy(directory: Path, config: Config) -> list[Path]:
+    """``secure policy``: regenerate the access control of an existing keystore from this version's
+    table, keeping the CA, keys and certificates; the config must name the keystore's robot, and
+    every identity of its segments must have a certificate there."""
+    if not (directory / CA_FILE).is_file():
+        raise SecureConfigError(f"{directory}: no keystore there ({CA_FILE} missing; create one with `secure init`)")
+    for name in [ROUTER_IDENTITY] + identity_names(config.K):
+        pem, _ = identity_files(directory, name)
+        if not pem.is_file():
+            raise SecureConfigError(f"{directory}: no certificate of {name!r} ({pem.name}): the keystore was "
+                                    f"written for fewer segments than the config has; use `secure init --force`")
+    return write_policy(directory, config)
 
 
 def renew(directory: Path, names: list[str], days: int = DEFAULT_DAYS) -> list[Path]:
@@ -226,12 +252,16 @@ def main(argv: list[str], prog: str = "clarkeflow secure") -> int:
                          f"(default {','.join(DEFAULT_HOSTS)})")
     pi.add_argument("--days", type=int, default=DEFAULT_DAYS, help=f"validity of the certificates (default {DEFAULT_DAYS})")
     pi.add_argument("--force", action="store_true", help="overwrite an existing keystore")
+    pp = sub.add_parser("policy", help="rewrite router.json5 and permissions.md from this version's permission table "
+                                       "(keys and certificates stay)")
+    pp.add_argument("dir", metavar="DIR")
+    pp.add_argument("--config", default=str(default_config_path()), help="system configuration TOML (segments, robot)")
     pr = sub.add_parser("renew", help="re-issue certificates (new keys, same CA): rotation")
     pr.add_argument("dir", metavar="DIR")
     pr.add_argument("names", nargs="+", metavar="NAME", help="identities (or router) to re-issue")
     pr.add_argument("--days", type=int, default=DEFAULT_DAYS)
     args = p.parse_args(argv)
-    if not args.days > 0:
+    if getattr(args, "days", 1) <= 0:
         p.exit(2, f"{prog}: --days {args.days}: must be > 0\n")
     directory = Path(args.dir)
     try:
@@ -245,6 +275,10 @@ def main(argv: list[str], prog: str = "clarkeflow secure") -> int:
             written = init(directory, config, hosts, force=args.force, days=args.days)
             print(f"{prog}: wrote {len(written)} files to {directory} (router subjectAltName: {', '.join(hosts)}; "
                   f"{len(identity_names(config.K))} identities; see {directory / PERMISSIONS_FILE})", file=sys.stderr)
+        elif args.action == "policy":
+            written = rewrite_policy(directory, load_config(args.config))
+            print(f"{prog}: rewrote {', '.join(p.name for p in written)} in {directory}; restart its router",
+                  file=sys.stderr)
         else:
             written = renew(directory, args.names, args.days)
             print(f"{prog}: re-issued {', '.join(args.names)} in {directory}", file=sys.stderr)
