@@ -22,6 +22,9 @@ plan's author, and a newer plan from anybody else is rejected on ``@errors``.
 
 from __future__ import annotations
 
+import math
+import time
+
 import numpy as np
 
 from common.wire import messages as msg
@@ -178,6 +181,27 @@ class TrajectoryCore:
         return self.plan_msg
 
 
+class ResendGate:
+    """Lets the setpoints of a re-sent tick out again at most once per ``gap_s`` (s, monotonic).
+
+    In lockstep the sim re-sends an unanswered tick every ``[sim] resend_s``; a generator that was
+    frozen meanwhile (SIGSTOP, a long pause) finds those copies queued and would answer each with the
+    same setpoints, a burst of identical express messages that overflows its links' transmit queues
+    (Zenoh drops what waits there over 1 ms), so an observer loses samples. One answer per copy the
+    sim actually re-sent in time is enough: a controller that missed one gets it from the next."""
+
+    def __init__(self, gap_s: float) -> None:
+        self.gap_s = gap_s
+        self._last = (-1, -math.inf)
+
+    def allow(self, seq: int, now: float) -> bool:
+        last_seq, at = self._last
+        if seq == last_seq and now - at < self.gap_s:
+            return False
+        self._last = (seq, now)
+        return True
+
+
 def run(node: Node, config: Config) -> None:
     """Plans from the goals and, when tick k arrives, publishes the setpoints of tick k + 1 (and of
     tick k itself for the first tick it sees): a controller finds its setpoint already there."""
@@ -186,6 +210,7 @@ def run(node: Node, config: Config) -> None:
     plan_pub = node.publisher(keys.plan, msg.Plan, realtime=False, latched=True)
     setpoint_pubs = [node.publisher(keys.setpoint(k), msg.Setpoint) for k in range(core.K)]
     sent: dict[int, list[bytes]] = {}  # tick -> setpoint payloads published for it (the newest two)
+    resends = ResendGate(config.sim.resend_s / 2)
 
     def publish_setpoints(seq: int, t: float) -> None:
         new_plan = core.maybe_plan(t)
@@ -220,7 +245,9 @@ def run(node: Node, config: Config) -> None:
         newest = max(sent, default=-1)
         if tick.seq < newest - 1:
             return  # older than what we serve
-        if tick.seq + 1 <= newest:  # the sim re-sent the tick: the same setpoints again
+        if tick.seq + 1 <= newest:  # the sim re-sent the tick: the same setpoints again (once per copy in time)
+            if not resends.allow(tick.seq, time.monotonic()):
+                return
             for seq in (tick.seq, tick.seq + 1):
                 for pub, payload in zip(setpoint_pubs, sent.get(seq, ())):
                     pub.put_raw(payload)

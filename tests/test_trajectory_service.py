@@ -353,3 +353,12 @@ def test_a_stop_goal_set_brings_every_segment_to_rest():
         pos, vel, acc = traj.sample(t_stop + s.T_brake)
         assert not vel.any() and not acc.any()
         np.testing.assert_array_equal(pos, s.goal)
+
+
+def test_a_backlog_of_one_re_sent_tick_is_answered_once_per_gap():
+    from services.trajectory import ResendGate
+    gate = ResendGate(0.125)
+    assert gate.allow(184, 10.0)
+    assert not gate.allow(184, 10.0) and not gate.allow(184, 10.1)  # queued copies drained at once
+    assert gate.allow(184, 10.2)  # the sim's next re-send, a resend period later
+    assert gate.allow(185, 10.21) and gate.allow(184, 10.22)  # another tick is never held back
