@@ -18,10 +18,10 @@ from pathlib import Path
 from typing import Any, Iterable, Sequence
 
 from common.wire.permissions import default_identity
+from services.tools.host_cpu import USER_HZ
 
 ROOT = Path(__file__).resolve().parents[3]
 DEMO_CONFIG = ROOT / "deploy" / "demo.toml"
-CLK_TCK = os.sysconf("SC_CLK_TCK")
 STOP_GRACE_S = 8.0
 
 
@@ -102,7 +102,7 @@ def cpu_seconds(pid: int) -> float | None:
     except OSError:
         return None
     fields = raw[raw.rindex(")") + 2:].split()  # after "pid (comm) "; fields[0] is the state
-    return (int(fields[11]) + int(fields[12])) / CLK_TCK  # utime, stime (fields 14, 15 of stat)
+    return (int(fields[11]) + int(fields[12])) / USER_HZ  # utime, stime (fields 14, 15 of stat)
 
 
 def thread_cpu_seconds(pid: int) -> dict[str, float]:
@@ -121,7 +121,7 @@ def thread_cpu_seconds(pid: int) -> dict[str, float]:
         except OSError:
             continue  # the thread ended
         fields = raw[raw.rindex(")") + 2:].split()
-        secs = (int(fields[11]) + int(fields[12])) / CLK_TCK
+        secs = (int(fields[11]) + int(fields[12])) / USER_HZ
         group = "main" if tid == str(pid) else ("python" if comm.startswith("python") else "zenoh")
         out[group] += secs
     return out
