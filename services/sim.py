@@ -37,7 +37,10 @@ Faults (README, "Faults and recovery"):
 - **Evidence.** Status ``detail`` carries ``max_applied_step_m`` (largest change of any applied joint
   command between ticks), ``max_state_step_m`` (same for the actuator state), ``resumes``,
   ``stale_ignored`` (commands dropped as duplicate or older than the applied one) and
-  ``expired_ignored`` (commands dropped as outdated).
+  ``expired_ignored`` (commands dropped as outdated). In realtime, ``detail["steal"]``
+  (:class:`~common.runtime.steal.StealWindows`) says how many missed ticks had hypervisor steal
+  around them, against the share of all ticks that had: a miss the host caused is told from one
+  the chain caused.
 - **A restarted sim does not resume.** The sim *is* the robot: the actuator state died with the
   process, and starting again from the configured start pose at tick 0 would teleport the robot
   and run the clock backwards under every service's seq checks. A sim started by the launcher as
@@ -59,6 +62,7 @@ from common.actuator import PT1, UniformNoise
 from common.runtime.latency import LatencyHistogram
 from common.runtime.node import Node, alive_services
 from common.runtime.scheduling import Scheduling
+from common.runtime.steal import StealClock, StealWindows
 from common.wire.config import Config
 from common.runtime.cli import RESTART_ENV, load, service_parser
 
@@ -174,6 +178,7 @@ class Sim:
         self.latencies = LatencyHistogram()  # constant memory over hours (not every sample)
         self._published_at = 0.0
         self.missed_at: list[list[int]] = []  # [tick, segment] of the first missed deadlines
+        self.steal = StealWindows(MISSED_AT_KEPT)  # realtime: the host's steal around each tick
         self._late: list[tuple[msg.Joints, str, float]] = []  # realtime: arrived after their tick's deadline
         self.deadline = math.inf  # realtime: perf_counter() by which this tick's commands count
         self._detail_due = self._latency_due = False
@@ -295,6 +300,8 @@ class Sim:
         d["resuming"] = [k for k, lim in enumerate(self.limiters) if lim.active]
         if self.missed_at:
             d["missed_at"] = self.missed_at
+        if self.steal.windows:
+            d["steal"] = self.steal.figures()
 
     def _publish_holding(self) -> None:
         self.node.detail["holding"] = [k for k in range(self.K) if self.hold_reported[k]]
@@ -372,6 +379,7 @@ class Sim:
             return
         node = self.node
         start = time.perf_counter() - self.tick * self.dt  # the clock of tick k is start + k dt
+        steal_clock = StealClock()
         while node.running and not self.done():
             self.deadline = start + (self.tick + 1) * self.dt
             late, self._late = self._late, []
@@ -392,13 +400,16 @@ class Sim:
             self.account_misses()
             self.step()
             self.publish_tick()
+            self.steal.boundary(self.tick, steal_clock.seconds())  # after the tick is out: off its path
         self.deadline = math.inf
+        steal_clock.close()
 
     def account_misses(self) -> None:
         """At the deadline of tick k: segments without a command for k hold their last command."""
         for k, seq in enumerate(self.plant.command_seq):
             if seq != self.tick:
                 self.node.missed += 1
+                self.steal.mark(self.tick)
                 if len(self.missed_at) < MISSED_AT_KEPT:
                     self.missed_at.append([self.tick, k])
                 stale_s = (self.tick - seq) * self.dt

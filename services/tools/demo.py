@@ -175,7 +175,10 @@ def run_demo(config_path: str, out: Path, lockstep: bool, seed: int | None, move
             wall = time.monotonic() - t_start
             summary = summarize(rec, config, mode=mode, seed=seed,
                                 moves=moves, wall_time_s=wall, processes=processes, missed=missed)
-            summary["missed_at"] = (sim_status.detail or {}).get("missed_at", []) if sim_status else []
+            sim_detail = (sim_status.detail or {}) if sim_status else {}
+            summary["missed_at"] = sim_detail.get("missed_at", [])
+            if "steal" in sim_detail:
+                summary["steal_by_tick"] = sim_detail["steal"]
     finally:
         sup.stop_all()
         router.terminate()
@@ -220,6 +223,11 @@ def print_summary(summary: dict, out: Path) -> None:
         load, steal = mach["load_avg_1min"], mach["steal_percent"]
         print(f"  machine: {mach['cpus']} CPUs, load {load[0]} -> {load[1]}, "
               f"host steal {'unknown' if steal is None else f'{steal} %'} of its CPU time")
+        by_tick = summary.get("steal_by_tick")
+        if summary["missed_deadlines"] and by_tick and by_tick["missed_ticks"]:
+            print(f"  {by_tick['missed_ticks_with_steal']} of the {by_tick['missed_ticks']} ticks with a missed deadline "
+                  f"had host steal around them (ticks k-1..k+1), against "
+                  f"{100.0 * by_tick['ticks_with_steal'] / max(1, by_tick['ticks']):.1f} % of all ticks")
         if summary["missed_deadlines"] and (steal or 0.0) >= STEAL_NOTE_PERCENT:
             print(f"  the hypervisor took {steal} % of this machine's CPU time during the run: "
                   f"with that much taken, missed deadlines say more about the host than about the chain (README, Benchmarks)")

@@ -1,7 +1,7 @@
 """What the machine gave a run: load average and the CPU time a hypervisor took (``steal``).
 
 On a virtual machine the host may run other work on this machine's CPUs. Linux counts that time,
-per CPU, as ``steal`` in ``/proc/stat`` (the 8th value of a ``cpuN`` line, in ``USER_HZ`` ticks).
+per CPU, as ``steal`` in ``/proc/stat`` (read by :mod:`common.runtime.steal`).
 While the host takes a share of every core, a real-time chain misses deadlines whatever its code
 does: on the 2-core development VM, 28 realtime demos in a row with at most 20 ms of steal each
 missed nothing, and the same demo with 11-13 s of steal in its 22 s missed 1,200-1,500 segment-ticks
@@ -13,23 +13,12 @@ from __future__ import annotations
 
 import os
 import time
-from pathlib import Path
 
-USER_HZ = os.sysconf("SC_CLK_TCK") if hasattr(os, "sysconf") else 100
+from common.runtime.steal import steal_seconds
+
 STEAL_NOTE_PERCENT = 2.0
 """Host steal (% of a run's CPU time) from which missed deadlines point at the hypervisor: the demo
 says so, the benchmark's targets note it, the realtime tests count such a run as an expected failure."""
-
-
-def steal_seconds(stat: Path = Path("/proc/stat")) -> float | None:
-    """CPU seconds taken by the hypervisor since boot, summed over the CPUs; None where unknown."""
-    try:
-        lines = stat.read_text().splitlines()
-    except OSError:
-        return None
-    ticks = [int(line.split()[8]) for line in lines
-             if line.startswith("cpu") and line[3:4].isdigit() and len(line.split()) > 8]
-    return sum(ticks) / USER_HZ if ticks else None
 
 
 def load_average_1min() -> float | None:

@@ -13,6 +13,7 @@ from __future__ import annotations
 import json
 import os
 import time
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -20,7 +21,7 @@ import pytest
 from common.wire.messages import ClockMode
 from services.tools.host_cpu import HostMeter
 from tests.integration.harness import machine_busy, wait_until
-from tests.integration.system import K, stop_and_check_all
+from tests.integration.system import CONFIG, K, stop_and_check_all
 
 pytestmark = [pytest.mark.integration, pytest.mark.slow]
 TICKS = 3000  # 30 s at dt = 10 ms
@@ -65,12 +66,19 @@ def test_realtime_30s_at_100hz_with_4_segments(services, recorder, endpoint, cap
         "plans": len(recorder.get("plan")),
         "load_average_1min (before, after)": (round(load_before, 2), round(os.getloadavg()[0], 2)),
         "host steal %": host.figures()["steal_percent"],
+        "steal by tick (sim)": {k: v for k, v in sim.detail.get("steal", {}).items() if k != "missed_steal_ms"},
     }
     with capsys.disabled():
         print("\nrealtime 100 Hz x 4 segments:", json.dumps(report, indent=1))
     assert sim.detail["ticks"] >= TICKS and sim.detail["mode"] == ClockMode.REALTIME
     assert wall >= 0.95 * TICKS * 0.01, "the sim ticked faster than wall time"
     assert lat["n"] + sim.missed >= TICKS, "every tick is either measured or counted missed"
+    if Path("/proc/stat").exists():  # the steal around each tick: every tick on deadlines judged but a few at the ends
+        steal = sim.detail["steal"]
+        on_deadlines = sim.detail["ticks"] - CONFIG.sim.warmup_ticks
+        assert on_deadlines - 4 <= steal["ticks"] <= on_deadlines and steal["ticks_with_steal"] <= steal["ticks"]
+        assert steal["missed_ticks"] <= sim.missed <= K * (steal["missed_ticks"] + 4)
+        assert steal["missed_ticks_with_steal"] <= steal["missed_ticks"]
     assert lat["p50"] < 10.0, "the median loop latency must fit in one tick"
     if sim.missed > MISSED_FRACTION * K * TICKS:
         busy = machine_busy(load_before, report["host steal %"])

@@ -18,7 +18,7 @@ from pathlib import Path
 from typing import Any, Iterable, Sequence
 
 from common.wire.permissions import default_identity
-from services.tools.host_cpu import USER_HZ
+from common.runtime.steal import USER_HZ
 
 ROOT = Path(__file__).resolve().parents[3]
 DEMO_CONFIG = ROOT / "deploy" / "demo.toml"
