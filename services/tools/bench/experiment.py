@@ -19,6 +19,10 @@ services then run unchanged otherwise. Patches:
   Node; ``BARE_STEPS`` puts parts of the real path back (used by :mod:`services.tools.bench.forwarder`).
 - ``pin``: each process on one CPU (segment k's encoder and controller on k mod CPUs).
 - ``gc-log``: every garbage collection of 0.5 ms or more logged to the service's stderr.
+- ``traj-below``: the trajectory generator one real-time priority below the chain (adopted: role
+  ``preview`` of :mod:`common.runtime.scheduling`; with it applied too, a no-op now).
+- ``msgspec``: the per-tick types decoded by typed msgspec Structs and every map encoded by msgspec
+  (needs ``pip install msgspec``, not a clarkeflow dependency; not adopted).
 - ``rx1``: Zenoh's receive runtime with one worker thread instead of two (``ZENOH_RUNTIME``);
   ``rt1``: every Zenoh runtime (app, acc, tx, rx, net) with one worker thread.
 
@@ -172,6 +176,83 @@ def _gc_log() -> None:
     gc.callbacks.append(watch)
 
 
+def _trajectory_below() -> None:
+    """The trajectory generator one real-time priority below the rest of the chain (its setpoints
+    are a tick ahead, so it can yield to the tick's critical path: sim -> encoders -> controllers)."""
+    from common.runtime import node as bus
+    from common.runtime.scheduling import Scheduling
+    original = bus.Node.__init__
+
+    @functools.wraps(original)
+    def init(self, service, *args, **kwargs):
+        s = kwargs.get("scheduling")
+        if service == "trajectory" and s is not None and s.realtime_only:
+            kwargs["scheduling"] = Scheduling.chain(s.policy, max(1, s.priority - 1), s.cpus, s.mlockall)
+        original(self, service, *args, **kwargs)
+
+    bus.Node.__init__ = init
+
+
+def _msgspec() -> None:
+    """Decode the chain's per-tick types (Tick, Clarke, Setpoint, Joints) with typed msgspec Structs
+    (one C call checks the header, the types and the bounds; anything else, or any failure, takes
+    the checked path) and encode every map with msgspec's msgpack encoder."""
+    from typing import Annotated, Literal
+
+    try:
+        import msgspec
+    except ImportError:
+        raise SystemExit("the msgspec patch needs `pip install msgspec` (not a clarkeflow dependency)") from None
+
+    from common.wire import messages as msg
+
+    Mag = Annotated[float, msgspec.Meta(ge=-msg.MAX_MAGNITUDE, le=msg.MAX_MAGNITUDE)]
+    header = {"v": Literal[1], "seq": Annotated[int, msgspec.Meta(ge=0, le=msg.MAX_SEQ)],
+              "t": Annotated[float, msgspec.Meta(ge=-msg.MAX_TIME_S, le=msg.MAX_TIME_S)]}
+
+    def struct(name: str, fields: dict, defaults: dict) -> type:
+        """A Struct of the header, ``fields`` and ``stamp_ns``; ``defaults`` make fields optional."""
+        ann = {**header, **fields, "stamp_ns": int}
+        return msgspec.defstruct(name, [(k, t) for k, t in ann.items() if k not in defaults]
+                                 + [(k, ann[k], v) for k, v in defaults.items()])
+
+    vec2 = tuple[Mag, Mag]
+    structs = {
+        msg.Tick: struct("Tick", {"dt": Annotated[float, msgspec.Meta(gt=0.0, le=msg.MAX_MAGNITUDE)], "lockstep": bool},
+                         {"lockstep": False, "stamp_ns": 0}),
+        msg.Clarke: struct("Clarke", {"rho": vec2, "stop": bool}, {"stop": False, "stamp_ns": 0}),
+        msg.Setpoint: struct("Setpoint", {"rho": vec2, "rho_dot": vec2, "rho_ddot": vec2, "source": msg.SetpointSource},
+                             {"stamp_ns": 0}),
+        msg.Joints: struct("Joints", {"q": Annotated[tuple[Mag, ...], msgspec.Meta(min_length=3, max_length=msg.MAX_JOINTS)],
+                                      "layout": object, "q_dot": object}, {"layout": None, "q_dot": None, "stamp_ns": 0}),
+    }
+    decoders = {cls: msgspec.msgpack.Decoder(st) for cls, st in structs.items()}
+    checked = msg.decode
+    names = {cls: [n for n in st.__struct_fields__ if n != "v"] for cls, st in structs.items()}
+
+    def decode(cls, payload):
+        decoder = decoders.get(cls)
+        if decoder is None or len(payload) > msg.MAX_PAYLOAD_BYTES:
+            return checked(cls, payload)
+        try:
+            s = decoder.decode(payload)
+        except (msgspec.ValidationError, msgspec.DecodeError):
+            return checked(cls, payload)
+        if cls is msg.Joints and (s.layout is not None or s.q_dot is not None):
+            return checked(cls, payload)
+        return cls(**{n: getattr(s, n) for n in names[cls]})
+
+    packb = msgspec.msgpack.Encoder().encode
+
+    def encode(message, extra=None):
+        wire = message.to_wire()
+        if extra:
+            wire.update((name, value) for name, value in extra.items() if name not in wire)
+        return packb(wire)
+
+    msg.decode, msg.encode = decode, encode
+
+
 def _zenoh_runtime(spec: str):
     """Set ``ZENOH_RUNTIME`` (read by Zenoh when its runtimes start, at the first session) unless set."""
     return lambda: os.environ.setdefault("ZENOH_RUNTIME", spec)
@@ -190,6 +271,8 @@ PATCHES = {
     "no-health": lambda: _patch_node(watch_peers=False),
     "status-1hz": lambda: _patch_node(status_hz=1.0),
     "no-owners": _no_owners,
+    "msgspec": _msgspec,
+    "traj-below": _trajectory_below,
 }
 
 
