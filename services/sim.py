@@ -380,29 +380,31 @@ class Sim:
         node = self.node
         start = time.perf_counter() - self.tick * self.dt  # the clock of tick k is start + k dt
         steal_clock = StealClock()
-        while node.running and not self.done():
-            self.deadline = start + (self.tick + 1) * self.dt
-            late, self._late = self._late, []
-            for joints, key, at in late:  # arrived after the previous deadline: newest for this tick
-                self.take_command(joints, key, at)
-            while node.running:
-                remaining = self.deadline - time.perf_counter()
-                if remaining <= 0:
-                    break
-                if self.commands_complete():
-                    self.housekeeping()
-                    time.sleep(max(0.0, self.deadline - time.perf_counter()))
-                    break
-                node.spin(remaining, precise=True)
-            if not node.running:
-                break  # stopped mid-tick: the tick is not over, so nothing in it was missed
-            node.poll()  # queued while the loop was busy
-            self.account_misses()
-            self.step()
-            self.publish_tick()
-            self.steal.boundary(self.tick, steal_clock.seconds())  # after the tick is out: off its path
+        try:
+            while node.running and not self.done():
+                self.deadline = start + (self.tick + 1) * self.dt
+                late, self._late = self._late, []
+                for joints, key, at in late:  # arrived after the previous deadline: newest for this tick
+                    self.take_command(joints, key, at)
+                while node.running:
+                    remaining = self.deadline - time.perf_counter()
+                    if remaining <= 0:
+                        break
+                    if self.commands_complete():
+                        self.housekeeping()
+                        time.sleep(max(0.0, self.deadline - time.perf_counter()))
+                        break
+                    node.spin(remaining, precise=True)
+                if not node.running:
+                    break  # stopped mid-tick: the tick is not over, so nothing in it was missed
+                node.poll()  # queued while the loop was busy
+                self.account_misses()
+                self.step()
+                self.publish_tick()
+                self.steal.boundary(self.tick, steal_clock.seconds())  # after the tick is out: off its path
+        finally:
+            steal_clock.close()
         self.deadline = math.inf
-        steal_clock.close()
 
     def account_misses(self) -> None:
         """At the deadline of tick k: segments without a command for k hold their last command."""

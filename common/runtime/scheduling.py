@@ -9,8 +9,8 @@ policy when it learns the clock's mode (the sim at start, the others at the firs
 thread of the process (Zenoh's included). The trajectory generator (role ``preview``) runs one
 priority below the rest of the chain: it publishes the setpoints of tick k+1 on tick k, so its work
 can wait until the tick's critical path (sim -> encoders -> controllers -> sim) is done, instead of
-taking one of the two cores from it (README, Benchmarks, 2026-12-21). Observers (logger, planner, the demo's recorder) run at
-``nice`` ``[realtime] observer_nice`` from the start, in both modes. Where the OS refuses (no
+taking one of the two cores from it (README, Benchmarks, 2026-12-21). Observers (logger, planner,
+the demo's recorder) run at ``nice`` ``[realtime] observer_nice`` from the start, in both modes. Where the OS refuses (no
 root, no ``CAP_SYS_NICE``, a container without real-time budget) the process keeps the default
 policy with one clear warning; nothing else changes. Linux only; elsewhere a warning.
 """
