@@ -81,6 +81,10 @@ def contract_problems(report: dict) -> list[str]:
             bad += [f"{where}.latency_ms.{p}" for p in percentiles(r.get("latency_ms"), ("p50", "p99", "max"))]
             if not number(r.get("latency_over_rtt")):
                 bad.append(f"{where}.latency_over_rtt = {r.get('latency_over_rtt')!r}")
+            steal = r.get("steal_by_tick")
+            if Path("/proc/stat").exists() and not (isinstance(steal, dict) and steal.get("ticks", 0) > 0
+                                                    and 0 <= steal["missed_ticks_with_steal"] <= steal["missed_ticks"]):
+                bad.append(f"{where}.steal_by_tick = {steal!r}")
             cpu = r.get("cpu_percent")
             if not isinstance(cpu, dict) or not {"sim", "controller/0", "encoder/0", "trajectory"} <= set(cpu) \
                     or not all(number(v) for v in cpu.values()):

@@ -41,6 +41,8 @@ class ChainRun:
     idle_cpu_percent: dict[str, float] = field(default_factory=dict)
     pub_wall_ns: list[int] = field(default_factory=list)
     exit_codes: dict[str, int | None] = field(default_factory=dict)
+    steal: dict | None = None
+    """Realtime: the sim's steal around each tick (:class:`common.runtime.steal.StealWindows`)."""
 
     def warmup(self, fraction: float = 0.1, minimum: int = 5) -> int:
         return min(max(minimum, int(len(self.pub_ns) * fraction)), max(0, len(self.pub_ns) - 2))
@@ -175,4 +177,4 @@ def run_chain(config_path: Path, log_dir: Path, *, lockstep: bool, max_ticks: in
                     missed=data["missed"], pub_ns=data["pub_ns"], commands=[tuple(c) for c in data["commands"]],
                     end_ns=data["end_ns"], pub_wall_ns=data.get("pub_wall_ns", []), cpu_percent=percent, cpu_seconds=dict(cpu.seconds), cpu_wall_s=cpu.wall_s,
                     thread_seconds=cpu.thread_seconds, idle_cpu_percent=idle,
-                    exit_codes=codes)
+                    exit_codes=codes, steal=data.get("steal"))

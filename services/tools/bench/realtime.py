@@ -12,6 +12,8 @@ a probe in its own process (:mod:`services.tools.bench.sim_probe`). Figures per 
   (two hops and two services' work) and controller -> sim (one hop);
 - ``missed``: the sim's own missed-deadline count (segment-ticks whose command had not arrived by
   the next tick; the sim held the last command), ``missed_ticks`` the ticks with any such segment;
+  ``steal_by_tick`` the sim's count of them with host steal around them, against all ticks
+  (:class:`common.runtime.steal.StealWindows`; None where the steal is unknown);
 - ``cpu_percent``: per process from /proc/<pid>/stat over the ticking window (100 = one core);
 - ``latency_over_rtt``: p50 tick latency over the raw peer-to-peer p50 round trip of the same run
   (``transport``), ``latency_over_rtt_p99`` the same for p99.
@@ -72,6 +74,8 @@ def run(quick: bool = False, rtt_us: dict | None = None, log_dir: Path | None = 
                 "cpu_percent": run_.cpu_percent,
                 "cpu_ms_per_tick": run_.cpu_by_role_ms_per_tick(),
                 "nonzero_exits": {k: v for k, v in run_.exit_codes.items() if v not in (0, None)},
+                "steal_by_tick": None if run_.steal is None else {k: v for k, v in run_.steal.items()
+                                                                   if k != "missed_steal_ms"},
             }
             if rtt_us and rtt_us.get("p50") and lat["p50"] is not None:
                 row["latency_over_rtt"] = round(lat["p50"] * 1e3 / rtt_us["p50"], 1)

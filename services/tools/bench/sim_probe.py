@@ -66,6 +66,7 @@ class ProbedSim(sim_service.Sim):
             "missed": self.node.missed, "end_ns": end, "pub_ns": self.probe_pub_ns,
             "pub_wall_ns": self.probe_pub_wall_ns,
             "commands": self.probe_cmd,
+            "steal": self.steal.figures() if self.steal.windows else None,
         }
         tmp = Path(f"{self.probe_out}.tmp")
         tmp.write_text(json.dumps(result))
