@@ -279,6 +279,6 @@ def main(argv: list[str], prog: str = "clarkeflow trajectory") -> int:
     p = service_parser(prog, __doc__.splitlines()[0])
     args, config, settings = load(p, argv)
     with Node("trajectory", settings, watch_peers=("sim", "planner", "controller/*"),
-              scheduling=Scheduling.from_config(config, "preview")) as node:
+              scheduling=Scheduling.from_config(config, "chain")) as node:
         run(node, config)
     return 0

@@ -17,23 +17,20 @@ def with_realtime(**values) -> object:
     return dataclasses.replace(CONFIG, realtime=dataclasses.replace(CONFIG.realtime, **values))
 
 
-def test_the_chain_runs_at_the_priority_and_the_trajectory_one_below():
+def test_the_chain_runs_real_time_once_the_clock_is_known_to_be_realtime():
     r = CONFIG.realtime
-    chain, preview = Scheduling.from_config(CONFIG, "chain"), Scheduling.from_config(CONFIG, "preview")
-    assert (chain.policy, chain.priority) == (r.policy, r.priority)
-    assert (preview.policy, preview.priority) == (r.policy, r.priority - 1)
-    assert chain.realtime_only and preview.realtime_only  # both wait for a realtime clock
-    assert (preview.cpus, preview.mlockall) == (chain.cpus, chain.mlockall)
+    chain = Scheduling.from_config(CONFIG, "chain")
+    assert (chain.policy, chain.priority, chain.cpus, chain.mlockall) == (r.policy, r.priority, tuple(r.cpus), r.mlockall)
+    assert chain.realtime_only  # applied at the first realtime Tick, never in lockstep
 
 
-def test_priority_one_has_nothing_below_it_and_other_has_no_priority():
-    assert Scheduling.from_config(with_realtime(priority=1), "preview").priority == 1
-    other = Scheduling.from_config(with_realtime(policy="other"), "preview")
+def test_policy_other_has_no_priority_and_is_applied_at_once():
+    other = Scheduling.from_config(with_realtime(policy="other"), "chain")
     assert (other.policy, other.priority, other.realtime_only) == ("other", 0, False)
 
 
 def test_observers_are_niced_and_unknown_roles_are_refused():
     observer = Scheduling.from_config(CONFIG, "observer")
     assert (observer.policy, observer.nice) == ("other", CONFIG.realtime.observer_nice)
-    with pytest.raises(ValueError, match="preview"):
+    with pytest.raises(ValueError, match="observer"):
         Scheduling.from_config(CONFIG, "router")

@@ -6,11 +6,8 @@ real-time policy (``SCHED_FIFO`` at ``[realtime] priority`` by default), optiona
 lockstep chain never sleeps, and at a real-time priority it would take the CPU from everything
 else (observers, the router) for as long as the run lasts. A chain service therefore applies its
 policy when it learns the clock's mode (the sim at start, the others at the first Tick), to every
-thread of the process (Zenoh's included). The trajectory generator (role ``preview``) runs one
-priority below the rest of the chain: it publishes the setpoints of tick k+1 on tick k, so its work
-can wait until the tick's critical path (sim -> encoders -> controllers -> sim) is done, instead of
-taking one of the two cores from it (README, Benchmarks, 2026-12-21). Observers (logger, planner,
-the demo's recorder) run at ``nice`` ``[realtime] observer_nice`` from the start, in both modes. Where the OS refuses (no
+thread of the process (Zenoh's included). Observers (logger, planner, the demo's recorder) run at
+``nice`` ``[realtime] observer_nice`` from the start, in both modes. Where the OS refuses (no
 root, no ``CAP_SYS_NICE``, a container without real-time budget) the process keeps the default
 policy with one clear warning; nothing else changes. Linux only; elsewhere a warning.
 """
@@ -57,16 +54,13 @@ class Scheduling:
 
     @classmethod
     def from_config(cls, config: Config, role: str) -> "Scheduling":
-        """The ``[realtime]`` scheduling of a ``"chain"``, ``"preview"`` (a chain service one tick
-        ahead of the others: one priority below them) or ``"observer"`` process."""
+        """The ``[realtime]`` scheduling of a ``"chain"`` or ``"observer"`` process."""
         r = config.realtime
         if role == "chain":
             return cls.chain(r.policy, r.priority, tuple(r.cpus), r.mlockall)
-        if role == "preview":
-            return cls.chain(r.policy, max(1, r.priority - 1), tuple(r.cpus), r.mlockall)
         if role == "observer":
             return cls.observer(r.observer_nice)
-        raise ValueError(f"role: {role!r}, expected 'chain', 'preview' or 'observer'")
+        raise ValueError(f"role: {role!r}, expected 'chain' or 'observer'")
 
 
 @dataclass(frozen=True)

@@ -126,8 +126,7 @@ class RealtimeConfig:
 
     policy: str = key("fifo", "CPU scheduling of the control chain: fifo, rr (real-time, needs root/CAP_SYS_NICE) "
                               "or other", Bound(lambda m: m in ("fifo", "rr", "other"), "one of ['fifo', 'rr', 'other']"))
-    priority: int = key(50, "real-time priority of the control chain (fifo/rr), 1-99; the trajectory generator "
-                            "runs one below (its setpoints are a tick ahead)",
+    priority: int = key(50, "real-time priority of the control chain (fifo/rr), 1-99",
                         Bound(lambda p: 1 <= p <= 99, "in 1..99"))
     cpus: tuple[int, ...] = key((), "CPUs the control chain is pinned to ([] = any)", NON_NEGATIVE)
     mlockall: bool = key(False, "lock the control chain's memory (no page faults mid-tick)")

@@ -73,10 +73,6 @@ def test_realtime_30s_at_100hz_with_4_segments(services, recorder, endpoint, cap
     assert sim.detail["ticks"] >= TICKS and sim.detail["mode"] == ClockMode.REALTIME
     assert wall >= 0.95 * TICKS * 0.01, "the sim ticked faster than wall time"
     assert lat["n"] + sim.missed >= TICKS, "every tick is either measured or counted missed"
-    applied = {name: (recorder.latest_status(name).detail or {}).get("scheduling", {}) for name in ("sim", "trajectory")}
-    if applied["sim"].get("policy") != "other":  # real-time where permitted: the trajectory one priority below
-        assert applied["trajectory"]["policy"] == applied["sim"]["policy"]
-        assert applied["trajectory"]["priority"] == applied["sim"]["priority"] - 1, applied
     if Path("/proc/stat").exists():  # the steal around each tick: every tick on deadlines judged but a few at the ends
         steal = sim.detail["steal"]
         on_deadlines = sim.detail["ticks"] - CONFIG.sim.warmup_ticks

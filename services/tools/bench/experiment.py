@@ -19,8 +19,8 @@ services then run unchanged otherwise. Patches:
   Node; ``BARE_STEPS`` puts parts of the real path back (used by :mod:`services.tools.bench.forwarder`).
 - ``pin``: each process on one CPU (segment k's encoder and controller on k mod CPUs).
 - ``gc-log``: every garbage collection of 0.5 ms or more logged to the service's stderr.
-- ``traj-level``: the trajectory generator back at the chain's real-time priority (it now runs one
-  below: the A/B of that change).
+- ``traj-below``: the trajectory generator one real-time priority below the rest of the chain (not
+  adopted: no effect shown yet).
 - ``msgspec``: the per-tick types decoded by typed msgspec Structs and every map encoded by msgspec
   (needs ``pip install msgspec``, not a clarkeflow dependency; not adopted).
 - ``rx1``: Zenoh's receive runtime with one worker thread instead of two (``ZENOH_RUNTIME``);
@@ -176,9 +176,10 @@ def _gc_log() -> None:
     gc.callbacks.append(watch)
 
 
-def _trajectory_level() -> None:
-    """The trajectory generator at the chain's real-time priority, as before 2026-12-21 (now it runs
-    one below, role ``preview`` of :mod:`common.runtime.scheduling`): the A/B of that change."""
+def _trajectory_below() -> None:
+    """The trajectory generator one real-time priority below the rest of the chain: its setpoints
+    are a tick ahead, so it could yield the cores to the tick's critical path (sim -> encoders ->
+    controllers -> sim)."""
     from common.runtime import node as bus
     from common.runtime.scheduling import Scheduling
     original = bus.Node.__init__
@@ -187,7 +188,7 @@ def _trajectory_level() -> None:
     def init(self, service, *args, **kwargs):
         s = kwargs.get("scheduling")
         if service == "trajectory" and s is not None and s.realtime_only:
-            kwargs["scheduling"] = Scheduling.chain(s.policy, min(99, s.priority + 1), s.cpus, s.mlockall)
+            kwargs["scheduling"] = Scheduling.chain(s.policy, max(1, s.priority - 1), s.cpus, s.mlockall)
         original(self, service, *args, **kwargs)
 
     bus.Node.__init__ = init
@@ -272,7 +273,7 @@ PATCHES = {
     "status-1hz": lambda: _patch_node(status_hz=1.0),
     "no-owners": _no_owners,
     "msgspec": _msgspec,
-    "traj-level": _trajectory_level,
+    "traj-below": _trajectory_below,
 }
 
 
