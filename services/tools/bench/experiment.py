@@ -1,12 +1,16 @@
 """A/B experiments on the chain: run services with a patch applied in their own process.
 
     python -m services.tools.bench.experiment ab [--segments 4] [--ticks 3000] [--variants base,no-health,...] [--realtime]
+                                                 [--instructions]
     python -m services.tools.bench.experiment run <clarkeflow arguments>     (what the chain starts)
 
 Developer tool, not part of ``clarkeflow bench``: it measures what a suggested change to code
 owned elsewhere would buy *before* anyone edits that code. A patch is applied at process start
 (``BENCH_PATCHES=a,b`` in the environment, read here and by :mod:`services.tools.bench.sim_probe`); the
-services then run unchanged otherwise. Patches:
+services then run unchanged otherwise. ``--instructions`` counts each role's user-space instructions
+per tick (:mod:`services.tools.bench.instructions`): a figure this VM's load does not move, unlike
+CPU time. Variants ``minimal`` and ``minimal-same`` run the lockstep baselines of
+:mod:`services.tools.bench.minimal_chain` in the same series. Patches:
 
 - ``no-health``: ``Node(watch_peers=False)``: no :class:`common.runtime.health.PeerHealth` watcher (no
   subscription to every other node's ``@status``).
@@ -23,6 +27,7 @@ services then run unchanged otherwise. Patches:
   adopted: no effect shown yet).
 - ``msgspec``: the per-tick types decoded by typed msgspec Structs and every map encoded by msgspec
   (needs ``pip install msgspec``, not a clarkeflow dependency; not adopted).
+- ``profile``: cProfile of each service's loop into ``$BENCH_PROFILE_DIR/<service>.prof``.
 - ``rx1``: Zenoh's receive runtime with one worker thread instead of two (``ZENOH_RUNTIME``);
   ``rt1``: every Zenoh runtime (app, acc, tx, rx, net) with one worker thread.
 
@@ -176,6 +181,32 @@ def _gc_log() -> None:
     gc.callbacks.append(watch)
 
 
+def _profile() -> None:
+    """cProfile each service's loop, from :meth:`Node.ready` to :meth:`Node.close`, into
+    ``$BENCH_PROFILE_DIR/<service>.prof`` (call counts per tick are exact; times carry the
+    profiler's overhead)."""
+    import cProfile
+    from common.runtime import node as bus
+    ready, close = bus.Node.ready, bus.Node.close
+    out = Path(os.environ.get("BENCH_PROFILE_DIR", tempfile.gettempdir()))
+
+    def start(self) -> None:
+        ready(self)
+        if getattr(self, "_bench_profile", None) is None:
+            self._bench_profile = cProfile.Profile()
+            self._bench_profile.enable()
+
+    def stop(self) -> None:
+        prof = getattr(self, "_bench_profile", None)
+        if prof is not None:
+            prof.disable()
+            self._bench_profile = None
+            prof.dump_stats(out / f"{self.name.replace('/', '-')}.prof")
+        close(self)
+
+    bus.Node.ready, bus.Node.close = start, stop
+
+
 def _trajectory_below() -> None:
     """The trajectory generator one real-time priority below the rest of the chain: its setpoints
     are a tick ahead, so it could yield the cores to the tick's critical path (sim -> encoders ->
@@ -274,7 +305,12 @@ PATCHES = {
     "no-owners": _no_owners,
     "msgspec": _msgspec,
     "traj-below": _trajectory_below,
+    "profile": _profile,
 }
+
+
+MINIMAL = ("minimal", "minimal-same")
+"""Variants that run :mod:`services.tools.bench.minimal_chain` instead of the chain (baselines)."""
 
 
 def apply_from_env() -> list[str]:
@@ -284,22 +320,46 @@ def apply_from_env() -> list[str]:
     return names
 
 
-def ab(segments: int, n: int, ticks: int, variants: list[str], out: Path, realtime: bool = False) -> list[dict]:
+def ab(segments: int, n: int, ticks: int, variants: list[str], out: Path, realtime: bool = False,
+       instructions: bool = False) -> list[dict]:
     """Run the chain (lockstep, or realtime at the config's 100 Hz) once per variant (``a+b``
-    combines patches); figures per variant."""
+    combines patches; ``minimal`` and ``minimal-same``: :mod:`services.tools.bench.minimal_chain`
+    and its variant with the chain's messages, lockstep); figures per variant. ``instructions``: also
+    each role's user-space instructions per tick (``minstr_per_tick``, millions; lockstep only:
+    the counting slows the run, so its ticks/s and CPU figures are not comparable)."""
+    from services.tools.bench import minimal_chain
     from services.tools.bench.chain import run_chain
+    from services.tools.bench.instructions import InstructionCounter, per_tick_by_role
     from services.tools.bench.system import config_copy, loadavg, summary
     from common.wire.messages import ClockMode
     cfg = config_copy(out, f"ab-{segments}x{n}", robot={"segments": segments, "n": n})
     rows = []
     for i, variant in enumerate(variants):
+        if variant in MINIMAL:
+            r = minimal_chain.run(segments, ticks, same_messages=variant == "minimal-same", instructions=instructions)
+            row = {"variant": variant, "segments": segments, "n": n, "mode": ClockMode.LOCKSTEP,
+                   "cpu_ms_per_tick": r["cpu_ms_per_tick"], "loadavg": loadavg(), "ticks_per_s": r["ticks_per_s"]}
+            if instructions:
+                row["minstr_per_tick"] = r["minstr_per_tick"]
+            rows.append(row)
+            print(json.dumps(row), flush=True)
+            continue
         patches = ",".join(variant.split("+"))
-        r = run_chain(cfg, out / f"{i}-{variant}", lockstep=not realtime, max_ticks=ticks, run_timeout_s=ticks * 0.3 + 120,
-                      idle_s=2.0, env={ENV: patches}, service_module="services.tools.bench.experiment")
+        counter: list[InstructionCounter] = []
+
+        def count(pids: dict[str, int]) -> None:
+            counter.append(InstructionCounter({k: v for k, v in pids.items() if k != "router"}))
+            counter[0].start()
+
+        r = run_chain(cfg, out / f"{i}-{variant}", lockstep=not realtime, max_ticks=ticks,
+                      run_timeout_s=ticks * (3.0 if instructions else 0.3) + 120, idle_s=2.0, env={ENV: patches},
+                      service_module="services.tools.bench.experiment", on_start=count if instructions else None)
         skip = r.warmup()
         row = {"variant": variant, "segments": segments, "n": n, "mode": ClockMode.REALTIME if realtime else ClockMode.LOCKSTEP,
                "cpu_ms_per_tick": r.cpu_ms_per_tick()["total"],
                "idle_cpu_percent_total": r.idle_cpu_percent.get("total"), "loadavg": loadavg()}
+        if counter:
+            row["minstr_per_tick"] = per_tick_by_role(counter[0].stop(), r.ticks)
         if realtime:
             lat = summary([x / 1e3 for x in r.tick_latency_us(1)[0]], 3)
             row.update(missed=r.missed, latency_ms_p50=lat["p50"], latency_ms_p99=lat["p99"], latency_ms_max=lat["max"])
@@ -324,15 +384,21 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--ticks", type=int, default=3000)
     p.add_argument("--realtime", action="store_true", help="realtime at the config's dt instead of lockstep")
     p.add_argument("--variants", default="base,no-health,status-1hz,no-health+status-1hz")
+    p.add_argument("--instructions", action="store_true",
+                   help="count user-space instructions per tick and role (perf stat; lockstep)")
     p.add_argument("--out", help="directory for configs and logs (default: a temp dir)")
     args = p.parse_args(argv)
     variants = args.variants.split(",")
-    unknown = {x for v in variants for x in v.split("+")} - set(PATCHES) - {"base"}
+    unknown = {x for v in variants for x in v.split("+")} - set(PATCHES) - {"base", *MINIMAL}
     if unknown:
         p.error(f"unknown patch(es) {sorted(unknown)}; known: {sorted(PATCHES)}")
     out = Path(args.out or tempfile.mkdtemp(prefix="bench-ab-"))
     out.mkdir(parents=True, exist_ok=True)
-    ab(args.segments, args.n, args.ticks, variants, out, realtime=args.realtime)
+    if args.instructions:
+        from services.tools.bench.instructions import available
+        if why := available():
+            p.error(f"--instructions: {why}")
+    ab(args.segments, args.n, args.ticks, variants, out, realtime=args.realtime, instructions=args.instructions)
     return 0
 
 

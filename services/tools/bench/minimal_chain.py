@@ -32,6 +32,7 @@ from pathlib import Path
 import msgpack
 import zenoh
 
+from services.tools.bench.instructions import InstructionCounter, per_tick_by_role
 from services.tools.bench.system import CpuMeter, System, by_group_ms_per_tick, by_role_ms_per_tick, wait_file
 
 ROOT_KEY = "bench/minimal"
@@ -120,10 +121,12 @@ def _sim(session: zenoh.Session, segments: int, ticks: int, out: Path, same_mess
     out.write_text(json.dumps({"ticks": ticks, "ticks_per_s": (len(steady) - 1) / (steady[-1] - steady[0])}))
 
 
-def run(segments: int = 4, ticks: int = 3000, log_dir: Path | None = None, same_messages: bool = False) -> dict:
+def run(segments: int = 4, ticks: int = 3000, log_dir: Path | None = None, same_messages: bool = False,
+        instructions: bool = False) -> dict:
     """Start the minimal chain (own router), run ``ticks`` lockstep ticks; ticks/s and CPU ms per tick,
     also per role and thread group as the chain's (``same_messages``: the variant with clarkeflow's
-    messages per tick, see the module docstring)."""
+    messages per tick, see the module docstring). ``instructions``: also count each process's
+    user-space instructions (:mod:`services.tools.bench.instructions`; slows the run)."""
     with tempfile.TemporaryDirectory(prefix="bench-minimal-") as tmp:
         base = Path(log_dir) if log_dir else Path(tmp)
         out = base / "minimal.json"
@@ -145,16 +148,21 @@ def run(segments: int = 4, ticks: int = 3000, log_dir: Path | None = None, same_
                 raise RuntimeError(f"the minimal chain did not start: {system.tail('sim')}")
             cpu = CpuMeter(system.pids())  # over the ticks only (start-up, imports excluded)
             cpu.start()
-            if not wait_file(out, 30 + ticks * 0.05, system, poll=0.05):
+            counter = InstructionCounter(system.pids(exclude=("router",))) if instructions else None
+            if counter is not None:
+                counter.start()
+            if not wait_file(out, 30 + ticks * (0.5 if instructions else 0.05), system, poll=0.05):
                 raise RuntimeError(f"the minimal chain did not finish: {system.tail('sim')}")
             cpu.stop()
+            counts = counter.stop() if counter is not None else None
             data = json.loads(out.read_text())
         total_cpu = sum(v for name, v in cpu.seconds.items() if name != "router")
         threads = {name: groups for name, groups in cpu.thread_seconds.items() if name != "router"}
         return {"segments": segments, "ticks": ticks, "same_messages": same_messages,
                 "ticks_per_s": round(data["ticks_per_s"], 1), "cpu_ms_per_tick": round(1e3 * total_cpu / ticks, 3),
                 "cpu_ms_per_tick_by_role": by_role_ms_per_tick(threads, ticks),
-                "cpu_ms_per_tick_by_group": by_group_ms_per_tick(threads, ticks)}
+                "cpu_ms_per_tick_by_group": by_group_ms_per_tick(threads, ticks),
+                **({"minstr_per_tick": per_tick_by_role(counts, ticks)} if counts is not None else {})}
 
 
 def main(argv: list[str]) -> int:
