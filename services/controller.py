@@ -221,6 +221,8 @@ class ControllerService:
         self.pending_since = 0.0
         self.last_tick = -1
         self.last_payloads: tuple[bytes, bytes] | None = None
+        self.holding_logged = ""
+        node.detail_hook = lambda: self.core.status_detail(time.monotonic())  # read at each Status
 
     # ---- inputs
     def on_clock(self, tick: msg.Tick, key: str) -> None:
@@ -237,7 +239,6 @@ class ControllerService:
     def on_source(self, src: msg.Source, key: str) -> None:
         if self.core.set_source(src.source):
             self.node.log(f"setpoint source -> {src.source}")
-            self.node.detail["source"] = src.source
             self.node.publish_status()
 
     def on_measured(self, m: msg.Clarke, key: str) -> None:
@@ -269,15 +270,14 @@ class ControllerService:
         self.pending = None
         self.node.sim_time = m.t
         self.node.rate.mark()
-        if self.core.holding != self.node.detail.get("holding", ""):
+        if self.core.holding != self.holding_logged:
+            self.holding_logged = self.core.holding
             self.node.log(f"holding: {self.core.holding}" if self.core.holding else "hold ended")
-        self.node.detail.update(self.core.status_detail(time.monotonic()))
 
     def run(self) -> None:
         """Wake on each measurement; a tick still missing its setpoint (lockstep, or realtime up to
         ``setpoint_wait_s``) waits on the setpoint input alone, or on the clock before its mode is known."""
         node = self.node
-        node.detail.update(self.core.status_detail(time.monotonic()))
         node.ready()
         node.set_state(msg.State.RUNNING)
         while node.running:

@@ -53,8 +53,6 @@ from __future__ import annotations
 import math
 import os
 import time
-from dataclasses import dataclass, field
-
 import numpy as np
 
 from common.wire import messages as msg
@@ -79,40 +77,56 @@ def on_time(arrival: float, deadline: float) -> bool:
     return not arrival or arrival <= deadline
 
 
-@dataclass
 class Plant:
-    """The simulated robot: one PT1 bank and its measurement noise per segment."""
+    """The simulated robot: every segment's actuators as one PT1 bank over the concatenated joint
+    vector (segment k at ``slices[k]``, in segment order) and its measurement noise.
 
-    actuators: list[PT1]
-    noise: UniformNoise
-    commands: list[np.ndarray]
-    command_seq: list[int] = field(default_factory=list)
-    applied: list[np.ndarray] = field(default_factory=list)
+    One vector instead of one bank per segment: a tick costs a few numpy calls whatever K is, and
+    the values are the same (the PT1 is element-wise; the noise is drawn in segment order either
+    way). ``commands[k]`` and ``applied[k]`` are views of the segment's part of the newest and of
+    the last applied command vector (m)."""
+
+    def __init__(self, actuators: PT1, noise: UniformNoise, slices: list[slice]) -> None:
+        self.actuators, self.noise, self.slices = actuators, noise, slices
+        self.command_q = actuators.x.copy()
+        self.commands = [self.command_q[s] for s in slices]
+        self.command_seq = [-1] * len(slices)
+        self._set_applied(actuators.x.copy())
 
     @classmethod
     def from_config(cls, config: Config) -> "Plant":
         rng = np.random.default_rng(config.sim.seed)
-        actuators, commands = [], []
-        for seg in config.segments:
-            x0 = seg.layout().decode(np.asarray(seg.start, dtype=float))
-            actuators.append(PT1(config.sim.tau, config.sim.dt, x0))
-            commands.append(x0.copy())
-        return cls(actuators=actuators, noise=UniformNoise(config.sim.noise, rng), commands=commands,
-                   command_seq=[-1] * len(actuators), applied=[c.copy() for c in commands])
+        starts = [seg.layout().decode(np.asarray(seg.start, dtype=float)) for seg in config.segments]
+        bounds = np.cumsum([0] + [len(x) for x in starts])
+        slices = [slice(int(a), int(b)) for a, b in zip(bounds[:-1], bounds[1:])]
+        return cls(PT1(config.sim.tau, config.sim.dt, np.concatenate(starts)), UniformNoise(config.sim.noise, rng), slices)
 
-    def measure(self) -> list[np.ndarray]:
-        """Noisy measurement of every segment's joints (draws noise in segment order)."""
-        return [a.x + self.noise.sample(a.x.shape) for a in self.actuators]
+    @property
+    def x(self) -> np.ndarray:
+        """The actuator state of every joint (m, concatenated in segment order)."""
+        return self.actuators.x
+
+    def state(self, k: int) -> np.ndarray:
+        """Segment k's actuator state (m)."""
+        return self.actuators.x[self.slices[k]]
+
+    def measure(self) -> np.ndarray:
+        """Noisy measurement of every joint (m, concatenated in segment order)."""
+        x = self.actuators.x
+        return x + self.noise.sample(x.shape)
 
     def command(self, k: int, q: np.ndarray, seq: int) -> None:
-        self.commands[k] = q
+        self.command_q[self.slices[k]] = q
         self.command_seq[k] = seq
 
-    def step(self, applied: list[np.ndarray] | None = None) -> None:
-        """Step every actuator with ``applied`` (default: the newest commands)."""
-        self.applied = [u.copy() for u in (self.commands if applied is None else applied)]
-        for a, u in zip(self.actuators, self.applied):
-            a.step(u)
+    def step(self, applied: np.ndarray | None = None) -> None:
+        """Step every actuator with ``applied`` (concatenated; default: the newest commands)."""
+        self._set_applied((self.command_q if applied is None else applied).copy())
+        self.actuators.step(self.applied_q)
+
+    def _set_applied(self, q: np.ndarray) -> None:
+        self.applied_q = q
+        self.applied = [q[s] for s in self.slices]
 
 
 class ResumeLimiter:
@@ -158,6 +172,7 @@ class Sim:
         self.dt = config.sim.dt
         self.plant = Plant.from_config(config)
         self.n = [s.n for s in config.segments]
+        self._starts = np.array([sl.start for sl in self.plant.slices])  # for per-segment maxima
         keys = node.keys
         self.clock_pub = node.publisher(keys.clock, msg.Tick)
         self.measured_pubs = [node.publisher(keys.joints_measured(k), msg.Joints) for k in range(self.K)]
@@ -191,9 +206,9 @@ class Sim:
         self.node.sim_time = t
         self._outgoing = []
         self._published_at = time.perf_counter()
-        for k, q in enumerate(self.plant.measure()):
-            payload = self.measured_pubs[k].put(msg.Joints(seq=self.tick, t=t, stamp_ns=stamp, q=tuple(q.tolist())))
-            self._outgoing.append(payload)
+        q = self.plant.measure().tolist()
+        for pub, sl in zip(self.measured_pubs, self.plant.slices):
+            self._outgoing.append(pub.put(msg.Joints(seq=self.tick, t=t, stamp_ns=stamp, q=tuple(q[sl]))))
         self._outgoing.append(self.clock_pub.put(
             msg.Tick(seq=self.tick, t=t, stamp_ns=stamp, dt=self.dt, lockstep=self.lockstep)))
 
@@ -249,22 +264,26 @@ class Sim:
             self._publish_holding()
 
     def commands_complete(self) -> bool:
-        return all(s == self.tick for s in self.plant.command_seq)
+        return min(self.plant.command_seq) == self.tick  # a command's seq is never ahead of the tick
 
-    def applied_commands(self) -> list[np.ndarray]:
-        """The joint commands to apply this tick: newest, or rate-limited while resuming."""
-        out = []
-        for k, (lim, prev, target) in enumerate(zip(self.limiters, self.plant.applied, self.plant.commands)):
-            out.append(lim.follow(prev, target) if lim.active else target)
+    def applied_commands(self) -> np.ndarray:
+        """The joint commands to apply this tick (concatenated): newest, or rate-limited while resuming."""
+        plant = self.plant
+        if not any(lim.active for lim in self.limiters):
+            return plant.command_q
+        out = plant.command_q.copy()
+        for lim, sl, prev, target in zip(self.limiters, plant.slices, plant.applied, plant.commands):
+            if lim.active:
+                out[sl] = lim.follow(prev, target)
         return out
 
     def step(self) -> None:
-        before = [a.x for a in self.plant.actuators]
-        prev = self.plant.applied
+        before, prev = self.plant.x, self.plant.applied_q
         self.plant.step(self.applied_commands())
-        for k, (applied, actuator) in enumerate(zip(self.plant.applied, self.plant.actuators)):
-            self.max_applied_step[k] = max(self.max_applied_step[k], float(np.abs(applied - prev[k]).max()))
-            self.max_state_step[k] = max(self.max_state_step[k], float(np.abs(actuator.x - before[k]).max()))
+        applied_step = np.maximum.reduceat(np.abs(self.plant.applied_q - prev), self._starts).tolist()
+        state_step = np.maximum.reduceat(np.abs(self.plant.x - before), self._starts).tolist()
+        self.max_applied_step = list(map(max, self.max_applied_step, applied_step))
+        self.max_state_step = list(map(max, self.max_state_step, state_step))
         self.tick += 1
         self.node.rate.mark()
         if self.tick % 10 == 0:

@@ -32,10 +32,10 @@ def test_plant_starts_at_the_configured_start_on_the_manifold():
     raw["segments"] = {"1": {"start": [2e-3, -1e-3]}}
     cfg = parse_config(raw)
     plant = Plant.from_config(cfg)
-    assert len(plant.actuators) == 4 and plant.command_seq == [-1] * 4
-    np.testing.assert_allclose(plant.actuators[0].x, np.zeros(5))
-    np.testing.assert_allclose(plant.actuators[1].x, cfg.segments[1].layout().decode([2e-3, -1e-3]))
-    np.testing.assert_allclose(plant.commands[1], plant.actuators[1].x)
+    assert len(plant.slices) == 4 and plant.command_seq == [-1] * 4 and plant.x.shape == (20,)
+    np.testing.assert_allclose(plant.state(0), np.zeros(5))
+    np.testing.assert_allclose(plant.state(1), cfg.segments[1].layout().decode([2e-3, -1e-3]))
+    np.testing.assert_allclose(plant.commands[1], plant.state(1))
 
 
 def test_plant_steps_every_segment_as_a_pt1():
@@ -46,15 +46,15 @@ def test_plant_steps_every_segment_as_a_pt1():
     for _ in range(30):
         plant.step()
         ref.step(q)
-    np.testing.assert_allclose(plant.actuators[2].x, ref.x, rtol=0, atol=1e-18)
-    np.testing.assert_array_equal(plant.actuators[0].x, np.zeros(5))
+    np.testing.assert_allclose(plant.state(2), ref.x, rtol=0, atol=1e-18)
+    np.testing.assert_array_equal(plant.state(0), np.zeros(5))
     assert plant.command_seq[2] == 0
 
 
 def test_measurement_noise_is_bounded_seeded_and_zero_mean():
     a, b = Plant.from_config(CONFIG), Plant.from_config(CONFIG)
     other = Plant.from_config(CONFIG.with_values(sim={"seed": 8}))
-    samples = np.array([a.measure() for _ in range(2000)])  # (2000, K, n): true state is 0
+    samples = np.array([a.measure() for _ in range(2000)])  # (2000, K n): true state is 0
     np.testing.assert_array_equal(samples[0], np.array(b.measure()))
     assert not np.array_equal(samples[0], np.array(other.measure()))
     amp = CONFIG.sim.noise
@@ -67,7 +67,15 @@ def test_noise_free_plant_measures_exactly():
     plant = Plant.from_config(CONFIG.with_values(sim={"noise": 0.0}))
     plant.command(0, LAYOUT.decode([1e-3, 0.0]), 0)
     plant.step()
-    np.testing.assert_array_equal(plant.measure()[0], plant.actuators[0].x)
+    np.testing.assert_array_equal(plant.measure(), plant.x)
+
+
+def test_measurement_noise_is_drawn_in_segment_order_as_one_bank_per_segment_would():
+    """The concatenated bank measures what one noise draw per segment, in segment order, gives."""
+    plant = Plant.from_config(CONFIG)
+    rng = np.random.default_rng(CONFIG.sim.seed)
+    per_segment = np.concatenate([plant.state(k) + rng.uniform(-1.0, 1.0, 5) * CONFIG.sim.noise for k in range(4)])
+    np.testing.assert_array_equal(plant.measure(), per_segment)
 
 
 # ---------------------------------------------------------------- the sim's command intake
@@ -176,7 +184,7 @@ def test_a_complete_tick_of_valid_commands_steps(sim):
     assert sim.commands_complete() and sim.node.rejected == []
     sim.step()
     assert sim.tick == 1
-    np.testing.assert_allclose(sim.plant.actuators[3].x, q * (1 - np.exp(-0.01 / 0.2)))
+    np.testing.assert_allclose(sim.plant.state(3), q * (1 - np.exp(-0.01 / 0.2)))
 
 
 @pytest.mark.parametrize("make,expected", [

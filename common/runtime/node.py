@@ -61,24 +61,28 @@ ticks; the loop allocates few cycles, so rarer collections of a frozen heap cost
 
 
 class RateMeter:
-    """Loop rate over a sliding window of wall time (Hz)."""
+    """Loop rate (Hz) over about the last ``window_s`` of wall time.
+
+    :meth:`mark` only counts (it runs once per tick); :attr:`hz`, read at every Status, divides
+    the marks since a reading about ``window_s`` ago by the time since then."""
 
     def __init__(self, window_s: float = 1.0) -> None:
-        self._stamps: collections.deque[float] = collections.deque()
+        self.count = 0
+        self._readings: collections.deque[tuple[float, int]] = collections.deque()  # (monotonic s, count)
         self._window = window_s
 
     def mark(self) -> None:
-        now = time.monotonic()
-        self._stamps.append(now)
-        while self._stamps and now - self._stamps[0] > self._window:
-            self._stamps.popleft()
+        self.count += 1
 
     @property
     def hz(self) -> float:
-        if len(self._stamps) < 2:
-            return 0.0
-        span = time.monotonic() - self._stamps[0]
-        return (len(self._stamps) - 1) / span if span > 0 else 0.0
+        now, count = time.monotonic(), self.count
+        readings = self._readings
+        readings.append((now, count))
+        while len(readings) > 2 and now - readings[1][0] >= self._window:
+            readings.popleft()
+        t0, c0 = readings[0]
+        return (count - c0) / (now - t0) if now > t0 else 0.0
 
 
 class Node:
@@ -117,6 +121,9 @@ class Node:
         self.sim_time = 0.0
         self.missed = 0
         self.detail: dict[str, Any] = {}
+        self.detail_hook: Callable[[], dict[str, Any]] | None = None
+        """Called at every Status for figures to merge into ``detail`` (a service's per-tick state,
+        read when a Status goes out instead of copied into ``detail`` every tick)."""
         self._state = msg.State.STARTING
         self._last_error = ""
         self._errors_seq = 0
@@ -277,6 +284,8 @@ class Node:
     def publish_status(self) -> None:
         with self._lock:
             self._status_seq += 1
+            if self.detail_hook is not None:
+                self.detail.update(self.detail_hook())
             detail = dict(self.detail)
             if self.errors_suppressed:
                 detail["errors_suppressed"] = self.errors_suppressed
