@@ -52,6 +52,7 @@ class Input(Generic[msg.T]):
                  on_foreign: Callable[[str, str, int], None] | None = None,
                  on_takeover: Callable[[str, str], None] | None = None) -> None:
         self.key, self.msg_type, self.handler = key, msg_type, handler
+        self._concrete = "*" not in key  # a sample's key is this one: no conversion per sample
         self._on_invalid = on_invalid
         self.owners = owners
         self._on_foreign = on_foreign or (lambda key, reason, seq: None)
@@ -86,7 +87,7 @@ class Input(Generic[msg.T]):
         payload = sample.payload.to_bytes()
         if payload == self._token:
             return 0
-        return self._handle(str(sample.key_expr), payload, sample)
+        return self._handle(self.key if self._concrete else str(sample.key_expr), payload, sample)
 
     def _handle(self, key: str, payload: bytes, sample: zenoh.Sample | None = None) -> int:
         """Decode one payload and hand it over if its publisher owns ``key`` (``sample``: where it
@@ -97,8 +98,9 @@ class Input(Generic[msg.T]):
             self.rejected += 1
             self._on_invalid(key, str(e), payload)
             return 0
-        if self.owners is not None and sample is not None:  # a valid message: is it the owner's?
-            admitted, note = self.owners.admit(key, source_of(sample), self.received_at)
+        owners = self.owners
+        if owners is not None and sample is not None:  # a valid message: is it the owner's?
+            admitted, note = owners.admit(key, source_of(sample), self.received_at)
             if not admitted:
                 self.foreign += 1
                 self._on_foreign(key, note, m.seq)  # decoded already: no second parse of the payload

@@ -461,7 +461,10 @@ class Node:
 
     def poll(self) -> int:
         """Handle everything the inputs hold now, input by input in subscription order."""
-        return sum(inp.poll() for inp in self._inputs)
+        n = 0
+        for inp in self._inputs:
+            n += inp.poll()
+        return n
 
     def _fetch_latched(self, inp: Input, done: threading.Event) -> None:
         """Query the latched publishers of ``key``. A query sent before this fresh session has
