@@ -40,7 +40,10 @@ Faults (README, "Faults and recovery"):
   ``expired_ignored`` (commands dropped as outdated). In realtime, ``detail["steal"]``
   (:class:`~common.runtime.steal.StealWindows`) says how many missed ticks had hypervisor steal
   around them, against the share of all ticks that had: a miss the host caused is told from one
-  the chain caused.
+  the chain caused. ``detail["late_commands"]`` says where a late command's time went:
+  ``[tick, segment, ms from the tick's publication to the command's arrival, ms of that until the
+  controller stamped it]`` (the rest is its way back to the sim); the stamps are wall clocks, so the
+  split holds where the controller runs on the sim's machine.
 - **A restarted sim does not resume.** The sim *is* the robot: the actuator state died with the
   process, and starting again from the configured start pose at tick 0 would teleport the robot
   and run the clock backwards under every service's seq checks. A sim started by the launcher as
@@ -68,7 +71,10 @@ COMMAND_RESIDUAL_TOL_M = 1e-9
 """A joint command farther than this (m, Euclidean) from its segment's manifold is rejected."""
 
 MISSED_AT_KEPT = 20
-"""Status ``detail["missed_at"]`` lists the [tick, segment] of the first this many missed deadlines."""
+"""Status ``detail["missed_at"]`` lists the [tick, segment] of the first this many missed deadlines
+(and ``detail["late_commands"]`` the first this many commands that came after their deadline)."""
+TICK_STAMPS_KEPT = 64
+"""Realtime: the publication times of this many recent ticks are kept, to time late commands."""
 
 
 def on_time(arrival: float, deadline: float) -> bool:
@@ -195,6 +201,8 @@ class Sim:
         self.missed_at: list[list[int]] = []  # [tick, segment] of the first missed deadlines
         self.steal = StealWindows(MISSED_AT_KEPT)  # realtime: the host's steal around each tick
         self._late: list[tuple[msg.Joints, str, float]] = []  # realtime: arrived after their tick's deadline
+        self._tick_stamps: dict[int, tuple[int, float]] = {}  # realtime: tick -> (stamp_ns, perf_counter s) published
+        self.late_commands: list[list] = []  # the first late commands: [tick, segment, ms to arrival, ms to the stamp]
         self.deadline = math.inf  # realtime: perf_counter() by which this tick's commands count
         self._detail_due = self._latency_due = False
 
@@ -206,6 +214,9 @@ class Sim:
         self.node.sim_time = t
         self._outgoing = []
         self._published_at = time.perf_counter()
+        if not self.lockstep:
+            self._tick_stamps[self.tick] = (stamp, self._published_at)
+            self._tick_stamps.pop(self.tick - TICK_STAMPS_KEPT, None)
         q = self.plant.measure().tolist()
         for pub, sl in zip(self.measured_pubs, self.plant.slices):
             self._outgoing.append(pub.put(msg.Joints(seq=self.tick, t=t, stamp_ns=stamp, q=tuple(q[sl]))))
@@ -225,6 +236,17 @@ class Sim:
             self.take_command(joints, key, at)
         else:
             self._late.append((joints, key, at))
+            self.note_late(joints, key, at)
+
+    def note_late(self, joints: msg.Joints, key: str, at: float) -> None:
+        """Keep where a late command's time went (the first :data:`MISSED_AT_KEPT`)."""
+        published = self._tick_stamps.get(joints.seq)
+        k = self.node.keys.segment_of(key)
+        if published is None or k is None or len(self.late_commands) >= MISSED_AT_KEPT:
+            return
+        stamp_ns, published_at = published
+        self.late_commands.append([joints.seq, k, round(1e3 * (at - published_at), 3),
+                                   round((joints.stamp_ns - stamp_ns) / 1e6, 3)])
 
     def take_command(self, joints: msg.Joints, key: str, at: float) -> None:
         """Validate a joint command and make it the newest command of its segment."""
@@ -319,6 +341,8 @@ class Sim:
         d["resuming"] = [k for k, lim in enumerate(self.limiters) if lim.active]
         if self.missed_at:
             d["missed_at"] = self.missed_at
+        if self.late_commands:
+            d["late_commands"] = self.late_commands
         if self.steal.windows:
             d["steal"] = self.steal.figures()
 

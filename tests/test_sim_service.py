@@ -408,3 +408,29 @@ def test_encoder_with_an_arbitrary_layout():
     enc = MeasuredEncoder(layout)
     out = encoded(enc.step(joints(0, layout.decode([2e-3, 3e-3]))))
     np.testing.assert_allclose(out.rho, [2e-3, 3e-3], atol=1e-17)
+
+
+def test_realtime_a_late_command_is_timed_from_its_ticks_publication():
+    """A command after its deadline is kept in ``late_commands``: its tick, segment, the ms from the
+    tick's publication to its arrival and the ms of that until the controller stamped it."""
+    s = Sim(FakeNode(), CONFIG, lockstep=False)
+    s.publish_tick()
+    stamp_ns, published_at = s._tick_stamps[0]
+    q = LAYOUT.decode([1e-3, 0.0])
+    late = msg.encode(msg.Joints(seq=0, t=0.0, stamp_ns=stamp_ns + 4_000_000, q=tuple(q)))
+    deadline = published_at + s.dt
+    take_commands(s, [command_event(k, 0, q, at=deadline - 1e-3) for k in range(3)]
+                  + [Event(0, "command", Keys("demo").joints_command(3), late, published_at + 0.015)], deadline)
+    assert len(s.late_commands) == 1
+    tick, k, arrival_ms, stamped_ms = s.late_commands[0]
+    assert (tick, k) == (0, 3)
+    assert arrival_ms == pytest.approx(15.0, abs=1e-3) and stamped_ms == pytest.approx(4.0, abs=1e-3)
+    s.update_detail()
+    assert s.node.detail["late_commands"] == s.late_commands
+
+
+def test_lockstep_keeps_no_tick_stamps():
+    s = Sim(FakeNode(), CONFIG, lockstep=True)
+    for _ in range(3):
+        s.publish_tick()
+    assert s._tick_stamps == {} and s.late_commands == []

@@ -177,6 +177,7 @@ def run_demo(config_path: str, out: Path, lockstep: bool, seed: int | None, move
                                 moves=moves, wall_time_s=wall, processes=processes, missed=missed)
             sim_detail = (sim_status.detail or {}) if sim_status else {}
             summary["missed_at"] = sim_detail.get("missed_at", [])
+            summary["late_commands"] = sim_detail.get("late_commands", [])
             if "steal" in sim_detail:
                 summary["steal_by_tick"] = sim_detail["steal"]
     finally:
@@ -228,6 +229,12 @@ def print_summary(summary: dict, out: Path) -> None:
             print(f"  {by_tick['missed_ticks_with_steal']} of the {by_tick['missed_ticks']} ticks with a missed deadline "
                   f"had host steal around them (ticks k-1..k+1), against "
                   f"{100.0 * by_tick['ticks_with_steal'] / max(1, by_tick['ticks']):.1f} % of all ticks")
+        late = summary.get("late_commands") or []
+        if late:
+            total, stamped = sorted(c[2] for c in late), sorted(c[3] for c in late)
+            print(f"  {len(late)} late command(s) timed: {total[len(total) // 2]:.1f} ms (median) from the tick's "
+                  f"measurement to the sim, {stamped[len(stamped) // 2]:.1f} ms of it until the controller published "
+                  f"(max {total[-1]:.1f} / {stamped[-1]:.1f} ms; summary.json late_commands)")
         if summary["missed_deadlines"] and (steal or 0.0) >= STEAL_NOTE_PERCENT:
             print(f"  the hypervisor took {steal} % of this machine's CPU time during the run: "
                   f"with that much taken, missed deadlines say more about the host than about the chain (README, Benchmarks)")
