@@ -26,7 +26,13 @@ config copy (``[robot] segments``/``n``) run with ``sim --lockstep --max-ticks N
   ``minimal_chain_same_messages`` / ``vs_minimal_same_messages``: the same with the chain's other
   messages (clock, the trajectory's setpoints, the controllers' ``command``), 21 puts and 17
   deliveries per tick like the chain's: the part of ``vs_minimal`` that is clarkeflow's code, not
-  its message pattern.
+  its message pattern;
+- for 4 x 5, where ``perf`` can count (:mod:`services.tools.bench.instructions`; not with
+  ``--quick``): ``instructions``, millions of user-space instructions per tick per role for the
+  chain and both minimal chains, from three more runs with the counters on (they slow a run, so
+  its ticks/s are not used), and ``vs_minimal_same_messages_instructions``, the chain's total over
+  the same-messages chain's: the gap in work done, which this VM's load does not move (CPU time
+  per tick moves by 15-30 % from one minute to the next).
 """
 
 from __future__ import annotations
@@ -35,7 +41,7 @@ import os
 import tempfile
 from pathlib import Path
 
-from services.tools.bench import minimal_chain
+from services.tools.bench import instructions, minimal_chain
 from services.tools.bench.chain import run_chain
 from services.tools.bench.messages import tick_traffic
 from services.tools.bench.realtime import _split
@@ -49,6 +55,7 @@ QUICK_SEGMENTS = (1, 4)
 QUICK_N = (5,)
 FULL_TICKS = 3000
 QUICK_TICKS = 60
+COUNTED_TICKS = 1500
 
 
 def robots(quick: bool) -> list[tuple[int, int]]:
@@ -108,4 +115,28 @@ def run(quick: bool = False, rtt_us: dict | None = None, log_dir: Path | None = 
                 rows[-1].update(minimal_chain=minimal, vs_minimal=round(minimal["ticks_per_s"] / tps, 2) if tps else None,
                                 minimal_chain_same_messages=same,
                                 vs_minimal_same_messages=round(same["ticks_per_s"] / tps, 2) if tps else None)
+                if not quick:
+                    rows[-1].update(counted_instructions(cfg, base / f"{name}-counted"))
     return rows
+
+
+def counted_instructions(cfg: Path, log_dir: Path) -> dict:
+    """``instructions`` (M per tick per role) of the chain on ``cfg`` and of both minimal chains, and
+    the chain's total over the same-messages chain's; or why they could not be counted."""
+    why = instructions.available()
+    if why:
+        return {"instructions": {"unavailable": why}}
+    counter: list[instructions.InstructionCounter] = []
+
+    def count(pids: dict[str, int]) -> None:
+        counter.append(instructions.InstructionCounter({k: v for k, v in pids.items() if k != "router"}))
+        counter[0].start()
+
+    r = run_chain(cfg, log_dir, lockstep=True, max_ticks=COUNTED_TICKS, run_timeout_s=COUNTED_TICKS * 3.0 + 120,
+                  on_start=count)
+    chain = instructions.per_tick_by_role(counter[0].stop(), r.ticks)
+    minimal = minimal_chain.run(4, COUNTED_TICKS, log_dir / "minimal", instructions=True)["minstr_per_tick"]
+    same = minimal_chain.run(4, COUNTED_TICKS, log_dir / "minimal-same", same_messages=True,
+                             instructions=True)["minstr_per_tick"]
+    return {"instructions": {"chain": chain, "minimal_chain": minimal, "minimal_chain_same_messages": same},
+            "vs_minimal_same_messages_instructions": round(chain["total"] / same["total"], 2)}

@@ -203,6 +203,17 @@ def table(report: dict) -> str:
                          f"{_fmt(r['limit_ticks_per_s']):>10} {_fmt(r['limit_ratio']):>12} "
                          f"{_fmt(r['cpu_ms_per_tick']):>12} {r['bytes_per_tick']:>11}{vs}")
         for r in ls:
+            counted = r.get("instructions") or {}
+            if "chain" in counted:
+                roles = lambda d: ", ".join(f"{k} {_fmt(v)}" for k, v in d.items() if k != "total")  # noqa: E731
+                lines.append(f"  {r['segments']} x {r['n']}, M user instructions per tick: chain "
+                             f"{_fmt(counted['chain']['total'])} ({roles(counted['chain'])}); minimal chain "
+                             f"{_fmt(counted['minimal_chain']['total'])}; same messages "
+                             f"{_fmt(counted['minimal_chain_same_messages']['total'])} "
+                             f"({roles(counted['minimal_chain_same_messages'])}): "
+                             f"x {_fmt(r['vs_minimal_same_messages_instructions'])}")
+            elif counted:
+                lines.append(f"  {r['segments']} x {r['n']}, instructions not counted: {counted['unavailable']}")
             same = r.get("minimal_chain_same_messages") or {}
             if r.get("cpu_ms_per_tick_by_group") and same.get("cpu_ms_per_tick_by_group"):
                 split = lambda g: f"{_fmt(g.get('main'))} / {_fmt(g.get('zenoh'))}"  # noqa: E731
