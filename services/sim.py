@@ -42,8 +42,8 @@ Faults (README, "Faults and recovery"):
   around them, against the share of all ticks that had: a miss the host caused is told from one
   the chain caused. ``detail["late_commands"]`` says where a late command's time went:
   ``[tick, segment, ms from the tick's publication to the command's arrival, ms of that until the
-  controller stamped it]`` (the rest is its way back to the sim); the stamps are wall clocks, so the
-  split holds where the controller runs on the sim's machine.
+  controller stamped it (None for an unstamped command)]`` (the rest is its way back to the sim);
+  the stamps are wall clocks, so the split holds where the controller runs on the sim's machine.
 - **A restarted sim does not resume.** The sim *is* the robot: the actuator state died with the
   process, and starting again from the configured start pose at tick 0 would teleport the robot
   and run the clock backwards under every service's seq checks. A sim started by the launcher as
@@ -245,8 +245,8 @@ class Sim:
         if published is None or k is None or len(self.late_commands) >= MISSED_AT_KEPT:
             return
         stamp_ns, published_at = published
-        self.late_commands.append([joints.seq, k, round(1e3 * (at - published_at), 3),
-                                   round((joints.stamp_ns - stamp_ns) / 1e6, 3)])
+        stamped = round((joints.stamp_ns - stamp_ns) / 1e6, 3) if joints.stamp_ns > 0 else None  # 0: unstamped
+        self.late_commands.append([joints.seq, k, round(1e3 * (at - published_at), 3), stamped])
 
     def take_command(self, joints: msg.Joints, key: str, at: float) -> None:
         """Validate a joint command and make it the newest command of its segment."""

@@ -434,3 +434,12 @@ def test_lockstep_keeps_no_tick_stamps():
     for _ in range(3):
         s.publish_tick()
     assert s._tick_stamps == {} and s.late_commands == []
+
+
+def test_realtime_an_unstamped_late_command_has_no_split():
+    s = Sim(FakeNode(), CONFIG, lockstep=False)
+    s.publish_tick()
+    _, published_at = s._tick_stamps[0]
+    q = LAYOUT.decode([1e-3, 0.0])
+    take_commands(s, [command_event(0, 0, q, at=published_at + 0.02)], published_at + s.dt)
+    assert s.late_commands == [[0, 0, 20.0, None]]

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import shutil
 import socket
 import subprocess
@@ -231,7 +232,8 @@ def print_summary(summary: dict, out: Path) -> None:
                   f"{100.0 * by_tick['ticks_with_steal'] / max(1, by_tick['ticks']):.1f} % of all ticks")
         late = summary.get("late_commands") or []
         if late:
-            total, stamped = sorted(c[2] for c in late), sorted(c[3] for c in late)
+            total = sorted(c[2] for c in late)
+            stamped = sorted(c[3] for c in late if c[3] is not None) or [math.nan]
             print(f"  {len(late)} late command(s) timed: {total[len(total) // 2]:.1f} ms (median) from the tick's "
                   f"measurement to the sim, {stamped[len(stamped) // 2]:.1f} ms of it until the controller published "
                   f"(max {total[-1]:.1f} / {stamped[-1]:.1f} ms; summary.json late_commands)")

@@ -1,0 +1,32 @@
+"""The demo's printed summary: the late-command line (where a late command's time went)."""
+
+from pathlib import Path
+
+from services.tools import demo
+
+
+def summary(late):
+    return {"ok": False, "mode": "realtime", "segments": 4, "n": 5, "moves": 1, "seed": 1, "sim_time_s": 6.0,
+            "wall_time_s": 16.0, "ticks": 600, "missed_deadlines": 3, "per_segment": [], "v_max": 0.01,
+            "a_max": 0.01, "max_constraint_residual": 1e-18, "checks": {"deadlines": False},
+            "machine": {"cpus": 2, "load_avg_1min": [1.0, 2.0], "steal_percent": 0.0},
+            "steal_by_tick": {"ticks": 600, "ticks_with_steal": 0, "missed_ticks": 1, "missed_ticks_with_steal": 0},
+            "late_commands": late}
+
+
+def test_late_commands_print_the_median_split(capsys):
+    demo.print_summary(summary([[241, 3, 14.0, 12.5], [242, 0, 30.0, 2.0], [242, 1, 20.0, 3.0]]), Path("out"))
+    out = capsys.readouterr().out
+    assert "3 late command(s) timed: 20.0 ms (median) from the tick's measurement to the sim, 3.0 ms of it " \
+           "until the controller published (max 30.0 / 12.5 ms" in out
+
+
+def test_unstamped_late_commands_print_without_a_split(capsys):
+    demo.print_summary(summary([[241, 3, 14.0, None]]), Path("out"))
+    assert "1 late command(s) timed: 14.0 ms (median) from the tick's measurement to the sim, nan ms" \
+        in capsys.readouterr().out
+
+
+def test_no_late_commands_no_line(capsys):
+    demo.print_summary(summary([]), Path("out"))
+    assert "late command" not in capsys.readouterr().out
