@@ -56,6 +56,7 @@ from __future__ import annotations
 import math
 import os
 import time
+
 import numpy as np
 
 from common.wire import messages as msg

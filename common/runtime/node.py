@@ -525,10 +525,15 @@ class StopDeadline:
 
 
 def _exit_now() -> None:
-    """The end of a stop that hangs: flush what was printed and exit 0 (the stop was asked for)."""
-    print("[node] the stop did not finish in time: exiting", file=sys.stderr, flush=True)
-    sys.stdout.flush()
-    os._exit(0)
+    """The end of a stop that hangs: say so and exit 0 (the stop was asked for).
+
+    Straight to file descriptor 2 and without flushing Python's stdio buffers: a hung stop may be
+    one whose thread holds a stream's lock (blocked mid-write), and waiting for that lock here would
+    hang the exit too. Services print with ``flush=True``, so nothing of theirs is lost."""
+    try:
+        os.write(2, b"[node] the stop did not finish in time: exiting\n")
+    finally:
+        os._exit(0)
 
 
 def _peek_seq(payload: bytes) -> int:
