@@ -17,6 +17,7 @@ import importlib
 import os
 import signal
 import sys
+from typing import NoReturn
 
 from common.runtime.session import BusConnectError
 
@@ -73,10 +74,24 @@ def main(argv: list[str] | None = None) -> int:
         signal.signal(sig, _exit_before_start)
     signal.pthread_sigmask(signal.SIG_UNBLOCK, STOP_SIGNALS)  # a signal held back by `up` arrives here
     try:
-        return _run(name, rest)
+        code = _run(name, rest)
     finally:
         for sig in STOP_SIGNALS:  # stopped: a second stop request during interpreter shutdown changes nothing
             signal.signal(sig, signal.SIG_IGN)
+    _exit_now(code)
+
+
+def _exit_now(code: int) -> NoReturn:
+    """The end of a clean-stop command whose main has returned: its sessions are closed and its
+    files flushed, so the interpreter's finalization has nothing left to do, yet it can hang (it
+    joins the threads of Zenoh's callbacks, middleware.md section 0.1) while the stop signals are
+    ignored and the node's stop deadline no longer runs. Flush the standard streams and exit."""
+    for stream in (sys.stdout, sys.stderr):
+        try:
+            stream.flush()
+        except (OSError, ValueError):
+            pass
+    os._exit(code)
 
 
 def _run(name: str, rest: list[str]) -> int:
