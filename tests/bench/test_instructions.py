@@ -54,3 +54,8 @@ def test_counter_counts_a_busy_process():
         p.kill()
         p.wait()
     assert counts["busy"] > 1_000_000
+
+
+def test_count_from_tick_zero_refuses_to_stop_before_it_started():
+    with pytest.raises(RuntimeError, match="never reached tick 0"):
+        ins.CountFromTickZero().stop()

@@ -329,7 +329,7 @@ def ab(segments: int, n: int, ticks: int, variants: list[str], out: Path, realti
     the counting slows the run, so its ticks/s and CPU figures are not comparable)."""
     from services.tools.bench import minimal_chain
     from services.tools.bench.chain import run_chain
-    from services.tools.bench.instructions import InstructionCounter, per_tick_by_role
+    from services.tools.bench.instructions import CountFromTickZero, per_tick_by_role
     from services.tools.bench.system import config_copy, loadavg, summary
     from common.wire.messages import ClockMode
     cfg = config_copy(out, f"ab-{segments}x{n}", robot={"segments": segments, "n": n})
@@ -345,21 +345,16 @@ def ab(segments: int, n: int, ticks: int, variants: list[str], out: Path, realti
             print(json.dumps(row), flush=True)
             continue
         patches = ",".join(variant.split("+"))
-        counter: list[InstructionCounter] = []
-
-        def count(pids: dict[str, int]) -> None:
-            counter.append(InstructionCounter({k: v for k, v in pids.items() if k != "router"}))
-            counter[0].start()
-
+        count = CountFromTickZero() if instructions else None
         r = run_chain(cfg, out / f"{i}-{variant}", lockstep=not realtime, max_ticks=ticks,
                       run_timeout_s=ticks * (3.0 if instructions else 0.3) + 120, idle_s=2.0, env={ENV: patches},
-                      service_module="services.tools.bench.experiment", on_start=count if instructions else None)
+                      service_module="services.tools.bench.experiment", on_start=count)
         skip = r.warmup()
         row = {"variant": variant, "segments": segments, "n": n, "mode": ClockMode.REALTIME if realtime else ClockMode.LOCKSTEP,
                "cpu_ms_per_tick": r.cpu_ms_per_tick()["total"],
                "idle_cpu_percent_total": r.idle_cpu_percent.get("total"), "loadavg": loadavg()}
-        if counter:
-            row["minstr_per_tick"] = per_tick_by_role(counter[0].stop(), r.ticks)
+        if count is not None:
+            row["minstr_per_tick"] = per_tick_by_role(count.stop(), r.ticks)
         if realtime:
             lat = summary([x / 1e3 for x in r.tick_latency_us(1)[0]], 3)
             row.update(missed=r.missed, latency_ms_p50=lat["p50"], latency_ms_p99=lat["p99"], latency_ms_max=lat["max"])

@@ -97,6 +97,23 @@ class InstructionCounter:
         return out
 
 
+class CountFromTickZero:
+    """An ``on_start`` hook of :func:`services.tools.bench.chain.run_chain`: counts every process of
+    the run but the router (which the plain chain does not pass through) from tick 0 on."""
+
+    def __init__(self) -> None:
+        self._counter: InstructionCounter | None = None
+
+    def __call__(self, pids: dict[str, int]) -> None:
+        self._counter = InstructionCounter({name: pid for name, pid in pids.items() if name != "router"})
+        self._counter.start()
+
+    def stop(self) -> dict[str, int]:
+        if self._counter is None:
+            raise RuntimeError("the run never reached tick 0: nothing was counted")
+        return self._counter.stop()
+
+
 def per_tick_by_role(counts: dict[str, int], ticks: int) -> dict[str, float]:
     """Millions of instructions per tick per role (``encoder/2`` -> ``encoder``: the mean over its
     processes) and ``total`` (the sum over every process)."""

@@ -126,15 +126,10 @@ def counted_instructions(cfg: Path, log_dir: Path) -> dict:
     why = instructions.available()
     if why:
         return {"instructions": {"unavailable": why}}
-    counter: list[instructions.InstructionCounter] = []
-
-    def count(pids: dict[str, int]) -> None:
-        counter.append(instructions.InstructionCounter({k: v for k, v in pids.items() if k != "router"}))
-        counter[0].start()
-
+    count = instructions.CountFromTickZero()
     r = run_chain(cfg, log_dir, lockstep=True, max_ticks=COUNTED_TICKS, run_timeout_s=COUNTED_TICKS * 3.0 + 120,
                   on_start=count)
-    chain = instructions.per_tick_by_role(counter[0].stop(), r.ticks)
+    chain = instructions.per_tick_by_role(count.stop(), r.ticks)
     minimal = minimal_chain.run(4, COUNTED_TICKS, log_dir / "minimal", instructions=True)["minstr_per_tick"]
     same = minimal_chain.run(4, COUNTED_TICKS, log_dir / "minimal-same", same_messages=True,
                              instructions=True)["minstr_per_tick"]
