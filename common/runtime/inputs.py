@@ -26,6 +26,8 @@ import zenoh
 from common.runtime.owners import KeyOwners, source_of
 from common.wire import messages as msg
 
+_PUT = zenoh.SampleKind.PUT
+
 Handler = Callable[[Any, str], None]
 """``handler(message, key)``: called by the loop for every valid message of an input."""
 
@@ -82,9 +84,9 @@ class Input(Generic[msg.T]):
         self.wake()
 
     def _take(self, sample: zenoh.Sample) -> int:
-        if sample.kind != zenoh.SampleKind.PUT:
-            return 0
         payload = sample.payload.to_bytes()
+        if not payload and sample.kind != _PUT:
+            return 0  # a DELETE (it has no payload; the kind is read only then: it costs a conversion)
         if payload == self._token:
             return 0
         return self._handle(self.key if self._concrete else str(sample.key_expr), payload, sample)

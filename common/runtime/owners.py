@@ -35,8 +35,9 @@ MAX_KEYS = 1024
 """Concrete keys tracked per input at most (a wildcard input flooded with stray keys forgets the
 longest-silent ones first)."""
 
-Source = tuple[str, int] | str
-"""A publisher: (Zenoh id, entity id), or :data:`ANONYMOUS`."""
+Source = tuple[zenoh.ZenohId, int] | str
+"""A publisher: (Zenoh id, entity id), or :data:`ANONYMOUS`. A ``ZenohId`` compares and hashes by
+value; it is formatted only when a publisher is named (:func:`describe`), not per sample."""
 
 
 def source_of(sample: zenoh.Sample) -> Source:
@@ -45,12 +46,12 @@ def source_of(sample: zenoh.Sample) -> Source:
     if info is None:
         return ANONYMOUS
     sid = info.source_id
-    return (str(sid.zid), sid.eid)
+    return (sid.zid, sid.eid)
 
 
 def describe(source: Source) -> str:
     """``zid/eid`` (the zid shortened to 8 hex digits) or ``anonymous``."""
-    return source if isinstance(source, str) else f"{source[0][:8]}/{source[1]}"
+    return source if isinstance(source, str) else f"{str(source[0])[:8]}/{source[1]}"
 
 
 class KeyOwners:

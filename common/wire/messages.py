@@ -14,11 +14,17 @@ Fields with a fixed set of values are ``StrEnum``s: :class:`State` (Status ``sta
 (Plan ``mode``, defined with the planning math and re-exported here) and :class:`ClockMode` (the
 sim's ``lockstep``/``realtime``). Decoding returns the member; a member compares equal to its
 string and travels as a plain string.
+
+Messages are slotted dataclasses that nobody mutates once made (a handler that needs another
+message builds one). They are not ``frozen``: a frozen dataclass sets each field through
+``object.__setattr__``, which made building a per-tick message four times as costly (8,400
+against 2,000 user-space instructions for a Clarke), and the chain builds about 40 a tick.
 """
 
 from __future__ import annotations
 
 import math
+import threading
 import time
 from dataclasses import dataclass, field, fields
 from enum import StrEnum
@@ -97,9 +103,6 @@ def _finite(name: str, value: Any, bound: float = MAX_MAGNITUDE) -> float:
     return float(value)
 
 
-_FLOAT_ONLY = frozenset((float,))
-
-
 def _vector(name: str, value: Any, length: int | None = None) -> tuple[float, ...]:
     if not isinstance(value, (list, tuple)):
         raise MessageError(f"{name}: expected a list of floats, got {type(value).__name__}")
@@ -115,17 +118,24 @@ def _vector(name: str, value: Any, length: int | None = None) -> tuple[float, ..
 
 
 def _plain_floats(value: list | tuple) -> bool:
-    """True if every entry is a plain float, their sum is finite (no NaN/inf; a Python float sum of
-    at most MAX_JOINTS values below 1e308 cannot overflow into a warning) and all lie within
-    +-MAX_MAGNITUDE (an empty vector passes)."""
-    return (_FLOAT_ONLY.issuperset(map(type, value)) and math.isfinite(sum(value))
-            and (not value or -MAX_MAGNITUDE <= min(value) and max(value) <= MAX_MAGNITUDE))
+    """True if every entry is a plain float within +-MAX_MAGNITUDE (a NaN fails the comparison, an
+    empty vector passes). A loop: for the chain's 5 to 40 joints it takes a third to a half of the
+    instructions of ``map(type)``, ``sum``, ``min`` and ``max`` over the list."""
+    for x in value:
+        if type(x) is not float or not -MAX_MAGNITUDE <= x <= MAX_MAGNITUDE:
+            return False
+    return True
 
 
-def _floats(value: Any, length: int) -> bool:
-    """True if ``value`` is a list of ``length`` plain finite floats within +-MAX_MAGNITUDE: the
-    well-formed vector of the decode fast path (anything else takes the checked path)."""
-    return type(value) is list and len(value) == length and _plain_floats(value)
+def _pair(value: Any) -> bool:
+    """True if ``value`` is a list of two plain floats within +-MAX_MAGNITUDE (a NaN fails the
+    comparisons): the well-formed Clarke vector of the decode fast path (anything else takes the
+    checked path)."""
+    if type(value) is not list or len(value) != 2:
+        return False
+    x, y = value
+    return (type(x) is float and type(y) is float
+            and -MAX_MAGNITUDE <= x <= MAX_MAGNITUDE and -MAX_MAGNITUDE <= y <= MAX_MAGNITUDE)
 
 
 def _header_ok(m: Any) -> bool:
@@ -165,7 +175,7 @@ def _choice(name: str, value: Any, enum: type[E]) -> E:
     return member
 
 
-@dataclass(frozen=True, slots=True)
+@dataclass(slots=True)
 class Message:
     """Header shared by every message."""
 
@@ -245,11 +255,15 @@ def _opt(default: Any = None) -> Any:
 def _plain(value: Any) -> Any:
     kind = type(value)
     if kind is float or kind is int or kind is str or value is None:
-        return value  # the common case, before the general checks below
+        return value  # the common cases first (a tuple of floats next), before the general checks
+    if kind is tuple:
+        for x in value:
+            if type(x) is not float:
+                break
+        else:
+            return list(value)
     if isinstance(value, str):
         return str(value)  # a StrEnum member (State, SetpointSource, ...): its plain value
-    if kind is tuple and _FLOAT_ONLY.issuperset(map(type, value)):
-        return list(value)
     if isinstance(value, (tuple, list)):
         return [_plain(v) for v in value]
     if isinstance(value, dict):
@@ -259,7 +273,7 @@ def _plain(value: Any) -> Any:
     return value
 
 
-@dataclass(frozen=True, slots=True)
+@dataclass(slots=True)
 class Tick(Message):
     """Sim clock: tick ``seq`` at sim time ``t`` (s), step ``dt`` (s); ``lockstep`` mode flag."""
 
@@ -287,7 +301,7 @@ class Tick(Message):
         return cls(m["seq"], m["t"], m.get("stamp_ns", 0), dt, lockstep)
 
 
-@dataclass(frozen=True, slots=True)
+@dataclass(slots=True)
 class Clarke(Message):
     """Clarke coordinates ``rho = [re, im]`` (m).
 
@@ -319,12 +333,12 @@ class Clarke(Message):
         if not _header_ok(m) or "stop" in m:
             return None
         rho = m.get("rho")
-        if not _floats(rho, 2):
+        if not _pair(rho):
             return None
         return cls(m["seq"], m["t"], m.get("stamp_ns", 0), tuple(rho))
 
 
-@dataclass(frozen=True, slots=True)
+@dataclass(slots=True)
 class Setpoint(Message):
     """Desired Clarke position (m), velocity (m/s), acceleration (m/s^2), and where it comes from."""
 
@@ -355,12 +369,12 @@ class Setpoint(Message):
         rho, rho_dot, rho_ddot = m.get("rho"), m.get("rho_dot"), m.get("rho_ddot")
         source = m.get("source")
         member = SetpointSource._value2member_map_.get(source) if type(source) is str else None
-        if member is None or not (_floats(rho, 2) and _floats(rho_dot, 2) and _floats(rho_ddot, 2)):
+        if member is None or not (_pair(rho) and _pair(rho_dot) and _pair(rho_ddot)):
             return None
         return cls(m["seq"], m["t"], m.get("stamp_ns", 0), tuple(rho), tuple(rho_dot), tuple(rho_ddot), member)
 
 
-@dataclass(frozen=True, slots=True)
+@dataclass(slots=True)
 class Joints(Message):
     """Joint values ``q`` (m, one per joint); optional sender layout ``{psi: [rad], d: [m]}``.
 
@@ -405,7 +419,7 @@ class Joints(Message):
         if not _header_ok(m) or "layout" in m or "q_dot" in m:
             return None
         q = m.get("q")
-        if type(q) is not list or not 3 <= len(q) <= MAX_JOINTS or not _floats(q, len(q)):
+        if type(q) is not list or not 3 <= len(q) <= MAX_JOINTS or not _plain_floats(q):
             return None
         return cls(m["seq"], m["t"], m.get("stamp_ns", 0), tuple(q))
 
@@ -414,7 +428,7 @@ _ZERO2 = (0.0, 0.0)
 _REPLAN_FIELDS = ("start_rho_dot", "start_rho_ddot", "start_rho_dddot", "T_brake", "T_ramp")
 
 
-@dataclass(frozen=True, slots=True)
+@dataclass(slots=True)
 class PlanSegment:
     """One segment of a Plan: Clarke start and goal (m) and the segment's own duration (s).
 
@@ -442,7 +456,7 @@ class PlanSegment:
         return wire
 
 
-@dataclass(frozen=True, slots=True)
+@dataclass(slots=True)
 class Plan(Message):
     """A synchronised move: starts at sim time ``t0`` (s), lasts ``T`` (s) for every segment.
 
@@ -504,7 +518,7 @@ class Plan(Message):
                 "replaces": _int("replaces", m.get("replaces", 0), 0)}
 
 
-@dataclass(frozen=True, slots=True)
+@dataclass(slots=True)
 class Source(Message):
     """Setpoint source selection for one segment (:class:`SetpointSource`)."""
 
@@ -526,7 +540,7 @@ class Source(Message):
         return super(Source, cls).from_wire(m)
 
 
-@dataclass(frozen=True, slots=True)
+@dataclass(slots=True)
 class Status(Message):
     """Heartbeat of one service (1-10 Hz): lifecycle ``state``, loop ``rate_hz``, ``missed``."""
 
@@ -553,7 +567,7 @@ class Status(Message):
                 "last_error": _str("last_error", m["last_error"]), "detail": detail}
 
 
-@dataclass(frozen=True, slots=True)
+@dataclass(slots=True)
 class Error(Message):
     """One rejected input: the key it came on and why.
 
@@ -590,9 +604,24 @@ def trajectory_of(p: Plan, s: PlanSegment) -> "PointToPoint | Motion":
 
 
 def vec2(rho: Any) -> tuple[float, float]:
-    """A Clarke 2-vector ``[re, im]`` (m) as the plain float pair messages carry."""
-    re, im = rho
+    """A Clarke 2-vector ``[re, im]`` (m) as the plain float pair messages carry (a numpy array's
+    through ``tolist``: unpacking it element by element made two numpy scalars first)."""
+    tolist = getattr(rho, "tolist", None)
+    re, im = rho if tolist is None else tolist()
     return (float(re), float(im))
+
+
+_packers = threading.local()
+
+
+def _packer() -> msgpack.Packer:
+    """This thread's packer: ``msgpack.packb`` builds a new one per call, which cost a third of
+    packing a per-tick message (a packer keeps no state between ``pack`` calls, also after an error)."""
+    try:
+        return _packers.packer
+    except AttributeError:
+        _packers.packer = msgpack.Packer(use_bin_type=True)
+        return _packers.packer
 
 
 def encode(msg: Message, extra: dict[str, Any] | None = None) -> bytes:
@@ -601,7 +630,7 @@ def encode(msg: Message, extra: dict[str, Any] | None = None) -> bytes:
     wire = msg.to_wire()
     if extra:
         wire.update((name, value) for name, value in extra.items() if name not in wire)
-    return msgpack.packb(wire, use_bin_type=True)
+    return _packer().pack(wire)
 
 
 def decode(cls: type[T], payload: bytes | bytearray | memoryview) -> T:
