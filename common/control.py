@@ -89,8 +89,26 @@ class ClarkeController:
     def update_one(self, rho_d: np.ndarray, rho_dot_d: np.ndarray, rho_m: np.ndarray) -> np.ndarray:
         """:meth:`update` for one step without a measured velocity, without the checks: the
         per-tick path of a service whose inputs are float64 arrays of shape (2,) known to be
-        finite (decoded messages). Same operations, so the same command to the bit."""
-        return self._law(rho_d, rho_dot_d, rho_m, None)
+        finite (decoded messages).
+
+        The same operations in the same order as :meth:`_law`, on Python floats (a fifth of the
+        instructions of numpy's ufuncs on 2-vectors), so the same command to the bit; the norm of
+        the saturation is numpy's ``hypot``, as there (``math.hypot`` may round differently)."""
+        rdx, rdy = rho_d.tolist()
+        vdx, vdy = rho_dot_d.tolist()
+        rmx, rmy = rho_m.tolist()
+        ex, ey = rdx - rmx, rdy - rmy
+        tau = self.tau_ff
+        if self._kp_m is None:
+            kp = self._kp_s
+            ux, uy = rdx + tau * vdx + kp * ex, rdy + tau * vdy + kp * ey
+        else:
+            (k00, k01), (k10, k11) = self._kp_m.tolist()
+            ux, uy = rdx + tau * vdx + (ex * k00 + ey * k01), rdy + tau * vdy + (ex * k10 + ey * k11)
+        if self.r_max is not None:
+            scale = self.r_max / max(float(np.hypot(ux, uy)), self.r_max)
+            ux, uy = ux * scale, uy * scale
+        return np.array((ux, uy))
 
     def update(self, rho_d, rho_dot_d, rho_m, rho_dot_m=None):
         """Compute the Clarke command for one (or a batch of) control step(s).
@@ -134,8 +152,8 @@ class ClarkeController:
                              f"broadcast") from None
 
     def _law(self, rd: np.ndarray, vd: np.ndarray, rm: np.ndarray, vm: np.ndarray | None) -> np.ndarray:
-        """The control law and the radial saturation on validated float64 arrays (shared by
-        :meth:`update` and :meth:`update_one`)."""
+        """The control law and the radial saturation on validated float64 arrays (:meth:`update`;
+        :meth:`update_one` spells it out on floats)."""
         err = rd - rm
         if self._kp_m is None:
             u = rd + self.tau_ff * vd + self._kp_s * err

@@ -53,6 +53,15 @@ def _hyp(x: float, y: float) -> float:
     return math.hypot(x, y)
 
 
+def _xy(v) -> tuple[float, float]:
+    """A 2-vector (array or sequence) as two Python floats. The limiter computes on Python floats:
+    the same IEEE operations as on numpy scalars, at a fraction of their cost per operation."""
+    if type(v) is np.ndarray:
+        x, y = v.tolist()
+        return x, y
+    return float(v[0]), float(v[1])
+
+
 class SetpointLimiter:
     """Second-order, joint-exact rate limiter from the commanded setpoint to a moving source.
 
@@ -123,16 +132,16 @@ class SetpointLimiter:
         ``pos + vel * joint_norm(vel) / (2 a_max)``: the continuous stopping distance
         ``|v|^2 / (2 A)`` with the direction's Clarke acceleration ``A = a_max / joint_norm(v_hat)``.
         """
-        vx, vy = self.vel
+        vx, vy = self.vel.tolist()
         return self.pos + self.vel * (self.joint_norm(vx, vy) / (2.0 * self.a_max))
 
     def feasible(self, target_pos, target_vel) -> bool:
         """True if (target_pos, target_vel) may follow the last output within v_max and a_max."""
         tol = 1.0 + GUARD_REL_TOL
-        px, py = float(target_pos[0]), float(target_pos[1])
-        vx, vy = float(target_vel[0]), float(target_vel[1])
-        p0x, p0y = self.pos
-        v0x, v0y = self.vel
+        px, py = _xy(target_pos)
+        vx, vy = _xy(target_vel)
+        p0x, p0y = self.pos.tolist()
+        v0x, v0y = self.vel.tolist()
         v_lim, p_lim, a_lim = self.v_max * tol, self.v_max * self.dt * tol, self._a_hand * self.dt * tol
         dx, dy, dvx, dvy = px - p0x, py - p0y, vx - v0x, vy - v0y
         for a, b in self._rows:  # joint_norm(v) <= v_lim and joint_norm(dp) <= p_lim and ..., in one pass
@@ -188,12 +197,13 @@ class SetpointLimiter:
             self._a_hand = self.a_max
             self._min_time_s = 0.0
         dt = self.dt
-        p0x, p0y = float(self.pos[0]), float(self.pos[1])
-        v0x, v0y = float(self.vel[0]), float(self.vel[1])
-        tvx, tvy = float(tv[0]), float(tv[1])
-        a_t = self.joint_norm(float(ta[0]), float(ta[1]))
-        gx = float(tp[0]) - p0x - tvx * dt
-        gy = float(tp[1]) - p0y - tvy * dt
+        p0x, p0y = self.pos.tolist()
+        v0x, v0y = self.vel.tolist()
+        tpx, tpy = tp.tolist()
+        tvx, tvy = tv.tolist()
+        a_t = self.joint_norm(*ta.tolist())
+        gx = tpx - p0x - tvx * dt
+        gy = tpy - p0y - tvy * dt
         g = _hyp(gx, gy)
         if self._min_time_s > 0.0:  # first step of a slowed hand-over: size the acceleration
             T = self._min_time_s
@@ -220,7 +230,7 @@ class SetpointLimiter:
         vx, vy = v0x + dvx, v0y + dvy
         px, py = p0x + vx * dt, p0y + vy * dt
         acc = np.array([dvx / dt, dvy / dt])
-        if _hyp(float(tp[0]) - px, float(tp[1]) - py) <= LOCK_M and self.feasible(tp, tv):
+        if _hyp(tpx - px, tpy - py) <= LOCK_M and self.feasible(tp, tv):
             self.locked = True  # caught up: the source itself is a feasible next output
             self._a_hand = self.a_max
             self.pos, self.vel = tp, tv

@@ -54,11 +54,12 @@ _ZERO = np.zeros(2)
 
 @dataclass
 class Desired:
-    """A setpoint: position (m), velocity (m/s), acceleration (m/s^2), all Clarke; ``held`` flag."""
+    """A setpoint: position (m), velocity (m/s), acceleration (m/s^2), all Clarke 2-vectors (arrays,
+    or a message's float pairs as decoded); ``held`` flag."""
 
-    rho: np.ndarray
-    rho_dot: np.ndarray
-    rho_ddot: np.ndarray
+    rho: np.ndarray | tuple[float, float]
+    rho_dot: np.ndarray | tuple[float, float]
+    rho_ddot: np.ndarray | tuple[float, float]
     held: bool = False
 
 
@@ -157,7 +158,7 @@ class ControllerCore:
             return self._live(Desired(rho + v * age + 0.5 * a * age * age, v + a * age, a))
         sp = self.setpoints.get(tick)
         if sp is not None:
-            return self._live(Desired(*(np.asarray(x, dtype=float) for x in (sp.rho, sp.rho_dot, sp.rho_ddot))))
+            return self._live(Desired(sp.rho, sp.rho_dot, sp.rho_ddot))  # the limiter takes float pairs as they are
         if self.newest is None:
             return self._hold("no setpoint yet")
         if t - self.newest.t > self.stale_s:

@@ -155,11 +155,14 @@ def test_update_rejects_non_finite_and_bad_shapes(gain):
         ctrl.update(np.zeros((3, 2)), ok, np.zeros((4, 2)))
 
 
-@settings(max_examples=100, deadline=None)
-@given(vecs=st.lists(st.floats(-0.05, 0.05), min_size=6, max_size=6), kp=st.floats(0.0, 50.0),
+@settings(max_examples=200, deadline=None)
+@given(vecs=st.lists(st.floats(-0.05, 0.05), min_size=6, max_size=6),
+       kp=st.one_of(st.floats(0.0, 50.0), st.lists(st.floats(-50.0, 50.0), min_size=4, max_size=4)
+                    .map(lambda k: np.array(k).reshape(2, 2))),
        tau=st.floats(0.0, 1.0), r_max=st.one_of(st.none(), st.floats(1e-4, 0.1)))
 def test_update_one_is_update_to_the_bit(vecs, kp, tau, r_max):
-    """The services' per-tick path gives the very command update() gives."""
+    """The services' per-tick path (on Python floats) gives the very command update() (numpy) gives,
+    for scalar and full 2x2 gains, with and without saturation."""
     ctrl = ClarkeController(kp=kp, tau_ff=tau, r_max=r_max)
     rd, vd, rm = (np.array(vecs[i:i + 2]) for i in (0, 2, 4))
     assert np.array_equal(ctrl.update_one(rd, vd, rm), ctrl.update(rd, vd, rm))
