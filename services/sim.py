@@ -184,6 +184,7 @@ class Sim:
         self.clock_pub = node.publisher(keys.clock, msg.Tick)
         self.measured_pubs = [node.publisher(keys.joints_measured(k), msg.Joints) for k in range(self.K)]
         self.commands = node.subscribe(keys.joints_command("*"), msg.Joints, self.on_command, depth=16 * self.K)
+        self._segment_by_key = {keys.joints_command(k): k for k in range(self.K)}  # no key parsed per command
         self.tick = 0
         self.hold_reported = [False] * self.K
         self._outgoing: list[bytes] = []
@@ -242,17 +243,22 @@ class Sim:
     def note_late(self, joints: msg.Joints, key: str, at: float) -> None:
         """Keep where a late command's time went (the first :data:`MISSED_AT_KEPT`)."""
         published = self._tick_stamps.get(joints.seq)
-        k = self.node.keys.segment_of(key)
+        k = self.segment_of(key)
         if published is None or k is None or len(self.late_commands) >= MISSED_AT_KEPT:
             return
         stamp_ns, published_at = published
         stamped = round((joints.stamp_ns - stamp_ns) / 1e6, 3) if joints.stamp_ns > 0 else None  # 0: unstamped
         self.late_commands.append([joints.seq, k, round(1e3 * (at - published_at), 3), stamped])
 
+    def segment_of(self, key: str) -> int | None:
+        """The segment of a ``joints/command`` key (any ``seg/<k>`` for a key outside this robot)."""
+        k = self._segment_by_key.get(key)
+        return self.node.keys.segment_of(key) if k is None else k
+
     def take_command(self, joints: msg.Joints, key: str, at: float) -> None:
         """Validate a joint command and make it the newest command of its segment."""
         node = self.node
-        k = node.keys.segment_of(key)
+        k = self.segment_of(key)
         if k is None or not 0 <= k < self.K:
             node.reject(key, f"no segment {k} in this robot (0..{self.K - 1})", joints.seq)
             return

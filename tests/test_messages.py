@@ -350,9 +350,13 @@ def test_fast_path_takes_the_messages_services_send(name):
     assert fast is not None and fast == msg.MESSAGE_TYPES[name].from_wire(m)
 
 
-def test_setpoint_wire_map_is_the_generic_one():
-    """Setpoint spells its map out (four per tick); it is Message.to_wire's, in the same order."""
-    sp = EXAMPLES["Setpoint"]
-    assert list(sp.to_wire().items()) == list(msg.Message.to_wire(sp).items())
+def test_spelt_out_wire_maps_are_the_generic_one():
+    """Setpoint (four per tick) and Tick spell their maps out; they are Message.to_wire's, in the
+    same order, also for numpy floats."""
+    for name in ("Setpoint", "Tick"):
+        m = EXAMPLES[name]
+        assert list(m.to_wire().items()) == list(msg.Message.to_wire(m).items())
     np_sp = msg.Setpoint(seq=1, t=0.01, rho=tuple(np.array([1e-3, 2e-3])))
-    assert encode(np_sp) == msgpack.packb(msg.Message.to_wire(np_sp), use_bin_type=True)
+    np_tick = msg.Tick(seq=1, t=np.float64(0.01), dt=np.float64(0.01), lockstep=True)
+    for m in (np_sp, np_tick):
+        assert encode(m) == msgpack.packb(msg.Message.to_wire(m), use_bin_type=True)

@@ -281,6 +281,10 @@ class Tick(Message):
     lockstep: bool = _opt(False)
     TYPE: ClassVar[str] = "Tick"
 
+    def to_wire(self) -> dict[str, Any]:  # Message.to_wire's map, spelt out (once per tick)
+        return {"v": SCHEMA_VERSION, "seq": self.seq, "t": self.t, "stamp_ns": self.stamp_ns,
+                "dt": self.dt, "lockstep": self.lockstep}
+
     @classmethod
     def _body(cls, m):
         dt = _finite("dt", m["dt"])
