@@ -633,7 +633,9 @@ def encode(msg: Message, extra: dict[str, Any] | None = None) -> bytes:
     (plain values; the contract's fields win over an extra of the same name)."""
     wire = msg.to_wire()
     if extra:
-        wire.update((name, value) for name, value in extra.items() if name not in wire)
+        for name, value in extra.items():  # a loop: half the instructions of update() with a generator
+            if name not in wire:
+                wire[name] = value
     return _packer().pack(wire)
 
 
