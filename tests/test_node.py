@@ -108,6 +108,19 @@ def test_key_owners_first_publisher_owns_until_silent_for_the_hold():
     assert owners.owner("k") == ANONYMOUS and not owners.admit("k", a, 11.3)[0]
 
 
+def test_key_owners_count_the_silence_only_up_to_what_the_receiver_has_seen():
+    owners = KeyOwners(hold_s=0.5)
+    a = ("zid-a", 1)
+    assert owners.admit("k", a, 10.0, seen_until=9.9) == (True, None)
+    # the receiver stalled from 10.05 to 11.0: a foreign sample at the head of its backlog is not
+    # evidence that the owner fell silent (its samples of the stall may be right behind)
+    assert not owners.admit("k", ANONYMOUS, 11.0, seen_until=10.05)[0]
+    assert owners.admit("k", a, 11.0, seen_until=10.05) == (True, None)
+    # having looked, and seen nothing of the owner, for the hold: a take-over
+    ok, note = owners.admit("k", ANONYMOUS, 11.6, seen_until=11.55)
+    assert ok and "took the key over" in note
+
+
 def test_key_owners_forget_the_longest_silent_keys_first():
     owners = KeyOwners(hold_s=1.0)
     for i in range(MAX_KEYS + 10):
@@ -131,7 +144,7 @@ def test_a_second_live_publisher_is_rejected_and_counted_then_takes_over_once_th
         settle(node, lambda: got == [1, 2] and node.rejected == 1)
         assert node.detail["foreign"] == {"unit/stream": 1}
         assert "second publisher anonymous" in node._last_error
-        time.sleep(0.4)  # the owner silent for longer than the hold: the next publisher takes over
+        spin_for(node, 0.4)  # the owner silent, as the node sees, for longer than the hold: the next publisher takes over
         put(node, "unit/stream", msg.encode(msg.Clarke(seq=0, rho=(0.0, 0.0))))
         settle(node, lambda: got == [1, 2, 0])
         owner.put(msg.Clarke(seq=3, rho=(0.0, 0.0)))  # now the first publisher is the second one
@@ -141,6 +154,31 @@ def test_a_second_live_publisher_is_rejected_and_counted_then_takes_over_once_th
         node.publisher(goal, msg.Clarke).put(msg.Clarke(seq=1, rho=(0.0, 0.0)))
         put(node, goal, msg.encode(msg.Clarke(seq=2, rho=(0.0, 0.0))))
         settle(node, lambda: shared == [1, 2])
+
+
+def test_a_stalled_node_taking_its_backlog_keeps_the_owner_of_a_key():
+    """A node that did not look for longer than the hold (a stopped or starved process) and then
+    takes a backlog that starts with a foreign sample: the owner keeps the key (before, the foreign
+    sample took it over and every later sample of the owner was rejected as foreign)."""
+    settings = BusSettings(mode="peer", connect=(), robot="unit", heartbeat_timeout_s=0.3)
+    with Node("test", settings, handle_signals=False, watch_peers=False) as node:
+        got = []
+        node.subscribe("unit/stream", msg.Clarke, lambda m, key: got.append(m.seq))
+        owner = node.publisher("unit/stream", msg.Clarke)
+        owner.put(msg.Clarke(seq=1, rho=(0.0, 0.0)))
+        settle(node, lambda: got == [1])
+        time.sleep(0.5)  # the node stalls (it does not spin) for longer than the hold ...
+        put(node, "unit/stream", msg.encode(msg.Clarke(seq=2 ** 40, rho=(0.0, 0.0))))  # ... while a foreign
+        owner.put(msg.Clarke(seq=2, rho=(0.0, 0.0)))                                   # and the owner publish
+        owner.put(msg.Clarke(seq=3, rho=(0.0, 0.0)))
+        settle(node, lambda: got == [1, 2, 3] and node.rejected == 1)
+        assert node.detail["foreign"] == {"unit/stream": 1}
+
+
+def spin_for(node: Node, seconds: float) -> None:
+    deadline = time.monotonic() + seconds
+    while time.monotonic() < deadline:
+        node.spin(0.02)
 
 
 def test_an_input_dropped_from_its_own_handler_receives_nothing_more(node):

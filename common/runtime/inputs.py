@@ -70,6 +70,9 @@ class Input(Generic[msg.T]):
         self.rejected = 0
         self.received_at = 0.0
         """``time.perf_counter()`` (s) when the message being handled was taken from Zenoh."""
+        self.seen_until = time.perf_counter()
+        """``time.perf_counter()`` (s) before which every sample that arrived has been taken: the
+        start of the last :meth:`poll` that emptied the channel (the owner rule's ``seen_until``)."""
 
     def wake(self) -> None:
         """Make a blocked :meth:`wait` return (from any thread or a signal handler)."""
@@ -102,7 +105,7 @@ class Input(Generic[msg.T]):
             return 0
         owners = self.owners
         if owners is not None and sample is not None:  # a valid message: is it the owner's?
-            admitted, note = owners.admit(key, source_of(sample), self.received_at)
+            admitted, note = owners.admit(key, source_of(sample), self.received_at, self.seen_until)
             if not admitted:
                 self.foreign += 1
                 self._on_foreign(key, note, m.seq)  # decoded already: no second parse of the payload
@@ -119,9 +122,11 @@ class Input(Generic[msg.T]):
         while self.injected and not self.closed:
             self.received_at = time.perf_counter()
             n += self._handle(*self.injected.popleft())
+        start = time.perf_counter()
         while not self.closed and (sample := self._sub.try_recv()) is not None:
             self.received_at = time.perf_counter()
             n += self._take(sample)
+        self.seen_until = start  # everything that had arrived when this poll started is taken
         return n
 
     def wait(self) -> int:

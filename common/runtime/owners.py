@@ -14,6 +14,11 @@ session's Zenoh id and the publisher's id in it) on each sample, and every
 - once the owner has been silent for ``hold_s`` (it crashed, was restarted, the link was cut), the
   next publisher takes the key over; the take-over is logged. A restarted service has a new Zenoh
   id, so it is a new publisher and its ``seq`` starts a new stream.
+- the silence counts only while the receiver was looking: a receiver that takes its samples from a
+  queue passes ``seen_until``, the last time it found the queue empty. A receiver that stalled (a
+  loaded observer at low priority, a stopped process) and then takes its backlog must not read its
+  own stall as the owner's silence: under a flood, the first foreign sample of the backlog took the
+  key over and the owner's own samples became foreign.
 
 Samples without source info (a raw Zenoh client of another framework) form one publisher,
 ``anonymous``. Keys several publishers share by design (:data:`common.wire.keys.SHARED_KINDS`:
@@ -61,9 +66,13 @@ class KeyOwners:
         self.hold_s = hold_s
         self._owners: collections.OrderedDict[str, list] = collections.OrderedDict()  # key -> [source, last_s]
 
-    def admit(self, key: str, source: Source, now: float) -> tuple[bool, str | None]:
-        """Whether the sample of ``source`` on ``key`` at ``now`` (monotonic s) is admitted, and a
-        note: why it is rejected, or that ``source`` took the key over from a silent owner."""
+    def admit(self, key: str, source: Source, now: float, seen_until: float | None = None) -> tuple[bool, str | None]:
+        """Whether the sample of ``source`` on ``key``, taken at ``now`` (monotonic s), is admitted,
+        and a note: why it is rejected, or that ``source`` took the key over from a silent owner.
+
+        ``seen_until`` (same clock, <= ``now``): every sample that arrived before it has been taken
+        (the receiver found its queue empty then); the owner's silence is counted up to it. None:
+        up to ``now`` (a receiver that takes each sample as it arrives)."""
         entry = self._owners.get(key)
         if entry is None:
             if len(self._owners) >= MAX_KEYS:
@@ -75,7 +84,7 @@ class KeyOwners:
             entry[1] = now
             self._owners.move_to_end(key)
             return True, None
-        silent = now - last
+        silent = (now if seen_until is None else seen_until) - last
         if silent < self.hold_s:
             return False, (f"second publisher {describe(source)} on this key: it belongs to {describe(owner)}, "
                            f"live ({silent:.3f} s since its last message, hold {self.hold_s:g} s); ignored")

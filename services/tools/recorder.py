@@ -29,8 +29,13 @@ from common.wire.config import HEARTBEAT_TIMEOUT_S, BusSettings
 from common.wire.keys import Keys, is_shared, key_kind, message_type
 
 
-CHANNEL_DEPTH = 1 << 17
-"""Samples a subscription holds before Zenoh's receive thread waits for the drainer."""
+CHANNEL_DEPTH = 1 << 19
+"""Samples a subscription holds before Zenoh's receive thread waits for the drainer (and the
+publishers, which drop rather than block, drop what waits for it). A lockstep demo of three moves
+sends the recorder about 6 x 10^4 samples and saturates both cores, so the drainer at nice 10 may
+barely run until the end; with a flood of 10^5 foreign messages on top (tests/integration/
+test_fuzz_scale.py) that is more than 2^17. A queued sample costs about 700 bytes (measured with
+120-byte payloads), so this bound is about 370 MB, taken only while the drainer is starved."""
 DRAIN_S = 0.02
 """The drainer takes what arrived every this often, s (in batches: one wake-up per batch)."""
 DRAINER_NICE = 10
@@ -66,6 +71,7 @@ class Recorder:
         self.foreign: collections.Counter[str] = collections.Counter()
         """Foreign samples (not published by the services) per key kind, not recorded."""
         self._owners = KeyOwners(HEARTBEAT_TIMEOUT_S)
+        self._seen_until = time.monotonic()  # the owner rule's seen_until: the start of the last whole drain
         self.last_at = time.monotonic()
         self.status: dict[tuple[str, int | None], msg.Status] = {}
         # FIFO channels drained by one thread (as the logger does): Zenoh's receive path only
@@ -93,16 +99,18 @@ class Recorder:
         """Take everything the channels hold now (the drainer does it every DRAIN_S; every read
         does it first, so what a caller reads is complete up to the moment it asks)."""
         with self._drain_lock:  # one taker at a time keeps the arrival order
+            start = time.monotonic()
             for sub in self._subs:
                 while (sample := sub.try_recv()) is not None:
                     self._on_sample(sample)
+            self._seen_until = start  # what had arrived when this pass started is taken
 
     def _on_sample(self, sample: zenoh.Sample) -> None:
         if sample.kind != zenoh.SampleKind.PUT:
             return
         key = str(sample.key_expr)
         source = source_of(sample)
-        if not is_shared(key) and not self._owners.admit(key, source, time.monotonic())[0]:
+        if not is_shared(key) and not self._owners.admit(key, source, time.monotonic(), self._seen_until)[0]:
             with self._lock:
                 self.foreign[key_kind(key)[0]] += 1
             return
