@@ -29,3 +29,23 @@ def test_window_figures(monkeypatch, tmp_path: Path):
     assert f["cpus"] == (os.cpu_count() or 1) and len(f["load_avg_1min"]) == 2
     assert f["steal_s"] == pytest.approx(2.0)
     assert f["steal_percent"] > 0
+
+
+def test_a_check_on_time_fails_on_a_quiet_machine_and_is_an_expected_failure_on_a_busy_one(monkeypatch, tmp_path: Path):
+    from tests.integration import harness
+
+    stat = tmp_path / "stat"
+    stat.write_text(STAT.format(s0=0, s1=0))
+    monkeypatch.setattr(host_cpu, "steal_seconds", lambda: steal_seconds(stat))
+    monkeypatch.setattr(harness, "load_average_1min", lambda: 0.0)
+    window = harness.HostWindow()
+    with window.on_time("nothing wrong"):  # a passing check passes
+        pass
+    with pytest.raises(AssertionError, match="late"), window.on_time("a bound"):
+        raise AssertionError("late")       # quiet: no steal, no load before
+    stat.write_text(STAT.format(s0=USER_HZ * 10**4, s1=USER_HZ * 10**4))  # the hypervisor took most of the time
+    with pytest.raises(pytest.xfail.Exception, match=r"a bound, a check that needs the CPU on time, failed on a busy "
+                                                     r"machine \(the hypervisor took .* %.*\): late"), window.on_time("a bound"):
+        raise AssertionError("late")
+    with pytest.raises(ValueError), window.on_time("a bound"):
+        raise ValueError("a bug is not the machine's fault")

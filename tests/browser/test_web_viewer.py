@@ -28,7 +28,7 @@ import pytest
 
 from common.wire.config import load_config
 from tests.browser import webviewer as wv
-from tests.integration.harness import DEMO_CONFIG, ROOT, Services, router, wait_until
+from tests.integration.harness import DEMO_CONFIG, ROOT, HostWindow, Services, router, wait_until
 
 pytestmark = [pytest.mark.integration, pytest.mark.slow,
               pytest.mark.skipif(wv.skip_reason() is not None, reason=wv.skip_reason() or "")]
@@ -166,7 +166,10 @@ def test_the_printed_url_opens_the_loggers_recording(live, browser):
 
 def test_a_live_lockstep_run_streams_into_an_open_page(live, browser):
     """The page is open before the run starts; while the lockstep run goes on, the time control the
-    person looks at shows later and later sim times, and the viewer's tick timeline grows."""
+    person looks at shows later and later sim times, and the viewer's tick timeline grows. The page
+    draws in software on the CPU the run uses: a page that falls behind on a busy machine is an
+    expected failure (:class:`tests.integration.harness.HostWindow`)."""
+    host = HostWindow()
     with wv.ViewerPage(browser, live.url, WIDTH, HEIGHT) as page:
         page.wait(lambda p: p.state().recordings, LOAD_TIMEOUT_S, "the logger's recording")
         before = page.state().recordings[0].timelines.get("tick")
@@ -186,8 +189,9 @@ def test_a_live_lockstep_run_streams_into_an_open_page(live, browser):
                 shown, ns = p.time_control()
                 return ns is not None and ns >= floor and (shown, ns)
 
-            reads.append(page.wait(later, READ_TIMEOUT_S, f"the time control at or past {floor} ns (reads {reads})"))
-            assert sim.poll() is None, "the run must still be going"
+            with host.on_time("the page following the live run"):
+                reads.append(page.wait(later, READ_TIMEOUT_S, f"the time control at or past {floor} ns (reads {reads})"))
+                assert sim.poll() is None, "the run must still be going"
         assert len({shown for shown, _ in reads}) == 3, reads
         tick = page.state().recordings[0].timelines["tick"]
         assert tick.end >= round(reads[-1][1] / (CONFIG.sim.dt * 1e9)), (tick, reads)

@@ -4,7 +4,7 @@ from pathlib import Path
 
 import pytest
 
-from tests.integration.harness import endpoint, keys, recorder, services, session  # noqa: F401
+from tests.integration.harness import endpoint, host, keys, recorder, services, session  # noqa: F401
 
 HERE = Path(__file__).resolve().parent
 

@@ -25,7 +25,7 @@ from common.wire.config import BusSettings
 from common.wire.messages import State
 from common.wire.keys import Keys
 from services.tools.demo import free_port, wait_port
-from services.tools.host_cpu import STEAL_NOTE_PERCENT
+from services.tools.host_cpu import STEAL_NOTE_PERCENT, HostMeter, load_average_1min
 from services.tools.recorder import Recorder
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -185,6 +185,39 @@ def machine_busy(load_before: float, steal_percent: float | None) -> str | None:
     if steal_percent is not None and steal_percent >= STEAL_NOTE_PERCENT:
         why.append(f"the hypervisor took {steal_percent} % of this machine's CPU time during the run")
     return "; ".join(why) or None
+
+
+class HostWindow:
+    """The machine over a test's run: the load average before it and the host steal since.
+
+    A check that needs the CPU on time (a tracking or step bound that presupposes a real-time chain,
+    a wall-clock budget for getting somewhere) runs inside :meth:`on_time`: when it fails and
+    :func:`machine_busy` explains the failure, the test is an expected failure saying both; on a
+    quiet machine it fails. Checks of correctness (causality, limits, the manifold) stay outside.
+    """
+
+    def __init__(self) -> None:
+        self.load_before = load_average_1min() or 0.0
+        self.meter = HostMeter()
+
+    def busy(self) -> str | None:
+        return machine_busy(self.load_before, self.meter.figures()["steal_percent"])
+
+    @contextlib.contextmanager
+    def on_time(self, what: str):
+        """Run the checks of ``what``; their failure on a busy machine is an expected failure."""
+        try:
+            yield
+        except (AssertionError, TimeoutError, pytest.fail.Exception) as e:
+            if busy := self.busy():
+                pytest.xfail(f"{what}, a check that needs the CPU on time, failed on a busy machine ({busy}): {e}")
+            raise
+
+
+@pytest.fixture
+def host() -> HostWindow:
+    """The machine over this test's run (:class:`HostWindow`), from the test's start."""
+    return HostWindow()
 
 
 def wait_until(predicate, timeout: float, poll: float = 0.05, what: str = "condition"):

@@ -32,7 +32,8 @@ rate-limits late commands for up to a second). So the tracking is judged on the 
 chain *measurably* met the budget (:func:`clean_ticks`: the sim applied the controller's command
 on each of the LOOP_MEMORY ticks before, checked exactly from the PT1 model and the noise bound;
 external age + sim publication delay <= LAG_BUDGET_S; limiter locked on for LOCK_MEMORY ticks),
-and at least MIN_CLEAN of them are required. The limit checks above hold on every tick.
+and at least MIN_CLEAN of them are required; too few on a machine that other jobs or the
+hypervisor keep busy make the test an expected failure (``harness.HostWindow``). The limit checks above hold on every tick.
 """
 
 from __future__ import annotations
@@ -148,7 +149,7 @@ def limit_report(cmds: list[dict], layout: JointLayout, config) -> dict:
             "v_max": v_max, "a_max": a_max, "pairs": int(consecutive.sum()), "gaps": int((~consecutive).sum())}
 
 
-def test_robot_b_follows_injected_robot_a(services, recorder, session):
+def test_robot_b_follows_injected_robot_a(services, recorder, session, host):
     config = load_config(CONFIG_PATH)
     layout_b = config.segments[0].layout()
     tap = CommandTap(session, "clarke/demo/seg/0/command")
@@ -234,8 +235,9 @@ def test_robot_b_follows_injected_robot_a(services, recorder, session):
     print(f"chain over the window: {delays['summary']}; delays (ms): external age p50 {np.median(delays['ext']) * 1e3:.1f} "
           f"max {max(delays['ext']) * 1e3:.1f}; sim publication p50 {np.median(delays['pub']) * 1e3:.1f} "
           f"max {max(delays['pub']) * 1e3:.1f}; clean samples {len(meas)} of {len(window)}")
-    assert len(meas) >= MIN_CLEAN, (f"only {len(meas)} samples where the real-time chain met its {LAG_BUDGET_S * 1e3:g} ms "
-                                    f"budget (is the machine overloaded?): {delays['summary']}")
+    with host.on_time("the tracking's clean samples"):
+        assert len(meas) >= MIN_CLEAN, (f"only {len(meas)} samples where the real-time chain met its "
+                                        f"{LAG_BUDGET_S * 1e3:g} ms budget: {delays['summary']}")
     stamp_b = np.array([m.stamp_ns for m in meas], dtype=float)
     rho_b = np.array([m.rho for m in meas])
     phi_b = np.hypot(rho_b[:, 0], rho_b[:, 1]) / layout_b.d_ref

@@ -19,8 +19,7 @@ import numpy as np
 import pytest
 
 from common.wire.messages import ClockMode
-from services.tools.host_cpu import HostMeter
-from tests.integration.harness import machine_busy, wait_until
+from tests.integration.harness import wait_until
 from tests.integration.system import CONFIG, K, stop_and_check_all
 
 pytestmark = [pytest.mark.integration, pytest.mark.slow]
@@ -35,9 +34,7 @@ def sim_ticks(rec) -> int:
     return st.detail.get("ticks", 0) if st is not None else 0
 
 
-def test_realtime_30s_at_100hz_with_4_segments(services, recorder, endpoint, capsys):
-    load_before = os.getloadavg()[0]
-    host = HostMeter()
+def test_realtime_30s_at_100hz_with_4_segments(services, recorder, endpoint, capsys, host):
     services.start_system(lockstep=False, planner_args=("--moves", "0"), sim_args=("--max-ticks", str(TICKS)))
     wait_until(lambda: sim_ticks(recorder) >= 1, 120, what="the sim ticking")
     t0 = time.monotonic()
@@ -64,8 +61,8 @@ def test_realtime_30s_at_100hz_with_4_segments(services, recorder, endpoint, cap
             "p50": round(float(np.percentile(chain_ms, 50)), 3), "p99": round(float(np.percentile(chain_ms, 99)), 3),
             "n": int(chain_ms.size)},
         "plans": len(recorder.get("plan")),
-        "load_average_1min (before, after)": (round(load_before, 2), round(os.getloadavg()[0], 2)),
-        "host steal %": host.figures()["steal_percent"],
+        "load_average_1min (before, after)": (host.load_before, round(os.getloadavg()[0], 2)),
+        "host steal %": host.meter.figures()["steal_percent"],
         "steal by tick (sim)": {k: v for k, v in sim.detail.get("steal", {}).items() if k != "missed_steal_ms"},
     }
     with capsys.disabled():
@@ -80,9 +77,6 @@ def test_realtime_30s_at_100hz_with_4_segments(services, recorder, endpoint, cap
         assert steal["missed_ticks"] <= sim.missed <= K * (steal["missed_ticks"] + 4)
         assert steal["missed_ticks_with_steal"] <= steal["missed_ticks"]
     assert lat["p50"] < 10.0, "the median loop latency must fit in one tick"
-    if sim.missed > MISSED_FRACTION * K * TICKS:
-        busy = machine_busy(load_before, report["host steal %"])
-        if busy:
-            pytest.xfail(f"{busy}: {report}")
-        pytest.fail(f"too many missed deadlines: {report}")
+    with host.on_time("the deadlines"):
+        assert sim.missed <= MISSED_FRACTION * K * TICKS, f"too many missed deadlines: {report}"
     assert len(recorder.get("plan")) >= 2, "moves kept coming during the run"

@@ -36,7 +36,7 @@ from services.tools.demo import free_port, run_demo, wait_port
 from services.tools.recorder import Recorder
 from services.tools.secure import issue, write_certificate, write_private
 from services.tools.summary import run_end, summarize
-from tests.integration.harness import (DEMO_CONFIG, ROOT, STOP_TIMEOUT_S, Services, machine_busy, planner_done,
+from tests.integration.harness import (DEMO_CONFIG, ROOT, STOP_TIMEOUT_S, Services, planner_done,
                                       router, run_split_over_two_routers, wait_until)
 
 ATTACK_SEQ = 900_000_000
@@ -215,25 +215,21 @@ def test_demo_secure_lockstep(keystore, tmp_path):
 
 
 @pytest.mark.slow
-def test_demo_secure_realtime(keystore, tmp_path):
+def test_demo_secure_realtime(keystore, tmp_path, host):
     """The demo's checks in realtime. Those that depend on keeping up with wall time (no missed
     deadline, and the final error, which missed commands spoil) are, like test_realtime.py,
     an expected failure when other jobs oversubscribed the cores before the run started or the
-    hypervisor took a large share of the CPU time during it."""
-    load_before = os.getloadavg()[0]
+    hypervisor took a large share of the CPU time during it (``harness.HostWindow``)."""
     summary = run_demo(str(DEMO_CONFIG), tmp_path / "out", lockstep=False, seed=4, moves=1,
                        launch_path=str(ROOT / "deploy" / "launch.toml"), quiet=True, secure_dir=str(keystore))
     checks = dict(summary["checks"])
     timing = {name: checks.pop(name) for name in ("deadlines", "final_error_below_noise")}
     assert all(checks.values()), json.dumps(summary["checks"])
-    if not all(timing.values()):
-        figures = {"checks": timing, "missed": summary["missed_deadlines"], "ticks": summary["ticks"],
-                   "load_average_1min (before, after)": (round(load_before, 2), round(os.getloadavg()[0], 2)),
-                   "host steal %": summary["machine"]["steal_percent"]}
-        busy = machine_busy(load_before, summary["machine"]["steal_percent"])
-        if busy:
-            pytest.xfail(f"{busy}: {figures}")
-        pytest.fail(f"realtime checks failed: {figures}")
+    figures = {"checks": timing, "missed": summary["missed_deadlines"], "ticks": summary["ticks"],
+               "load_average_1min (before, after)": (host.load_before, round(os.getloadavg()[0], 2)),
+               "host steal %": summary["machine"]["steal_percent"]}
+    with host.on_time("the realtime checks"):
+        assert all(timing.values()), f"realtime checks failed: {figures}"
 
 
 def test_a_router_of_another_keystore_is_a_clear_error(keystore, tmp_path):

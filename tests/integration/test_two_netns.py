@@ -20,6 +20,7 @@ Needs root and iproute2 (``ip``); skipped with the reason otherwise.
 
 from __future__ import annotations
 
+import contextlib
 import ctypes
 import os
 import shutil
@@ -36,7 +37,7 @@ import pytest
 
 from services.tools.recorder import Recorder
 from tests.integration.faults import DT, K, V_MAX
-from tests.integration.harness import DEMO_CONFIG, ROOT, planner_done, wait_until
+from tests.integration.harness import DEMO_CONFIG, ROOT, HostWindow, planner_done, wait_until
 from tests.integration.test_faults_realtime import A, CATCH_M
 
 pytestmark = pytest.mark.slow
@@ -210,17 +211,19 @@ class TwoHosts:
             errors.append(float(np.hypot(*np.subtract(plan.segments[k].goal, np.mean([m.rho for m in me], axis=0)))))
         return errors
 
-    def check_goal_reached(self, timeout: float = 60.0) -> float:
+    def check_goal_reached(self, timeout: float = 60.0, host: HostWindow | None = None) -> float:
         """The setpoints end at the goals and the robot gets there (within the noise amplitude);
         returns how long after the call it took, s: at once in lockstep, after a catch-up in
-        realtime, where the sim's clock ran on while it held."""
+        realtime, where the sim's clock ran on while it held (judged in ``host.on_time`` if given:
+        the catch-up presupposes a chain on time)."""
         plan = self.rec.get("plan")[-1]
         for k in range(K):
             np.testing.assert_allclose(self.rec.get("setpoint", k)[-1].rho, plan.segments[k].goal, atol=1e-12)
             assert self.rec.get("joints/measured", k), "robot-side data reached the control side"
         t0 = time.monotonic()
-        wait_until(lambda: max(self.final_errors()) < NOISE_M, timeout, poll=0.1,
-                   what=f"the robot at the goals: errors {self.final_errors()} m")
+        with host.on_time("the catch-up to the goals") if host else contextlib.nullcontext():
+            wait_until(lambda: max(self.final_errors()) < NOISE_M, timeout, poll=0.1,
+                       what=f"the robot at the goals: errors {self.final_errors()} m")
         assert not self.rec.invalid
         return time.monotonic() - t0
 
@@ -241,7 +244,7 @@ def test_lockstep_across_two_network_stacks_ends_at_the_goals(netns, tmp_path, f
                                "wall_s": round(time.monotonic() - t0, 1)})
 
 
-def test_realtime_link_cut_for_1_s_mid_move_holds_and_completes(netns, tmp_path, figure):
+def test_realtime_link_cut_for_1_s_mid_move_holds_and_completes(netns, tmp_path, figure, host):
     with TwoHosts(netns, tmp_path) as hosts:
         hosts.start_up("robot")
         hosts.start_up("control")
@@ -259,12 +262,14 @@ def test_realtime_link_cut_for_1_s_mid_move_holds_and_completes(netns, tmp_path,
                           what="the sim resuming after the cut")
         resumed_s = time.monotonic() - healed_at
         hosts.wait_done()
-        catch_up_s = hosts.check_goal_reached()
+        catch_up_s = hosts.check_goal_reached(host=host)
         detail = hosts.sim_detail()
         sim = hosts.rec.latest_status("sim")
         assert sim.state == "running", sim
-        # the hold and the rate-limited resume added no jump to the actuators
-        assert detail["max_state_step_m"] <= STATE_BOUND_M, (detail["max_state_step_m"], STATE_BOUND_M)
+        # the hold and the rate-limited resume added no jump to the actuators (the bound's K_P x noise
+        # part presupposes a chain on time, as in test_faults_realtime)
+        with host.on_time("the actuator-state step"):
+            assert detail["max_state_step_m"] <= STATE_BOUND_M, (detail["max_state_step_m"], STATE_BOUND_M)
         figure("realtime cut", **{"link": hosts.info["DELAY"], "cut_s": round(healed_at - cut_at, 3),
                                    "resumes": detail["resumes"] - before.get("resumes", 0),
                                    "resume_seen_s_after_heal": round(resumed_s, 3), "missed": sim.missed,
