@@ -125,6 +125,7 @@ def summarize(rec, config: Config, *, mode: ClockMode, seed: int, moves: int, wa
     scheduling = chain_scheduling(rec, config)
     clock = rec.get("clock", services_only=True)
     ticks = len({m.seq for m in clock})
+    missing = (max((m.seq for m in clock), default=-1) + 1) - ticks
     sim_time = max((m.t for m in clock), default=0.0)
     plans = rec.get("plan", services_only=True)
     lim = config.limits
@@ -145,6 +146,7 @@ def summarize(rec, config: Config, *, mode: ClockMode, seed: int, moves: int, wa
         "processes_exited_0": all(r["exit"] == 0 for r in processes),
         "published_messages_valid": not rec.invalid,
         "chain_scheduling_uniform": len(set(scheduling.values())) <= 1,
+        "recording_complete": missing == 0,
     }
     return {
         "ok": all(checks.values()),
@@ -163,7 +165,7 @@ def summarize(rec, config: Config, *, mode: ClockMode, seed: int, moves: int, wa
         "max_constraint_residual": max((p["max_constraint_residual"] or 0.0) for p in per),
         "invalid_messages": len(rec.invalid),
         "foreign_messages": {"second_publisher": dict(rec.foreign), "invalid_without_source": len(rec.invalid_foreign)},
-        "recorded_ticks_missing": (max((m.seq for m in clock), default=-1) + 1) - ticks,
+        "recorded_ticks_missing": missing,
         "processes": processes,
         "chain_scheduling": scheduling,
         "per_segment": per,
