@@ -421,8 +421,13 @@ class ViewerPage:
 
     def time_control(self) -> tuple[str, int | None]:
         """The time panel's current time as the page shows it (e.g. ``"+5.470s"``) and, from the
-        widget's description ("Timestamp: 5 470 000 000"), in the timeline's unit (ns for sim_time)."""
-        (box,) = self.widgets("textInput", "Current time")
+        widget's description ("Timestamp: 5 470 000 000"), in the timeline's unit (ns for sim_time);
+        ``("", None)`` while the frame on screen has no time control (seen once in CI, in the
+        middle of a live run on a loaded host); a wait on it then goes on until its timeout."""
+        boxes = self.widgets("textInput", "Current time")
+        if not boxes:
+            return "", None
+        (box,) = boxes
         digits = re.sub(r"\D", "", box.description)
         return box.value, int(digits) if digits else None
 
