@@ -6,7 +6,9 @@ ahead of time and its ``t`` is the sim time at which the move starts: 0 for the 
 start-up), and for move m+1 ``[planner] settle_s`` after move m ends (issued as soon as the plan
 of move m is seen). The trajectory generator starts the move at the first tick at or after that
 time, so in lockstep the whole run is a function of the config and the seed, whenever the
-planner's messages happen to arrive (as long as they arrive in time). A restarted planner learns the moves already issued
+planner's messages happen to arrive (as long as they arrive in time). Until a plan of the goal set
+issued last is seen, the same messages are published again every :data:`GOAL_RESEND_S` (a lost goal
+would stall the run). A restarted planner learns the moves already issued
 from the latched goals and plan, and does not issue a finished move again.
 
 ``--retarget-every S`` (S > 0 s of sim time) starts goal set m+1 S after goal set m started
@@ -20,6 +22,8 @@ and continues it instead of planning again from its start pose.
 
 from __future__ import annotations
 
+import time
+
 import numpy as np
 
 from common.wire import messages as msg
@@ -29,6 +33,14 @@ from common.wire.config import Config
 from common.sampling import sample_clarke
 from common.runtime.cli import load, service_parser
 from services.trajectory import MAX_GOAL_SETS_AHEAD, goal_error
+
+
+GOAL_RESEND_S = 0.5
+"""Until a plan of the goal set issued last is seen, that set is published again this often (wall
+s): a goal is published once, and a flood on the goal keys can evict it from the trajectory
+generator's input before its loop takes it (seen in tests/integration/test_fuzz_scale.py: the run
+then waited for the lost goal forever). The same messages again: the generator ignores a goal set
+it has planned, and a pending one is only stored once more."""
 
 
 class PlannerCore:
@@ -68,6 +80,10 @@ class PlannerCore:
         if self.plan is None or p.seq >= self.plan.seq:
             self.plan = p
             self.issued = max(self.issued, p.goal_seq)
+
+    def planned(self, goal_seq: int) -> bool:
+        """Whether a plan of goal set ``goal_seq`` (or a newer one) has been seen."""
+        return self.plan is not None and self.plan.goal_seq >= goal_seq
 
     def finished(self) -> bool:
         return self.moves > 0 and self.issued >= self.moves
@@ -131,6 +147,8 @@ def run(node: Node, config: Config, seed: int, moves: int, retarget_every: float
     node.wait_latched()
     node.ready()
     node.set_state(msg.State.WAITING)
+    sent: list[msg.Clarke] = []  # the goal set this planner issued last, until a plan of it is seen
+    resend_at = 0.0
     while node.running:
         node.spin()
         t = clock[0] if clock else None
@@ -138,12 +156,18 @@ def run(node: Node, config: Config, seed: int, moves: int, retarget_every: float
         move = core.next_move()
         if move is not None:
             stamp, start = msg.now_ns(), core.start_time(move)
-            for k, (pub, rho) in enumerate(zip(goal_pubs, core.goals(move))):
-                pub.put(msg.Clarke(seq=move, t=start, stamp_ns=stamp, rho=msg.vec2(rho)))
+            sent = [msg.Clarke(seq=move, t=start, stamp_ns=stamp, rho=msg.vec2(rho)) for rho in core.goals(move)]
+            for pub, goal in zip(goal_pubs, sent):
+                pub.put(goal)
+            resend_at = time.monotonic() + GOAL_RESEND_S
             core.saw_goal(move)
             node.set_state(msg.State.RUNNING)
             node.log(f"move {move}{'/' + str(moves) if moves else ''}: goals issued at t = "
                      f"{t if t is not None else 0.0:.2f} s, to start at t = {start:.2f} s")
+        elif sent and not core.planned(sent[0].seq) and time.monotonic() >= resend_at:
+            for pub, goal in zip(goal_pubs, sent):  # the same messages: a duplicate changes nothing
+                pub.put(goal)
+            resend_at = time.monotonic() + GOAL_RESEND_S
         elif core.done(t):
             node.set_state(msg.State.DONE)
 
