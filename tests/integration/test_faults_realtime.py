@@ -166,8 +166,7 @@ def test_realtime_sigstop_controller_holds_and_resumes_rate_limited(endpoint, tm
     assert hold_ticks >= RESUME_AFTER_TICKS, (s0, e)
     assert d["resumes"] > resumes_before, (d, resumes_before)
     fresh = min((c for c in sent if c[0] >= cont_ns and c[1] >= e), key=lambda c: c[0])
-    jump = float(np.max(np.abs(fresh[2] - u)))
-    assert jump > CATCH_M, f"the freeze left a jump of {jump:.2e} m only: the limiter had nothing to ramp"
+    jump = float(np.max(np.abs(fresh[2] - u)))  # judged last: the freeze must land while the robot moves
     if hold_ticks > TIMEOUT_TICKS + 1:  # held longer than command_timeout_s: reported, and cleared on resume
         assert reported is not None, (hold_ticks, d)
     if freeze_s > CONFIG.sim.command_timeout_s:
@@ -186,7 +185,10 @@ def test_realtime_sigstop_controller_holds_and_resumes_rate_limited(endpoint, tm
     after = [j for j in sorted(measured) if j >= s0]
     meas_step = max(float(np.max(np.abs(measured[b] - measured[a])))
                     for a, b in zip(after, after[1:]) if b == a + 1)
-    with host.on_time("the actuator-state step and the final error"):
+    with host.on_time("the freeze landing mid-move, the actuator-state step and the final error"):
+        # the signal is sent a third into the move by the test's wall clock; a loaded machine can
+        # deliver it where the setpoint barely moves, and then the limiter has nothing to ramp
+        assert jump > CATCH_M, f"the freeze left a jump of {jump:.2e} m only: the limiter had nothing to ramp"
         assert d["max_state_step_m"] <= state_bound, (d["max_state_step_m"], base)
         assert meas_step <= state_bound + 2 * NOISE + FLOAT_M, meas_step
         assert final < NOISE, final
