@@ -47,9 +47,11 @@ Realtime on a shared 2-core machine: nothing here asserts a wall-clock latency o
 missed deadlines; every wait is bounded. The final error and the state step presuppose a chain that
 is mostly on time: the loop ``e_{k+1} = a e_k - (1 - a) K_P e_{k-d}`` with d ticks of delay has
 the spectral radius 0.46, 0.70, 0.93, 1.01 for d = 0..3, so a chain late by two ticks and more
-(a host that takes a third of the CPU) rings or oscillates around the goal. Those two checks fail
-as expected failures on a machine that other jobs or the hypervisor keep busy
-(``harness.HostWindow``); the hold's checks, by causality, hold whatever the load.
+(a host that takes a third of the CPU) rings or oscillates around the goal. And the freeze is
+sent a third into the move by the test's wall clock: a loaded machine can deliver it where the
+setpoint barely moves, so that the limiter has nothing to ramp. Those three checks (the jump, the
+state step, the final error) fail as expected failures on a machine that other jobs or the
+hypervisor keep busy (``harness.HostWindow``); the hold's checks, by causality, hold whatever the load.
 """
 
 from __future__ import annotations
