@@ -14,7 +14,7 @@ from pathlib import Path
 
 import pytest
 
-from services.tools.bench.realtime import RUNS
+from services.tools.bench.realtime import BASELINE_RATES, RUNS
 
 ROOT = Path(__file__).resolve().parents[2]
 
@@ -89,6 +89,18 @@ def contract_problems(report: dict) -> list[str]:
             if not isinstance(cpu, dict) or not {"sim", "controller/0", "encoder/0", "trajectory"} <= set(cpu) \
                     or not all(number(v) for v in cpu.values()):
                 bad.append(f"{where}.cpu_percent = {cpu!r:.200}")
+            mini = r.get("minimal_chain_same_messages")
+            if r.get("rate_hz") in BASELINE_RATES:
+                if not isinstance(mini, dict) or not isinstance(mini.get("missed"), int) or mini["missed"] < 0 \
+                        or not number(mini.get("cpu_percent")) or mini["cpu_percent"] <= 0:
+                    bad.append(f"{where}.minimal_chain_same_messages = {mini!r:.200}")
+                else:
+                    bad += [f"{where}.minimal_chain_same_messages.latency_ms.{p}"
+                            for p in percentiles(mini.get("latency_ms"), ("p50", "p99", "max"))]
+                if not number(r.get("chain_cpu_vs_minimal")):
+                    bad.append(f"{where}.chain_cpu_vs_minimal = {r.get('chain_cpu_vs_minimal')!r}")
+            elif mini is not None:
+                bad.append(f"{where}: a minimal chain baseline only at {BASELINE_RATES} Hz")
     ls = report["lockstep"]
     if not isinstance(ls, list) or not ls:
         bad.append(f"lockstep: expected a non-empty list, got {ls!r:.200}")

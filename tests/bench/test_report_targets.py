@@ -1,6 +1,7 @@
 """The bench report's targets (issue 11) from given figures: which are met, which are not, which are missing."""
 
-from services.tools.bench.report import chain_cpu_percent, missed_percent, table, targets
+from services.tools.bench.realtime import chain_cpu_percent
+from services.tools.bench.report import missed_percent, table, targets
 
 
 def realtime_row(rate: int, segments: int, ticks: int, missed: int, **extra) -> dict:
@@ -52,3 +53,19 @@ def test_targets_carry_the_host_steal_of_their_section():
     line = next(x for x in text.splitlines() if "realtime 100 Hz missed deadlines" in x)
     assert "host steal 21.4 %" in line
     assert "host steal" not in next(x for x in text.splitlines() if "lockstep 4x5 speed-up" in x)
+
+
+def test_a_realtime_row_prints_its_minimal_chain_baseline():
+    base = {"ticks": 6000, "missed": 3, "latency_ms": {"p50": 1.2, "p99": 1.8, "max": 2.5}, "cpu_percent": 28.0}
+    row = realtime_row(100, 4, 6000, 0, seconds=60.0, latency_over_rtt=9.0,
+                       latency_ms={"p50": 3.0, "p99": 4.5, "max": 6.7},
+                       cpu_percent={"sim": 20.0, "encoder/0": 10.0, "controller/0": 12.0, "trajectory": 8.0,
+                                    "router": 1.0, "total": 51.0},
+                       minimal_chain_same_messages=base, chain_cpu_vs_minimal=1.79)
+    text = table({"realtime": [row, realtime_row(500, 4, 15000, 300, seconds=30.0, latency_over_rtt=None,
+                                                 latency_ms={"p50": 3.0, "p99": 11.0, "max": 59.0},
+                                                 cpu_percent={"total": 196.0})]})
+    lines = [x for x in text.splitlines() if "minimal chain (same messages" in x]
+    assert len(lines) == 1, text  # the row without a baseline prints none
+    assert "100 Hz x 4" in lines[0] and "missed 3" in lines[0] and "1.20 / 1.80 / 2.50" in lines[0]
+    assert "CPU 28.00 %" in lines[0] and "the chain's CPU 50.00 % = x 1.79" in lines[0]

@@ -1,7 +1,7 @@
 """The baseline of the ``lockstep`` section: a minimal chain with the same hops as clarkeflow's.
 
-    python -m services.tools.bench.minimal_chain sim --connect EP --segments K --ticks N --out FILE
-    python -m services.tools.bench.minimal_chain encoder|controller --connect EP --segment k
+    python -m services.tools.bench.minimal_chain sim --connect EP --segments K --ticks N --out FILE [--rate HZ]
+    python -m services.tools.bench.minimal_chain encoder|controller --connect EP --segment k [--realtime]
 
 One sim, K encoders and K controllers as separate processes, peers linked directly after the
 router's gossip, declared express publishers, blocking ``recv()`` on Zenoh FIFO channels, and
@@ -17,6 +17,14 @@ same messages per tick (21 puts, 17 deliveries for 4 segments): the sim also pub
 tick, a trajectory process answers it with one setpoint per segment (for the next tick, as
 clarkeflow's does), and each controller waits for the setpoint of its tick too and publishes a
 second, Clarke-sized message (clarkeflow's ``command``, which only observers read).
+
+``--rate HZ`` (the ``realtime`` section's baseline): the sim publishes tick k at ``start + k / HZ``
+on wall time instead of when tick k - 1 is complete, and every process runs ``SCHED_FIFO`` at the
+chain's default priority (set before its session opens, so Zenoh's threads inherit it; one warning
+and the default policy where the OS refuses), as clarkeflow's chain does in realtime runs. The sim
+then records each tick's latency (just before its first put -> the last command of the tick in) and
+the commands that arrived after the tick's deadline (``start + (k + 1) / HZ``), as clarkeflow's sim
+counts missed deadlines; a late tick delays the next one (nothing is held or skipped).
 """
 
 from __future__ import annotations
@@ -32,8 +40,11 @@ from pathlib import Path
 import msgpack
 import zenoh
 
+from common.runtime.scheduling import Scheduling, apply_scheduling
+from common.wire.config import RealtimeConfig
 from services.tools.bench.instructions import InstructionCounter, per_tick_by_role
-from services.tools.bench.system import CpuMeter, System, by_group_ms_per_tick, by_role_ms_per_tick, wait_file
+from services.tools.bench.system import (CpuMeter, System, by_group_ms_per_tick, by_role_ms_per_tick, summary,
+                                         wait_file)
 
 ROOT_KEY = "bench/minimal"
 N_JOINTS = 5
@@ -93,7 +104,8 @@ def _trajectory(session: zenoh.Session, segments: int) -> None:
                 pub.put(_message(seq, seq * 0.01, 2))
 
 
-def _sim(session: zenoh.Session, segments: int, ticks: int, out: Path, same_messages: bool = False) -> None:
+def _sim(session: zenoh.Session, segments: int, ticks: int, out: Path, same_messages: bool = False,
+         rate_hz: float | None = None) -> None:
     pubs = [_publisher(session, f"{ROOT_KEY}/{k}/joints") for k in range(segments)]
     clock = _publisher(session, f"{ROOT_KEY}/clock") if same_messages else None
     sub = session.declare_subscriber(f"{ROOT_KEY}/*/command", zenoh.handlers.FifoChannel(256))
@@ -102,8 +114,12 @@ def _sim(session: zenoh.Session, segments: int, ticks: int, out: Path, same_mess
         time.sleep(0.1)
     time.sleep(0.5)
     Path(f"{out}.started").write_text(str(time.time_ns()))
-    stamps = []
+    dt = 1.0 / rate_hz if rate_hz else 0.0
+    stamps, latencies_us, missed = [], [], 0
+    start = time.perf_counter() + dt
     for tick in range(ticks):
+        if rate_hz:
+            time.sleep(max(0.0, start + tick * dt - time.perf_counter()))
         stamps.append(time.perf_counter())
         payload = msgpack.packb({"v": 1, "seq": tick, "t": tick * 0.01, "stamp_ns": time.time_ns(),
                                  "q": [0.0] * N_JOINTS})
@@ -111,22 +127,32 @@ def _sim(session: zenoh.Session, segments: int, ticks: int, out: Path, same_mess
             pub.put(payload)
         if clock is not None:
             clock.put(msgpack.packb({"v": 1, "seq": tick, "t": tick * 0.01, "stamp_ns": time.time_ns(),
-                                     "dt": 0.01, "lockstep": True}))
+                                     "dt": 0.01, "lockstep": not rate_hz}))
         got = 0
         while got < segments:
             if msgpack.unpackb(sub.recv().payload.to_bytes())["seq"] == tick:
                 got += 1
+                if rate_hz and time.perf_counter() > start + (tick + 1) * dt and tick >= WARMUP_TICKS:
+                    missed += 1
+        if rate_hz and tick >= WARMUP_TICKS:
+            latencies_us.append(1e6 * (time.perf_counter() - stamps[-1]))
     stamps.append(time.perf_counter())
     steady = stamps[WARMUP_TICKS:] if len(stamps) > 2 * WARMUP_TICKS else stamps
-    out.write_text(json.dumps({"ticks": ticks, "ticks_per_s": (len(steady) - 1) / (steady[-1] - steady[0])}))
+    result = {"ticks": ticks, "ticks_per_s": (len(steady) - 1) / (steady[-1] - steady[0])}
+    if rate_hz:
+        result.update(rate_hz=rate_hz, missed=missed, latency_us=[round(x, 1) for x in latencies_us])
+    out.write_text(json.dumps(result))
 
 
 def run(segments: int = 4, ticks: int = 3000, log_dir: Path | None = None, same_messages: bool = False,
-        instructions: bool = False) -> dict:
+        instructions: bool = False, rate_hz: float | None = None) -> dict:
     """Start the minimal chain (own router), run ``ticks`` lockstep ticks; ticks/s and CPU ms per tick,
     also per role and thread group as the chain's (``same_messages``: the variant with clarkeflow's
     messages per tick, see the module docstring). ``instructions``: also count each process's
-    user-space instructions (:mod:`services.tools.bench.instructions`; slows the run)."""
+    user-space instructions (:mod:`services.tools.bench.instructions`; slows the run). ``rate_hz``:
+    realtime at that rate under ``SCHED_FIFO`` instead (module docstring); then also ``missed``
+    (commands after their tick's deadline), ``latency_ms`` and ``cpu_percent`` (all processes but
+    the router, 100 = one core), each over the ticks after the first :data:`WARMUP_TICKS`."""
     with tempfile.TemporaryDirectory(prefix="bench-minimal-") as tmp:
         base = Path(log_dir) if log_dir else Path(tmp)
         out = base / "minimal.json"
@@ -135,15 +161,18 @@ def run(segments: int = 4, ticks: int = 3000, log_dir: Path | None = None, same_
         with System(base) as system:
             me = "services.tools.bench.minimal_chain"
             same = ("--same-messages",) if same_messages else ()
+            rt = ("--realtime",) if rate_hz else ()
             for k in range(segments):
-                system.start_module(f"encoder/{k}", me, "encoder", "--connect", system.endpoint, "--segment", str(k))
+                system.start_module(f"encoder/{k}", me, "encoder", "--connect", system.endpoint, "--segment", str(k),
+                                    *rt)
                 system.start_module(f"controller/{k}", me, "controller", "--connect", system.endpoint,
-                                    "--segment", str(k), *same)
+                                    "--segment", str(k), *same, *rt)
             if same_messages:
                 system.start_module("trajectory", me, "trajectory", "--connect", system.endpoint,
-                                    "--segments", str(segments))
+                                    "--segments", str(segments), *rt)
             system.start_module("sim", me, "sim", "--connect", system.endpoint, "--segments", str(segments),
-                                "--ticks", str(ticks), "--out", str(out), *same)
+                                "--ticks", str(ticks), "--out", str(out), *same,
+                                *(("--rate", repr(rate_hz)) if rate_hz else ()))
             if not wait_file(Path(f"{out}.started"), 120.0, system):
                 raise RuntimeError(f"the minimal chain did not start: {system.tail('sim')}")
             cpu = CpuMeter(system.pids())  # over the ticks only (start-up, imports excluded)
@@ -151,18 +180,26 @@ def run(segments: int = 4, ticks: int = 3000, log_dir: Path | None = None, same_
             counter = InstructionCounter(system.pids(exclude=("router",))) if instructions else None
             if counter is not None:
                 counter.start()
-            if not wait_file(out, 30 + ticks * (0.5 if instructions else 0.05), system, poll=0.05):
+            per_tick_s = 1.0 / rate_hz if rate_hz else 0.0
+            if not wait_file(out, 30 + ticks * max(per_tick_s * 1.5, 0.5 if instructions else 0.05), system,
+                             poll=0.05):
                 raise RuntimeError(f"the minimal chain did not finish: {system.tail('sim')}")
             cpu.stop()
             counts = counter.stop() if counter is not None else None
             data = json.loads(out.read_text())
         total_cpu = sum(v for name, v in cpu.seconds.items() if name != "router")
         threads = {name: groups for name, groups in cpu.thread_seconds.items() if name != "router"}
-        return {"segments": segments, "ticks": ticks, "same_messages": same_messages,
-                "ticks_per_s": round(data["ticks_per_s"], 1), "cpu_ms_per_tick": round(1e3 * total_cpu / ticks, 3),
-                "cpu_ms_per_tick_by_role": by_role_ms_per_tick(threads, ticks),
-                "cpu_ms_per_tick_by_group": by_group_ms_per_tick(threads, ticks),
-                **({"minstr_per_tick": per_tick_by_role(counts, ticks)} if counts is not None else {})}
+        result = {"segments": segments, "ticks": ticks, "same_messages": same_messages,
+                  "ticks_per_s": round(data["ticks_per_s"], 1), "cpu_ms_per_tick": round(1e3 * total_cpu / ticks, 3),
+                  "cpu_ms_per_tick_by_role": by_role_ms_per_tick(threads, ticks),
+                  "cpu_ms_per_tick_by_group": by_group_ms_per_tick(threads, ticks),
+                  **({"minstr_per_tick": per_tick_by_role(counts, ticks)} if counts is not None else {})}
+        if rate_hz:
+            result.update(rate_hz=rate_hz, missed=data["missed"],
+                          latency_ms={k: (round(v / 1e3, 3) if isinstance(v, float) else v)
+                                      for k, v in summary(data["latency_us"], 1).items()},
+                          cpu_percent=round(100.0 * total_cpu / cpu.wall_s, 1))
+        return result
 
 
 def main(argv: list[str]) -> int:
@@ -174,12 +211,19 @@ def main(argv: list[str]) -> int:
     p.add_argument("--ticks", type=int, default=3000)
     p.add_argument("--out", type=Path)
     p.add_argument("--same-messages", action="store_true", help="clarkeflow's messages per tick (module docstring)")
+    p.add_argument("--rate", type=float, help="sim: tick on wall time at this rate, Hz (default: lockstep)")
+    p.add_argument("--realtime", action="store_true", help="run SCHED_FIFO as the chain does in realtime runs")
     args = p.parse_args(argv)
     signal.signal(signal.SIGTERM, lambda *_: sys.exit(0))
+    if args.realtime or args.rate:
+        rt = RealtimeConfig()
+        warning = apply_scheduling(Scheduling.chain(rt.policy, rt.priority)).warning
+        if warning:
+            print(warning, file=sys.stderr, flush=True)
     session = _session(args.connect)
     try:
         if args.role == "sim":
-            _sim(session, args.segments, args.ticks, args.out, args.same_messages)
+            _sim(session, args.segments, args.ticks, args.out, args.same_messages, args.rate)
         elif args.role == "encoder":
             _forward(session, args.segment, "joints", "measured", 2)
         elif args.role == "trajectory":

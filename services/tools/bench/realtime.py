@@ -16,7 +16,14 @@ a probe in its own process (:mod:`services.tools.bench.sim_probe`). Figures per 
   (:class:`common.runtime.steal.StealWindows`; None where the steal is unknown);
 - ``cpu_percent``: per process from /proc/<pid>/stat over the ticking window (100 = one core);
 - ``latency_over_rtt``: p50 tick latency over the raw peer-to-peer p50 round trip of the same run
-  (``transport``), ``latency_over_rtt_p99`` the same for p99.
+  (``transport``), ``latency_over_rtt_p99`` the same for p99;
+- ``minimal_chain_same_messages`` (the runs at :data:`BASELINE_RATES`): the baseline of the row, run
+  right after it for as long: :mod:`services.tools.bench.minimal_chain` with clarkeflow's messages
+  per tick (21 puts, 17 deliveries for 4 segments), on wall time at the same rate and under
+  ``SCHED_FIFO`` like the chain, its missed commands, tick latency and CPU (all its processes, %
+  of one core) measured the same way; what the transport and Python's hand-offs cost on this
+  machine at that moment with no validation, control or planning. ``chain_cpu_vs_minimal``: the
+  chain's CPU over the baseline's.
 
 Every run uses a config copy with ``[sim] dt`` = 1 / rate and ``[controller] setpoint_wait_s``
 scaled with dt (0.4 dt up to 4 ms: at 500 Hz 4 ms would exceed the 2 ms deadline by itself).
@@ -27,11 +34,23 @@ from __future__ import annotations
 import tempfile
 from pathlib import Path
 
+from services.tools.bench import minimal_chain
 from services.tools.bench.chain import run_chain
 from services.tools.bench.system import config_copy, summary
 
 RUNS = ((100, 4, 60.0), (250, 4, 30.0), (500, 4, 30.0), (1000, 1, 30.0))
 """(rate in Hz, segments, seconds of a full run) of every realtime run."""
+BASELINE_RATES = (100, 250)
+"""The rates whose row also runs the minimal chain with the same messages (the targets' rates)."""
+CHAIN_ROLES = ("sim", "encoder", "controller", "trajectory")
+"""The processes of the control chain (the planner plans once per move: an observer's budget)."""
+
+
+def chain_cpu_percent(row: dict) -> float | None:
+    """CPU of the control chain's processes in a realtime row (% of one core), None if not measured."""
+    per = row.get("cpu_percent") or {}
+    chain = [v for name, v in per.items() if name.split("/")[0] in CHAIN_ROLES]
+    return round(sum(chain), 1) if chain else None
 QUICK_S = 1.5
 
 
@@ -77,6 +96,14 @@ def run(quick: bool = False, rtt_us: dict | None = None, log_dir: Path | None = 
                 "steal_by_tick": None if run_.steal is None else {k: v for k, v in run_.steal.items()
                                                                    if k != "missed_steal_ms"},
             }
+            if rate in BASELINE_RATES:
+                base_run = minimal_chain.run(segments, ticks, log_dir=base / f"minimal{rate}-{segments}",
+                                             same_messages=True, rate_hz=float(rate))
+                row["minimal_chain_same_messages"] = {k: base_run[k] for k in (
+                    "ticks", "missed", "latency_ms", "cpu_percent", "cpu_ms_per_tick", "cpu_ms_per_tick_by_group")}
+                chain_cpu = chain_cpu_percent({"cpu_percent": run_.cpu_percent})
+                row["chain_cpu_vs_minimal"] = round(chain_cpu / base_run["cpu_percent"], 2) \
+                    if chain_cpu and base_run["cpu_percent"] else None
             if rtt_us and rtt_us.get("p50") and lat["p50"] is not None:
                 row["latency_over_rtt"] = round(lat["p50"] * 1e3 / rtt_us["p50"], 1)
                 row["latency_over_rtt_p99"] = round(lat["p99"] * 1e3 / rtt_us["p99"], 1)

@@ -34,6 +34,7 @@ from pathlib import Path
 from typing import Any, Callable
 
 from services.tools.bench import lockstep, math_core, messages, realtime, secure, soak, system, transport
+from services.tools.bench.realtime import chain_cpu_percent
 from services.tools.host_cpu import STEAL_NOTE_PERCENT, HostMeter
 
 SECTIONS = ("math", "messages", "transport", "realtime", "lockstep", "secure", "soak")
@@ -78,17 +79,6 @@ def scaling(report: dict) -> dict:
         out["encode_time_per_sample_vs_n_batch"] = batch
     out["note"] = "exponent a of cost ~ size^a over the sweep (1 = linear, < 1 = sublinear)"
     return out
-
-
-CHAIN_ROLES = ("sim", "encoder", "controller", "trajectory")
-"""The processes of the control chain (the planner plans once per move: an observer's budget)."""
-
-
-def chain_cpu_percent(row: dict) -> float | None:
-    """CPU of the control chain's processes in a realtime row (% of one core), None if not measured."""
-    per = row.get("cpu_percent") or {}
-    chain = [v for name, v in per.items() if name.split("/")[0] in CHAIN_ROLES]
-    return round(sum(chain), 1) if chain else None
 
 
 def missed_percent(row: dict) -> float | None:
@@ -188,6 +178,14 @@ def table(report: dict) -> str:
             lines.append(f"  {r['rate_hz']:>10} {r['segments']:>4} {r['seconds']:>8} {r['missed']:>7}  "
                          f"{_fmt(lat['p50']):>8} / {_fmt(lat['p99'])} / {_fmt(lat['max'])}   "
                          f"{_fmt(r['latency_over_rtt']):>6}   {_fmt(r['cpu_percent'].get('total'))}")
+        for r in rt:
+            mini = r.get("minimal_chain_same_messages")
+            if mini:
+                lat = mini["latency_ms"]
+                lines.append(f"  {r['rate_hz']} Hz x {r['segments']}, minimal chain (same messages, SCHED_FIFO), "
+                             f"run after it: missed {mini['missed']}, latency ms {_fmt(lat['p50'])} / "
+                             f"{_fmt(lat['p99'])} / {_fmt(lat['max'])}, CPU {_fmt(mini['cpu_percent'])} %; "
+                             f"the chain's CPU {_fmt(chain_cpu_percent(r))} % = x {_fmt(r['chain_cpu_vs_minimal'])}")
     ls = report.get("lockstep")
     if isinstance(ls, list):
         lines.append("\nlockstep  seg    n  ticks/s  speed-up  limit t/s  limit ratio  CPU ms/tick  bytes/tick"
