@@ -424,7 +424,8 @@ class Sim:
         ticks (:meth:`handshake`).
 
         Deadlines are on ``time.perf_counter()``, the clock of ``Input.received_at``. Once every
-        command of the tick is in, the loop sleeps until the deadline (no further wake-up)."""
+        command of the tick is in, the loop arms the wake of the next tick's wait
+        (:meth:`Node.expect_wait`) and sleeps until the deadline (no further wake-up)."""
         if not self.handshake():
             return
         node = self.node
@@ -442,6 +443,7 @@ class Sim:
                         break
                     if self.commands_complete():
                         self.housekeeping()
+                        node.expect_wait(self.deadline + self.dt - time.perf_counter())  # the next tick's
                         time.sleep(max(0.0, self.deadline - time.perf_counter()))
                         break
                     node.spin(remaining, precise=True)

@@ -74,6 +74,30 @@ def test_spin_waits_for_its_deadline_and_stop_ends_a_wait(node):
     assert not node.running
 
 
+def test_a_precise_wait_armed_ahead_ends_at_its_deadline():
+    """The sim arms its next tick's wait in the slack of a tick (``expect_wait``), and the wait itself
+    then does not wake the heartbeat thread again: it must still end at its deadline, whether that is
+    earlier than the thread's own wake (here its next heartbeat, 5 s away) or later than a wake armed
+    before (a wait that data ended early)."""
+    with Node("test", BusSettings(mode="peer", connect=(), robot="unit"), handle_signals=False,
+              watch_peers=False, status_hz=0.2) as node:
+        node.subscribe("unit/quiet", msg.Tick, lambda m, key: None)
+        for ahead in (0.1, 0.3):
+            node.expect_wait(ahead)
+            t0 = time.monotonic()
+            assert node.spin(ahead, precise=True) == 0
+            waited = time.monotonic() - t0
+            assert ahead - 0.005 <= waited < 2.0, (ahead, waited)  # not at the heartbeat 5 s away
+        put(node, "unit/quiet", msg.encode(msg.Tick(seq=1, t=0.0, dt=0.01)))
+        time.sleep(0.05)  # delivered: the next wait ends at once, its armed wake is left behind
+        assert node.spin(0.05, precise=True) == 1
+        node.expect_wait(0.4)
+        t0 = time.monotonic()
+        assert node.spin(0.4, precise=True) == 0
+        waited = time.monotonic() - t0
+        assert 0.395 <= waited < 2.0, waited  # neither at the wake left behind nor at the heartbeat
+
+
 def test_wake_samples_never_reach_a_handler_and_keys_match(node):
     got = []
     inp = node.subscribe("unit/seg/*/cmd", msg.Tick, lambda m, key: got.append(key))

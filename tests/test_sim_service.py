@@ -118,6 +118,9 @@ class FakeNode:
     def spin(self, timeout=None, wait_on=None, precise=False):
         return 0
 
+    def expect_wait(self, timeout):
+        pass
+
     def poll(self):
         return 0
 

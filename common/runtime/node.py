@@ -46,6 +46,11 @@ INPUT_DEPTH = 64
 """Samples an input holds by default before the oldest is dropped."""
 IDLE_S = 0.2
 """How long :meth:`Node.spin` waits for its trigger by default, s."""
+PRECISE_SLACK_S = 1e-4
+"""A precise wait re-arms the heartbeat thread's wake only if it must end more than this earlier
+than the wake armed (s): the sim's waits within a tick end at the same deadline, computed again at
+each call (microseconds apart), and each re-arm would wake that thread once more for nothing. A
+deadline may so be met up to this late."""
 FOREIGN_KEYS_KEPT = 32
 """Keys listed at most in Status ``detail["foreign"]`` (counts of second publishers' samples)."""
 STOP_DEADLINE_S = 3.0
@@ -448,7 +453,7 @@ class Node:
         with self._waker:
             self._blocked = target
             self._wake_at = None if timeout is None else time.monotonic() + timeout
-            if precise and self._wake_at is not None and self._wake_at < self._waker_until:
+            if precise and self._wake_at is not None and self._wake_at < self._waker_until - PRECISE_SLACK_S:
                 self._waker.notify()
         try:
             if self.running:
@@ -458,6 +463,16 @@ class Node:
         finally:
             self._blocked = None
         return n + self.poll()
+
+    def expect_wait(self, timeout: float) -> None:
+        """The next precise :meth:`spin` ends ``timeout`` s from now: arm the heartbeat thread's wake
+        for it at once. A loop that knows its next deadline (the sim, in the slack of a tick) calls
+        this so that the thread wakes once per tick, here, off the loop's path: neither when that
+        wait starts nor at the deadline just passed, when no wait is blocked."""
+        with self._waker:
+            self._wake_at = time.monotonic() + timeout
+            if self._waker_until and abs(self._wake_at - self._waker_until) > PRECISE_SLACK_S:
+                self._waker.notify()
 
     def poll(self) -> int:
         """Handle everything the inputs hold now, input by input in subscription order."""
