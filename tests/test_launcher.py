@@ -183,11 +183,11 @@ class FakeSpec(ProcessSpec):
     unblocks_signals = False
 
     def command(self, config_path, robot):  # noqa: D401 - same signature as ProcessSpec.command
-        return [sys.executable, "-c", self.args[0]]
+        return [sys.executable, "-c", *self.args]  # the script, then its sys.argv[1:]
 
 
-def fake(name, script, **kw):
-    return FakeSpec(service=name, segment=None, args=(script,), **kw)
+def fake(name, script, *argv, **kw):
+    return FakeSpec(service=name, segment=None, args=(script, *argv), **kw)
 
 
 SLEEP_TERM_0 = ("import signal, sys, time\n"
@@ -226,6 +226,30 @@ def test_supervisor_does_not_restart_a_clean_exit_on_failure_policy():
     wait(lambda: (sup.poll() or True) and sup.procs[0].given_up)
     sup.stop_all(grace_s=1.0)
     assert sup.procs[0].exits == [0] and sup.procs[0].restarts == 0
+
+
+def test_supervisor_stops_the_logger_once_everything_else_has_exited(tmp_path):
+    """The logger is stopped last: it records the others' last messages and writes its footer with the
+    machine to itself. A slow stopper (0.5 s) must have exited before the logger gets its SIGTERM."""
+    slow = ("import signal, sys, time\n"
+            "def stop(*a):\n    time.sleep(0.5)\n    open(sys.argv[1], 'w').write(repr(time.time()))\n    sys.exit(0)\n"
+            "signal.signal(signal.SIGTERM, stop)\nprint('ready', flush=True)\ntime.sleep(60)\n")
+    logger = ("import signal, sys, time\n"
+              "def stop(*a):\n    open(sys.argv[1], 'w').write(repr(time.time()))\n    sys.exit(0)\n"
+              "signal.signal(signal.SIGTERM, stop)\nprint('ready', flush=True)\ntime.sleep(60)\n")
+    sup = Supervisor([fake("logger", logger, str(tmp_path / "logger")),
+                      fake("sim", SLEEP_TERM_0), fake("encoder", slow, str(tmp_path / "encoder"))],
+                     "unused.toml", log=lambda text: None, stdout=subprocess.PIPE)
+    sup.start_all()
+    for proc in sup.procs:
+        assert proc.popen.stdout.readline().strip() == b"ready"
+    sup.stop_all(grace_s=5.0, order=("sim",))
+    assert {r["service"]: r["exit"] for r in sup.report()} == {"logger": 0, "sim": 0, "encoder": 0}
+    encoder_exit, logger_stop = (float((tmp_path / name).read_text()) for name in ("encoder", "logger"))
+    assert logger_stop > encoder_exit, (encoder_exit, logger_stop)
+    for proc in sup.procs:
+        if proc.popen is not None and proc.popen.stdout:
+            proc.popen.stdout.close()
 
 
 def test_supervisor_stops_everything_sigkills_the_stubborn():

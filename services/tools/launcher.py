@@ -39,9 +39,14 @@ SERVICES = ("sim", "encoder", "controller", "trajectory", "planner", "logger")
 PER_SEGMENT = ("encoder", "controller")
 RESTART_POLICIES = ("never", "on-failure", "always")
 STOP_GRACE_S = 5.0
-SUPERVISOR_STOP_DEADLINE_S = 2 * STOP_GRACE_S + STOP_DEADLINE_S
-"""A supervisor's own stop deadline (``Node(stop_deadline_s=...)``): it waits up to two graces for its
-children (:meth:`Supervisor.stop_all`: the ordered ones, then the rest), then closes, s."""
+SUPERVISOR_STOP_DEADLINE_S = 3 * STOP_GRACE_S + STOP_DEADLINE_S
+"""A supervisor's own stop deadline (``Node(stop_deadline_s=...)``): it waits up to three graces for
+its children (:meth:`Supervisor.stop_all`: the ordered ones, the rest, the logger), then closes, s."""
+STOPPED_LAST = ("logger",)
+"""Services :meth:`Supervisor.stop_all` stops once every other process has exited (or its grace has
+passed): the logger records the others' last messages and final Status, and writes its file's
+footer with the machine to itself. Stopped among a dozen stopping processes on a loaded machine, at
+nice 10, its stop could run past its deadline and leave the last part without its footer."""
 MAX_BACKOFF_S = 8.0
 WATCHDOG_S = 10 * HEARTBEAT_TIMEOUT_S
 """Default ``watchdog_s``: a process whose Status heartbeat has been silent this long (ten heartbeat
@@ -465,16 +470,20 @@ class Supervisor:
         return [p for p in self.procs if p.popen is not None]
 
     def stop_all(self, grace_s: float = STOP_GRACE_S, order: Sequence[str] = ()) -> None:
-        """SIGTERM every process (those named in ``order`` first), SIGKILL what is left after ``grace_s``."""
+        """SIGTERM every process: those named in ``order`` first, then the rest, then
+        :data:`STOPPED_LAST`, each group once the one before has exited (or after ``grace_s``);
+        SIGKILL what is left ``grace_s`` after the last group's SIGTERM."""
         self.stopping = True
         first = [p for p in self.procs if p.spec.service in order]
-        rest = [p for p in self.procs if p.spec.service not in order]
-        for group in (first, rest):
+        last = [p for p in self.procs if p.spec.service in STOPPED_LAST and p.spec.service not in order]
+        rest = [p for p in self.procs if p not in first and p not in last]
+        groups = [g for g in (first, rest, last) if g]
+        for i, group in enumerate(groups):
             for proc in group:
                 if proc.popen is not None and proc.popen.poll() is None:
                     proc.popen.send_signal(signal.SIGTERM)
-            if group is first and first:
-                self._wait(first, grace_s)
+            if i < len(groups) - 1:
+                self._wait(group, grace_s)
         self._wait(self.procs, grace_s)
         for proc in self.procs:
             if proc.popen is not None and proc.popen.poll() is None:
