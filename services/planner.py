@@ -147,7 +147,8 @@ def run(node: Node, config: Config, seed: int, moves: int, retarget_every: float
     node.wait_latched()
     node.ready()
     node.set_state(msg.State.WAITING)
-    sent: list[msg.Clarke] = []  # the goal set this planner issued last, until a plan of it is seen
+    sent: list[bytes] = []  # the payloads of the goal set issued last, until a plan of it is seen
+    sent_seq = 0
     resend_at = 0.0
     while node.running:
         node.spin()
@@ -156,17 +157,17 @@ def run(node: Node, config: Config, seed: int, moves: int, retarget_every: float
         move = core.next_move()
         if move is not None:
             stamp, start = msg.now_ns(), core.start_time(move)
-            sent = [msg.Clarke(seq=move, t=start, stamp_ns=stamp, rho=msg.vec2(rho)) for rho in core.goals(move)]
-            for pub, goal in zip(goal_pubs, sent):
-                pub.put(goal)
+            sent = [pub.put(msg.Clarke(seq=move, t=start, stamp_ns=stamp, rho=msg.vec2(rho)))
+                    for pub, rho in zip(goal_pubs, core.goals(move))]
+            sent_seq = move
             resend_at = time.monotonic() + GOAL_RESEND_S
             core.saw_goal(move)
             node.set_state(msg.State.RUNNING)
             node.log(f"move {move}{'/' + str(moves) if moves else ''}: goals issued at t = "
                      f"{t if t is not None else 0.0:.2f} s, to start at t = {start:.2f} s")
-        elif sent and not core.planned(sent[0].seq) and time.monotonic() >= resend_at:
-            for pub, goal in zip(goal_pubs, sent):  # the same messages: a duplicate changes nothing
-                pub.put(goal)
+        elif sent and not core.planned(sent_seq) and time.monotonic() >= resend_at:
+            for pub, payload in zip(goal_pubs, sent):  # the same messages: a duplicate changes nothing
+                pub.put_raw(payload)
             resend_at = time.monotonic() + GOAL_RESEND_S
         elif core.done(t):
             node.set_state(msg.State.DONE)

@@ -151,7 +151,7 @@ def run(segments: int = 4, ticks: int = 3000, log_dir: Path | None = None, same_
     messages per tick, see the module docstring). ``instructions``: also count each process's
     user-space instructions (:mod:`services.tools.bench.instructions`; slows the run). ``rate_hz``:
     realtime at that rate under ``SCHED_FIFO`` instead (module docstring); then also ``missed``
-    (commands after their tick's deadline), ``latency_ms`` and ``cpu_percent`` (all processes but
+    (commands after their tick's deadline), ``latency_us`` (its summary) and ``cpu_percent`` (all processes but
     the router, 100 = one core), each over the ticks after the first :data:`WARMUP_TICKS`."""
     with tempfile.TemporaryDirectory(prefix="bench-minimal-") as tmp:
         base = Path(log_dir) if log_dir else Path(tmp)
@@ -195,9 +195,7 @@ def run(segments: int = 4, ticks: int = 3000, log_dir: Path | None = None, same_
                   "cpu_ms_per_tick_by_group": by_group_ms_per_tick(threads, ticks),
                   **({"minstr_per_tick": per_tick_by_role(counts, ticks)} if counts is not None else {})}
         if rate_hz:
-            result.update(rate_hz=rate_hz, missed=data["missed"],
-                          latency_ms={k: (round(v / 1e3, 3) if isinstance(v, float) else v)
-                                      for k, v in summary(data["latency_us"], 1).items()},
+            result.update(rate_hz=rate_hz, missed=data["missed"], latency_us=summary(data["latency_us"], 1),
                           cpu_percent=round(100.0 * total_cpu / cpu.wall_s, 1))
         return result
 

@@ -99,9 +99,11 @@ def run(quick: bool = False, rtt_us: dict | None = None, log_dir: Path | None = 
             if rate in BASELINE_RATES:
                 base_run = minimal_chain.run(segments, ticks, log_dir=base / f"minimal{rate}-{segments}",
                                              same_messages=True, rate_hz=float(rate))
-                row["minimal_chain_same_messages"] = {k: base_run[k] for k in (
-                    "ticks", "missed", "latency_ms", "cpu_percent", "cpu_ms_per_tick", "cpu_ms_per_tick_by_group")}
-                chain_cpu = chain_cpu_percent({"cpu_percent": run_.cpu_percent})
+                row["minimal_chain_same_messages"] = {
+                    **{k: base_run[k] for k in ("ticks", "missed", "cpu_percent", "cpu_ms_per_tick",
+                                                "cpu_ms_per_tick_by_group")},
+                    "latency_ms": _ms(base_run["latency_us"])}
+                chain_cpu = chain_cpu_percent(row)
                 row["chain_cpu_vs_minimal"] = round(chain_cpu / base_run["cpu_percent"], 2) \
                     if chain_cpu and base_run["cpu_percent"] else None
             if rtt_us and rtt_us.get("p50") and lat["p50"] is not None:
