@@ -7,8 +7,9 @@ nothing to close, so the first handler exits at once with status 0 (``os._exit``
 :class:`common.runtime.node.Node` then installs its own handler, which stops the loop and closes
 the session. ``clarkeflow up`` starts its children with SIGINT/SIGTERM blocked (pending, not lost)
 and :func:`main` unblocks them once that first handler is in, so even a signal that arrives while
-the interpreter itself starts ends in exit 0. Once the command has returned, further signals are
-ignored: the process is already on its way out with its status.
+the interpreter itself starts ends in exit 0 (this module imports nothing of the project before
+that handler is in). Once the command has returned, further signals are ignored: the process is
+already on its way out with its status.
 """
 
 from __future__ import annotations
@@ -18,8 +19,6 @@ import os
 import signal
 import sys
 from typing import NoReturn
-
-from common.runtime.session import BusConnectError
 
 COMMANDS = {
     "router": ("services.router", "embedded Zenoh router (eclipse-zenoh in router mode)"),
@@ -95,6 +94,7 @@ def _exit_now(code: int) -> NoReturn:
 
 
 def _run(name: str, rest: list[str]) -> int:
+    from common.runtime.session import BusConnectError  # here: its imports (zenoh, cryptography) take a while
     module = importlib.import_module(COMMANDS[name][0])
     try:
         return int(module.main(rest, prog=f"clarkeflow {name}") or 0)

@@ -252,8 +252,11 @@ def test_supervisor_stops_the_logger_once_everything_else_has_exited(tmp_path):
             proc.popen.stdout.close()
 
 
-def test_supervisor_stops_everything_sigkills_the_stubborn():
-    stubborn = ("import signal, time\nsignal.signal(signal.SIGTERM, signal.SIG_IGN)\n"
+def test_supervisor_stops_everything_sigkills_the_stubborn_once_it_showed_where_it_hung():
+    """A process that ignores its SIGTERM is SIGKILLed after the grace, and first writes every
+    thread's stack to its log (the supervisor's DUMP_SIGNAL; the stack shows the script's sleep)."""
+    stubborn = ("import signal, time\nfrom common.runtime.stop_deadline import dump_stacks_on_signal\n"
+                "signal.signal(signal.SIGTERM, signal.SIG_IGN)\ndump_stacks_on_signal()\n"
                 "print('ready', flush=True)\ntime.sleep(60)\n")
     lines = []
     sup = Supervisor([fake("polite", SLEEP_TERM_0), fake("stubborn", stubborn)], "unused.toml",
@@ -261,13 +264,18 @@ def test_supervisor_stops_everything_sigkills_the_stubborn():
     sup.start_all()
     for proc in sup.procs:  # both have set up their SIGTERM handling
         assert proc.popen.stdout.readline().strip() == b"ready"
+    stubborn_err = sup.procs[1].popen.stderr  # the fake children write stdout and stderr to two pipes
     sup.stop_all(grace_s=0.5, order=("polite",))
     for proc in sup.procs:
         proc_pid = proc.pids[0]
         assert proc.popen is None or proc.popen.poll() is not None, f"{proc.spec.name} (pid {proc_pid}) left running"
     codes = {r["service"]: r["exit"] for r in sup.report()}
     assert codes == {"polite": 0, "stubborn": -9}
-    assert any("ignored SIGTERM" in ln for ln in lines)
+    assert any("ignored SIGTERM" in ln and "its stacks, then SIGKILL" in ln for ln in lines)
+    stubborn_log = stubborn_err.read().decode()
+    stubborn_err.close()
+    assert "most recent call first" in stubborn_log and 'File "<string>", line 6 in <module>' in stubborn_log, \
+        stubborn_log
     for proc in sup.procs:
         if proc.popen is not None and proc.popen.stdout:
             proc.popen.stdout.close()

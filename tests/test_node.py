@@ -270,3 +270,74 @@ def test_a_stop_that_hangs_ends_in_exit_0_at_the_deadline(deadline):
     else:
         assert code == 0 and took >= deadline, (code, took, rest)
         assert "the stop did not finish in time" in rest and "not reached" not in rest, rest
+
+
+NATIVE_HANG = """
+import ctypes
+from common.runtime.node import Node
+from common.wire.config import BusSettings
+libc = ctypes.CDLL(None)  # a CDLL call releases the GIL, like a Zenoh call waiting in Rust
+mutex = ctypes.create_string_buffer(64)  # zeroed: a default (non-recursive) pthread mutex
+with Node("test", BusSettings(mode="peer", connect=(), robot="unit"), watch_peers=False,
+          stop_deadline_s=0.5) as node:
+    libc.pthread_mutex_lock(mutex)
+    print("ready", flush=True)
+    libc.pthread_mutex_lock(mutex)  # never returns: the node's signal handler never runs
+print("not reached", flush=True)
+"""
+
+
+def test_a_signal_that_finds_the_main_thread_blocked_in_native_code_still_ends_in_exit_0():
+    """The main thread is blocked for good inside a native call when SIGTERM comes, so no Python
+    handler can run: the deadline hears the signal through the wakeup fd, exits 0 at the deadline
+    and writes where each thread was (the blocked line of the script)."""
+    import signal
+    import subprocess
+    import sys
+    from pathlib import Path
+    p = subprocess.Popen([sys.executable, "-c", NATIVE_HANG], cwd=Path(__file__).resolve().parents[1],
+                         stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    try:
+        assert p.stdout.readline().strip() == "ready"
+        sent = time.monotonic()
+        p.send_signal(signal.SIGTERM)
+        try:
+            code = p.wait(timeout=10.0)
+        except subprocess.TimeoutExpired:
+            code = None
+        took = time.monotonic() - sent
+    finally:
+        if p.poll() is None:
+            p.kill()
+            p.wait()
+        rest = p.stdout.read()
+        p.stdout.close()
+    assert code == 0 and 0.5 <= took < 5.0, (code, took, rest)
+    assert "the stop did not finish in time" in rest and 'File "<string>", line 11 in <module>' in rest, rest
+
+
+CLOSED_THEN_SIGNALLED = """
+import signal, time
+from common.runtime.node import Node
+from common.wire.config import BusSettings
+with Node("test", BusSettings(mode="peer", connect=(), robot="unit"), watch_peers=False,
+          stop_deadline_s=0.3) as node:
+    pass
+print("wakeup fd", signal.set_wakeup_fd(-1), flush=True)
+signal.signal(signal.SIGTERM, lambda *a: print("handled", flush=True))
+signal.raise_signal(signal.SIGTERM)
+time.sleep(1.0)
+print("still running", flush=True)
+"""
+
+
+def test_a_node_closed_without_a_signal_leaves_no_deadline_behind():
+    """After a close that no signal asked for, the wakeup fd is restored and a later SIGTERM is the
+    process's own business: no deadline ends it."""
+    import subprocess
+    import sys
+    from pathlib import Path
+    out = subprocess.run([sys.executable, "-c", CLOSED_THEN_SIGNALLED], cwd=Path(__file__).resolve().parents[1],
+                         capture_output=True, text=True, timeout=30)
+    assert out.returncode == 0 and out.stdout.split("\n")[:3] == ["wakeup fd -1", "handled", "still running"], \
+        (out.stdout, out.stderr)

@@ -35,6 +35,7 @@ from common.runtime.owners import KeyOwners
 from common.runtime.publisher import Latch, Publisher
 from common.runtime.scheduling import Scheduling, apply_scheduling
 from common.runtime.session import open_session
+from common.runtime.stop_deadline import STOP_SIGNALS, StopDeadline, dump_stacks_on_signal
 from common.wire import messages as msg
 from common.wire.config import BusSettings
 from common.wire.keys import Keys, is_shared, service_id
@@ -110,7 +111,9 @@ class Node:
         (:data:`common.runtime.session.OBSERVER_TRANSPORT` for observers that subscribe to everything).
     stop_deadline_s : after SIGINT/SIGTERM the process exits with status 0 this many seconds later
         at the latest, whatever its stop path is doing (a Zenoh undeclare waiting on a callback, a
-        sink's flush); None: no deadline (a supervisor whose own stop waits for its children).
+        sink's flush, a main thread that never returns from a native call), and writes its threads'
+        stacks first (:mod:`common.runtime.stop_deadline`); None: no deadline. Only a node made in
+        the main thread with ``handle_signals`` has one. SIGUSR1 writes the stacks at any time.
     """
 
     def __init__(self, service: str, settings: BusSettings, segment: int | None = None,
@@ -150,10 +153,13 @@ class Node:
         self._fetch_threads: list[threading.Thread] = []
         self._fetches: list[threading.Event] = []
         self._status_now = threading.Event()  # before the handlers: a signal during zenoh.open calls stop()
-        self._deadline = StopDeadline(stop_deadline_s, self.name) if handle_signals and stop_deadline_s else None
+        self._deadline: StopDeadline | None = None
         if handle_signals and threading.current_thread() is threading.main_thread():
-            for sig in (signal.SIGINT, signal.SIGTERM):
+            for sig in STOP_SIGNALS:
                 signal.signal(sig, self._on_signal)
+            if stop_deadline_s:
+                self._deadline = StopDeadline(stop_deadline_s, self.name)
+            dump_stacks_on_signal()
         self._scheduling = scheduling
         self._mode_known = False
         if scheduling is not None and not scheduling.realtime_only:
@@ -182,9 +188,7 @@ class Node:
         self.close()
 
     def _on_signal(self, signum: int, frame: Any) -> None:
-        if self._deadline is not None:
-            self._deadline.arm()
-        self.stop()
+        self.stop()  # the stop deadline heard the signal already (it does not wait for this handler)
 
     def stop(self) -> None:
         """Ask the loop to end (also from a signal handler): :attr:`running` turns False, a blocked
@@ -233,8 +237,6 @@ class Node:
         hangs anyway, here or before, ends the process with status 0 at ``stop_deadline_s``."""
         if self.session.is_closed():
             return
-        if self._deadline is not None:
-            self._deadline.cancel()  # armed already if a signal stopped the node
         self.stop()
         for t in self._threads:
             if t not in self._fetch_threads:
@@ -259,6 +261,8 @@ class Node:
             self.session.close()
             for t in self._fetch_threads:
                 t.join(timeout=1.0)
+            if self._deadline is not None:
+                self._deadline.cancel()  # closed: a stop signal from here on is the process's own business
 
     def _start_thread(self, target: Callable[[], None], name: str) -> threading.Thread:
         t = threading.Thread(target=target, name=f"{self.name}:{name}", daemon=True)
@@ -509,46 +513,6 @@ class Node:
         (False) as soon as the node is stopped, so SIGINT/SIGTERM never waits for a query."""
         wait_for(lambda: not self.running or all(e.is_set() for e in self._fetches), timeout)
         return all(e.is_set() for e in self._fetches)
-
-
-class StopDeadline:
-    """After :meth:`arm` (the first SIGINT/SIGTERM) the process exits with status 0 ``after_s`` later
-    at the latest, whatever its stop path is doing: a stop is never left to a SIGKILL (a hang seen
-    about once in 100 stops: undeclaring while a Zenoh callback waits).
-
-    The watching thread is started up front and waits on an Event: a signal handler only sets it
-    (starting a thread there could wait on a lock the interrupted main thread holds). :meth:`cancel`
-    ends the watch of a node closed without a signal."""
-
-    def __init__(self, after_s: float, name: str) -> None:
-        self._event = threading.Event()
-        self._armed = False
-        threading.Thread(target=self._watch, args=(after_s,), name=f"{name}:stop-deadline", daemon=True).start()
-
-    def arm(self) -> None:
-        self._armed = True
-        self._event.set()
-
-    def cancel(self) -> None:
-        self._event.set()
-
-    def _watch(self, after_s: float) -> None:
-        self._event.wait()
-        if self._armed:
-            time.sleep(after_s)
-            _exit_now()
-
-
-def _exit_now() -> None:
-    """The end of a stop that hangs: say so and exit 0 (the stop was asked for).
-
-    Straight to file descriptor 2 and without flushing Python's stdio buffers: a hung stop may be
-    one whose thread holds a stream's lock (blocked mid-write), and waiting for that lock here would
-    hang the exit too. Services print with ``flush=True``, so nothing of theirs is lost."""
-    try:
-        os.write(2, b"[node] the stop did not finish in time: exiting\n")
-    finally:
-        os._exit(0)
 
 
 def _peek_seq(payload: bytes) -> int:

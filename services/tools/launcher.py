@@ -28,6 +28,7 @@ from typing import Callable, ClassVar, Sequence
 
 from common.wire import messages as msg
 from common.runtime.node import STOP_DEADLINE_S, Node, alive_services
+from common.runtime.stop_deadline import DUMP_SIGNAL
 from common.wire.keys import service_id
 from common.wire.config import HEARTBEAT_TIMEOUT_S, ConfigError, read_toml
 from common.runtime.health import PeerHealth
@@ -39,7 +40,9 @@ SERVICES = ("sim", "encoder", "controller", "trajectory", "planner", "logger")
 PER_SEGMENT = ("encoder", "controller")
 RESTART_POLICIES = ("never", "on-failure", "always")
 STOP_GRACE_S = 5.0
-SUPERVISOR_STOP_DEADLINE_S = 3 * STOP_GRACE_S + STOP_DEADLINE_S
+DUMP_WAIT_S = 0.5
+"""A process that ignored its SIGTERM has this long to write its stacks before its SIGKILL, s."""
+SUPERVISOR_STOP_DEADLINE_S = 3 * STOP_GRACE_S + DUMP_WAIT_S + STOP_DEADLINE_S
 """A supervisor's own stop deadline (``Node(stop_deadline_s=...)``): it waits up to three graces for
 its children (:meth:`Supervisor.stop_all`: the ordered ones, the rest, the logger), then closes, s."""
 STOPPED_LAST = ("logger",)
@@ -472,7 +475,8 @@ class Supervisor:
     def stop_all(self, grace_s: float = STOP_GRACE_S, order: Sequence[str] = ()) -> None:
         """SIGTERM every process: those named in ``order`` first, then the rest, then
         :data:`STOPPED_LAST`, each group once the one before has exited (or after ``grace_s``);
-        SIGKILL what is left ``grace_s`` after the last group's SIGTERM."""
+        SIGKILL what is left ``grace_s`` after the last group's SIGTERM, once it has written its
+        threads' stacks to its log (:data:`common.runtime.stop_deadline.DUMP_SIGNAL`)."""
         self.stopping = True
         first = [p for p in self.procs if p.spec.service in order]
         last = [p for p in self.procs if p.spec.service in STOPPED_LAST and p.spec.service not in order]
@@ -485,11 +489,16 @@ class Supervisor:
             if i < len(groups) - 1:
                 self._wait(group, grace_s)
         self._wait(self.procs, grace_s)
-        for proc in self.procs:
-            if proc.popen is not None and proc.popen.poll() is None:
-                self.log(f"{proc.spec.name} (pid {proc.popen.pid}) ignored SIGTERM for {grace_s} s: SIGKILL")
-                proc.popen.kill()
-                proc.popen.wait()
+        hung = [p for p in self.procs if p.popen is not None and p.popen.poll() is None]
+        for proc in hung:
+            self.log(f"{proc.spec.name} (pid {proc.popen.pid}) ignored SIGTERM for {grace_s} s: "
+                     f"its stacks, then SIGKILL")
+            proc.popen.send_signal(DUMP_SIGNAL)
+        if hung:
+            time.sleep(DUMP_WAIT_S)
+        for proc in hung:
+            proc.popen.kill()
+            proc.popen.wait()
         self.poll()
         if self._own_health and self.health is not None:
             self.health.close()
