@@ -189,6 +189,8 @@ def test_serve_web_prints_the_viewer_url_and_exits_quickly(services, recorder, s
     web, grpc = free_port(), free_port()
     p = start_logger(services, recorder, "--serve-web", "--web-port", str(web), "--grpc-port", str(grpc))
     publish(session, synthetic_run(services_config(), ticks=20))
+    # the token is up before the recording opens: the web server is up once its URL is printed
+    wait_until(lambda: "web viewer:" in services.log("logger"), 30, what="the web viewer's URL")
     import urllib.request
     with urllib.request.urlopen(f"http://127.0.0.1:{web}/", timeout=5) as r:
         assert r.status == 200
