@@ -341,3 +341,28 @@ def test_a_node_closed_without_a_signal_leaves_no_deadline_behind():
                          capture_output=True, text=True, timeout=30)
     assert out.returncode == 0 and out.stdout.split("\n")[:3] == ["wakeup fd -1", "handled", "still running"], \
         (out.stdout, out.stderr)
+
+
+CLOSED_OUT_OF_ORDER = """
+import os, signal, time
+from common.runtime.node import Node
+from common.wire.config import BusSettings
+settings = BusSettings(mode="peer", connect=(), robot="unit")
+first = Node("first", settings, watch_peers=False, stop_deadline_s=0.3)
+second = Node("second", settings, watch_peers=False, stop_deadline_s=0.3)
+first.close()  # not the newest: the second node's deadline must still hear a signal
+print("ready", flush=True)
+os.kill(os.getpid(), signal.SIGTERM)
+time.sleep(5.0)
+print("not reached", flush=True)
+"""
+
+
+def test_closing_an_older_node_leaves_the_newer_nodes_deadline_listening():
+    import subprocess
+    import sys
+    from pathlib import Path
+    out = subprocess.run([sys.executable, "-c", CLOSED_OUT_OF_ORDER], cwd=Path(__file__).resolve().parents[1],
+                         capture_output=True, text=True, timeout=30)
+    assert out.returncode == 0 and "ready" in out.stdout and "not reached" not in out.stdout, (out.stdout, out.stderr)
+    assert "the stop did not finish in time" in out.stderr, out.stderr

@@ -48,7 +48,9 @@ class StopDeadline:
         if self._restored is not None:
             return
         try:
-            signal.set_wakeup_fd(self._previous)
+            current = signal.set_wakeup_fd(self._previous)
+            if current != self._write:  # a node made after this one is still open: its fd stays
+                signal.set_wakeup_fd(current)
             self._restored = True
         except ValueError:  # not the main thread: the fd stays set (the pipe stays open, unread)
             self._restored = False
