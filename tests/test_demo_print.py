@@ -30,3 +30,23 @@ def test_unstamped_late_commands_print_without_a_split(capsys):
 def test_no_late_commands_no_line(capsys):
     demo.print_summary(summary([]), Path("out"))
     assert "late command" not in capsys.readouterr().out
+
+
+def test_cpu_line_sums_the_roles_and_names_the_budgets_in_realtime_only(capsys):
+    s = summary([])
+    s["cpu"] = {"window_s": 5.4, "budget": {"chain": 35.0, "observers": 25.0}, "chain": 30.0, "observers": 24.0,
+                "percent": {"sim": 14.0, "controller/0": 4.0, "controller/1": 4.5, "encoder/0": 3.0, "encoder/1": 3.0,
+                            "trajectory": 1.5, "logger": 12.0, "demo": 10.0, "router": 1.0, "planner": 1.0,
+                            "total": 54.0}}
+    demo.print_summary(s, Path("out"))
+    out = capsys.readouterr().out
+    assert "CPU over the move, % of one core: chain 30, observers 24 (budgets at 100 Hz x 4: 35 / 25)" in out
+    assert "sim 14.0, logger 12.0, demo 10.0, controller 8.5 (2), encoder 6.0 (2), trajectory 1.5," in out
+    s["mode"] = "lockstep"
+    demo.print_summary(s, Path("out"))
+    assert "CPU over the move, % of one core: chain 30, observers 24\n" in capsys.readouterr().out
+
+
+def test_no_cpu_figures_no_line(capsys):
+    demo.print_summary(summary([]), Path("out"))
+    assert "CPU over the move" not in capsys.readouterr().out

@@ -12,6 +12,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import os
 import shutil
 import socket
 import subprocess
@@ -29,6 +30,7 @@ from common.wire.messages import ClockMode, State
 from services.tools.launcher import (SUPERVISOR_STOP_DEADLINE_S, ProcessSpec, Supervisor, default_launch_path,
                                      load_launch, secure_args)
 from services.tools.host_cpu import STEAL_NOTE_PERCENT, HostMeter
+from services.tools.process_cpu import BUDGET_PERCENT, CpuMeter, budget_groups, role_of
 from services.tools.recorder import Recorder
 from services.tools.summary import summarize
 
@@ -76,6 +78,17 @@ def progress(rec: Recorder, config, t_start: float) -> str:
             errs.append(((sp.rho[0] - me.rho[0]) ** 2 + (sp.rho[1] - me.rho[1]) ** 2) ** 0.5)
     e = f"|e| max {max(errs) * 1e3:.3f} mm" if errs else ""
     return f"t = {t:6.2f} s  wall {time.monotonic() - t_start:5.1f} s  {move}  {e}"
+
+
+def cpu_summary(meter: CpuMeter | None) -> dict | None:
+    """The summary's ``cpu``: % of one core per process over the window of ``meter`` (stopped
+    here), the chain's and the observers' sums and issue 11's budgets for them (judged by the
+    reader: a budget of 100 Hz x 4 segments in realtime, not a check of the demo)."""
+    if meter is None:
+        return None
+    percent = meter.stop()
+    return {"window_s": round(meter.wall_s, 2), "percent": percent, **budget_groups(percent),
+            "budget": dict(BUDGET_PERCENT)}
 
 
 def run_demo(config_path: str, out: Path, lockstep: bool, seed: int | None, moves: int | None,
@@ -150,11 +163,16 @@ def run_demo(config_path: str, out: Path, lockstep: bool, seed: int | None, move
                 f"{moves} move(s), seed {seed}")
             node.set_state(State.RUNNING)
             deadline = time.monotonic() + timeout_s
+            cpu: CpuMeter | None = None  # from the first plan (the move) to the planner's done
             last_line = 0.0
             live = sys.stderr.isatty()  # one updating line on a terminal, a line every 2 s in a log
             while node.running:
                 sup.poll()
                 node.detail.update(sup.status_detail())
+                if cpu is None and rec.latest("plan") is not None:
+                    cpu = CpuMeter({**{p.spec.alive_name: p.popen.pid for p in sup.running()},
+                                    "demo": os.getpid(), "router": router.pid})
+                    cpu.start()
                 status = rec.latest_status("planner")
                 if status is not None and status.state == State.DONE:
                     break
@@ -167,6 +185,7 @@ def run_demo(config_path: str, out: Path, lockstep: bool, seed: int | None, move
                 time.sleep(0.05)
             if not quiet:
                 print(("\r" if live else "") + progress(rec, config, t_start), file=sys.stderr, flush=True)
+            cpu_figures = cpu_summary(cpu)
             sim_status = rec.latest_status("sim")
             sup.stop_all(order=("sim", "planner", "trajectory"))
             rec.wait_quiet(0.3, timeout=5.0)
@@ -179,6 +198,7 @@ def run_demo(config_path: str, out: Path, lockstep: bool, seed: int | None, move
             sim_detail = (sim_status.detail or {}) if sim_status else {}
             summary["missed_at"] = sim_detail.get("missed_at", [])
             summary["late_commands"] = sim_detail.get("late_commands", [])
+            summary["cpu"] = cpu_figures
             if "steal" in sim_detail:
                 summary["steal_by_tick"] = sim_detail["steal"]
     finally:
@@ -237,6 +257,7 @@ def print_summary(summary: dict, out: Path) -> None:
             print(f"  {len(late)} late command(s) timed: {total[len(total) // 2]:.1f} ms (median) from the tick's "
                   f"measurement to the sim, {stamped[len(stamped) // 2]:.1f} ms of it until the controller published "
                   f"(max {total[-1]:.1f} / {stamped[-1]:.1f} ms; summary.json late_commands)")
+        print_cpu(summary)
         if summary["missed_deadlines"] and (steal or 0.0) >= STEAL_NOTE_PERCENT:
             print(f"  the hypervisor took {steal} % of this machine's CPU time during the run: "
                   f"with that much taken, missed deadlines say more about the host than about the chain (README, Benchmarks)")
@@ -244,6 +265,23 @@ def print_summary(summary: dict, out: Path) -> None:
     if "recording" in summary:
         viewer = shutil.which("rerun") or str(Path(sys.executable).with_name("rerun"))
         print(f"  recording: {summary['recording']}   (view it with: {viewer} {summary['recording']})")
+
+
+def print_cpu(summary: dict) -> None:
+    """One line: the chain's and the observers' CPU over the move (per role), against issue 11's budgets."""
+    cpu = summary.get("cpu")
+    if not cpu or cpu.get("chain") is None:
+        return
+    roles: dict[str, list[float]] = {}
+    for name, v in cpu["percent"].items():
+        if name != "total":
+            roles.setdefault(role_of(name), []).append(v)
+    per = ", ".join(f"{role} {sum(vs):.1f}" + (f" ({len(vs)})" if len(vs) > 1 else "")
+                    for role, vs in sorted(roles.items(), key=lambda kv: -sum(kv[1])))
+    budget = (f" (budgets at 100 Hz x 4: {cpu['budget']['chain']:g} / {cpu['budget']['observers']:g})"
+              if summary["mode"] == ClockMode.REALTIME else "")
+    print(f"  CPU over the move, % of one core: chain {cpu['chain']:g}, observers {cpu['observers']:g}{budget}")
+    print(f"    {per}")
 
 
 def main(argv: list[str], prog: str = "clarkeflow demo") -> int:

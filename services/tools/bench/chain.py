@@ -16,7 +16,8 @@ from pathlib import Path
 from typing import Callable
 
 from common.wire.config import load_config
-from services.tools.bench.system import CpuMeter, System, by_group_ms_per_tick, by_role_ms_per_tick, summary, wait_file
+from services.tools.process_cpu import CpuMeter
+from services.tools.bench.system import System, by_group_ms_per_tick, by_role_ms_per_tick, summary, wait_file
 
 START_TIMEOUT_S = 120.0
 

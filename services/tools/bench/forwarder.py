@@ -26,9 +26,9 @@ import zenoh
 from common.runtime.session import zenoh_config
 from common.wire.config import BusSettings, load_config
 from common.wire.keys import Keys
-from services.tools.bench.chain import CpuMeter
 from services.tools.bench.experiment import ENV
 from services.tools.bench.minimal_chain import ROOT_KEY
+from services.tools.process_cpu import CpuMeter
 from services.tools.bench.system import System, config_copy
 
 WARMUP = 200

@@ -43,8 +43,8 @@ import zenoh
 from common.runtime.scheduling import Scheduling, apply_scheduling
 from common.wire.config import RealtimeConfig
 from services.tools.bench.instructions import InstructionCounter, per_tick_by_role
-from services.tools.bench.system import (CpuMeter, System, by_group_ms_per_tick, by_role_ms_per_tick, summary,
-                                         wait_file)
+from services.tools.bench.system import System, by_group_ms_per_tick, by_role_ms_per_tick, summary, wait_file
+from services.tools.process_cpu import CpuMeter
 
 ROOT_KEY = "bench/minimal"
 N_JOINTS = 5

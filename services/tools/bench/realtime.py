@@ -37,20 +37,20 @@ from pathlib import Path
 from services.tools.bench import minimal_chain
 from services.tools.bench.chain import run_chain
 from services.tools.bench.system import config_copy, summary
+from services.tools.process_cpu import budget_groups
 
 RUNS = ((100, 4, 60.0), (250, 4, 30.0), (500, 4, 30.0), (1000, 1, 30.0))
 """(rate in Hz, segments, seconds of a full run) of every realtime run."""
 BASELINE_RATES = (100, 250)
 """The rates whose row also runs the minimal chain with the same messages (the targets' rates)."""
-CHAIN_ROLES = ("sim", "encoder", "controller", "trajectory")
-"""The processes of the control chain (the planner plans once per move: an observer's budget)."""
 
 
 def chain_cpu_percent(row: dict) -> float | None:
-    """CPU of the control chain's processes in a realtime row (% of one core), None if not measured."""
-    per = row.get("cpu_percent") or {}
-    chain = [v for name, v in per.items() if name.split("/")[0] in CHAIN_ROLES]
-    return round(sum(chain), 1) if chain else None
+    """CPU of the control chain's processes in a realtime row (% of one core), None if not measured
+    (:data:`services.tools.process_cpu.CHAIN_ROLES`)."""
+    return budget_groups(row.get("cpu_percent") or {})["chain"]
+
+
 QUICK_S = 1.5
 
 

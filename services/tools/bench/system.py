@@ -18,7 +18,6 @@ from pathlib import Path
 from typing import Any, Iterable, Sequence
 
 from common.wire.permissions import default_identity
-from common.runtime.steal import USER_HZ
 
 ROOT = Path(__file__).resolve().parents[3]
 DEMO_CONFIG = ROOT / "deploy" / "demo.toml"
@@ -93,39 +92,7 @@ def machine_info() -> dict[str, Any]:
             "loadavg_start": loadavg(), "started": time.strftime("%Y-%m-%dT%H:%M:%S%z")}
 
 
-# --------------------------------------------------------------------------- /proc CPU
-
-def cpu_seconds(pid: int) -> float | None:
-    """User + system CPU time of a process (all its threads) in s, from /proc/<pid>/stat."""
-    try:
-        raw = Path(f"/proc/{pid}/stat").read_text()
-    except OSError:
-        return None
-    fields = raw[raw.rindex(")") + 2:].split()  # after "pid (comm) "; fields[0] is the state
-    return (int(fields[11]) + int(fields[12])) / USER_HZ  # utime, stime (fields 14, 15 of stat)
-
-
-def thread_cpu_seconds(pid: int) -> dict[str, float]:
-    """CPU time (s) of a process split by thread: ``main`` (the service loop, tid = pid), ``python``
-    (other Python threads: Zenoh callbacks, heartbeat, health checker) and ``zenoh`` (Zenoh's Rust
-    runtime threads rx-*, tx-*, net-*, acc-*, app-*)."""
-    out = {"main": 0.0, "python": 0.0, "zenoh": 0.0}
-    try:
-        tids = os.listdir(f"/proc/{pid}/task")
-    except OSError:
-        return out
-    for tid in tids:
-        try:
-            comm = Path(f"/proc/{pid}/task/{tid}/comm").read_text().strip()
-            raw = Path(f"/proc/{pid}/task/{tid}/stat").read_text()
-        except OSError:
-            continue  # the thread ended
-        fields = raw[raw.rindex(")") + 2:].split()
-        secs = (int(fields[11]) + int(fields[12])) / USER_HZ
-        group = "main" if tid == str(pid) else ("python" if comm.startswith("python") else "zenoh")
-        out[group] += secs
-    return out
-
+# --------------------------------------------------------------------------- CPU per tick
 
 def by_role_ms_per_tick(thread_seconds: dict[str, dict[str, float]], ticks: int) -> dict[str, dict[str, float]]:
     """CPU ms per tick per service role (``encoder/2`` -> ``encoder``; the mean over a role's
@@ -148,39 +115,6 @@ def by_group_ms_per_tick(thread_seconds: dict[str, dict[str, float]], ticks: int
         for g, secs in groups.items():
             out[g] = out.get(g, 0.0) + secs
     return {g: round(1e3 * secs / max(1, ticks), 3) for g, secs in out.items()}
-
-
-class CpuMeter:
-    """CPU percent (of one core) per named process over a window: ``start()``, then ``stop()``."""
-
-    def __init__(self, pids: dict[str, int]) -> None:
-        self.pids = dict(pids)
-        self._t0 = 0.0
-        self._c0: dict[str, float | None] = {}
-        self.wall_s = 0.0
-        self.seconds: dict[str, float] = {}
-        self.thread_seconds: dict[str, dict[str, float]] = {}
-        self._th0: dict[str, dict[str, float]] = {}
-
-    def start(self) -> None:
-        self._c0 = {name: cpu_seconds(pid) for name, pid in self.pids.items()}
-        self._th0 = {name: thread_cpu_seconds(pid) for name, pid in self.pids.items()}
-        self._t0 = time.monotonic()
-
-    def stop(self) -> dict[str, float]:
-        c1 = {name: cpu_seconds(pid) for name, pid in self.pids.items()}
-        th1 = {name: thread_cpu_seconds(pid) for name, pid in self.pids.items()}
-        self.wall_s = max(time.monotonic() - self._t0, 1e-9)
-        self.seconds = {name: c1[name] - self._c0[name] for name in self.pids
-                        if c1.get(name) is not None and self._c0.get(name) is not None}
-        self.thread_seconds = {name: {g: th1[name][g] - self._th0[name][g] for g in th1[name]}
-                               for name in self.pids if name in self.seconds}
-        return self.percent()
-
-    def percent(self) -> dict[str, float]:
-        out = {name: round(100.0 * s / self.wall_s, 1) for name, s in self.seconds.items()}
-        out["total"] = round(sum(100.0 * s / self.wall_s for s in self.seconds.values()), 1)
-        return out
 
 
 # --------------------------------------------------------------------------- configs

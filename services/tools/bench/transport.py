@@ -14,7 +14,8 @@ import tempfile
 import time
 from pathlib import Path
 
-from services.tools.bench.system import System, cpu_seconds, summary, wait_file
+from services.tools.bench.system import System, summary, wait_file
+from services.tools.process_cpu import cpu_seconds
 
 FULL = {"count": 5000, "warmup": 300, "paced": 500}
 QUICK = {"count": 200, "warmup": 50, "paced": 20}
