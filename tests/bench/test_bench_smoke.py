@@ -41,7 +41,7 @@ def percentiles(d, keys=("p50", "p99")) -> list[str]:
 def contract_problems(report: dict) -> list[str]:
     """Every way ``report`` misses the contract of out/bench.json (empty = well-formed)."""
     bad: list[str] = []
-    for section in ("machine", "math", "transport", "realtime", "lockstep", "messages", "secure"):
+    for section in ("machine", "math", "transport", "realtime", "lockstep", "messages", "secure", "demo"):
         if section not in report:
             bad.append(f"missing section {section!r}")
         elif isinstance(report[section], dict) and "error" in report[section]:
@@ -130,6 +130,13 @@ def contract_problems(report: dict) -> list[str]:
                 if not number(rec.get(k))]
         if not number(sk.get("missed_per_min")) or sk.get("up_exit") != 0:
             bad.append(f"soak: missed_per_min = {sk.get('missed_per_min')!r}, up_exit = {sk.get('up_exit')!r}")
+    dm = report["demo"]
+    cpu = dm.get("cpu") if isinstance(dm, dict) else None
+    if not isinstance(cpu, dict) or not number(cpu.get("chain")) or not number(cpu.get("observers")) \
+            or not {"sim", "controller/0", "logger", "demo", "router", "planner"} <= set(cpu.get("percent") or {}):
+        bad.append(f"demo.cpu = {cpu!r:.300}")
+    if not isinstance(dm, dict) or not isinstance(dm.get("missed"), int) or not dm.get("ticks"):
+        bad.append(f"demo: missed = {dm.get('missed')!r}, ticks = {dm.get('ticks')!r}")
     sec = report["secure"]
     if not isinstance(sec, list) or [r.get("variant") for r in sec] != ["plain", "client", "secure"]:
         bad.append(f"secure: expected rows plain, client, secure, got {sec!r:.200}")

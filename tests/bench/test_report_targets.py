@@ -69,3 +69,19 @@ def test_a_realtime_row_prints_its_minimal_chain_baseline():
     assert len(lines) == 1, text  # the row without a baseline prints none
     assert "100 Hz x 4" in lines[0] and "missed 3" in lines[0] and "1.20 / 1.80 / 2.50" in lines[0]
     assert "CPU 28.00 %" in lines[0] and "the chain's CPU 50.00 % = x 1.79" in lines[0]
+
+
+def test_the_demo_section_judges_the_chain_and_the_observers_budgets(capsys):
+    report = {"machine": {"cores": 2, "sections": {"demo": {"steal_percent": 3.5}}},
+              "demo": {"ok": True, "ticks": 600, "missed": 0, "steal_percent": 3.5, "load_avg_1min": [1.0, 2.0],
+                       "cpu": {"window_s": 5.5, "chain": 33.0, "observers": 26.5, "budget": {"chain": 35.0, "observers": 25.0},
+                               "percent": {"sim": 13.0, "controller/0": 20.0, "logger": 12.0, "demo": 11.0,
+                                           "router": 2.5, "planner": 1.0, "total": 59.5}}}}
+    got = {t["target"]: t for t in targets(report)}
+    assert (got["demo chain CPU [% of a core]"]["value"], got["demo chain CPU [% of a core]"]["met"]) == (33.0, True)
+    observers = got["demo observers CPU [% of a core]"]
+    assert (observers["value"], observers["met"], observers["host_steal_percent"]) == (26.5, False, 3.5)
+    text = table(report)
+    assert "demo (realtime, logger included, 600 ticks, missed 0): CPU % of one core over the move: chain 33" in text
+    failed = {t["target"]: t for t in targets({"demo": {"error": "Traceback ..."}})}
+    assert failed["demo observers CPU [% of a core]"]["met"] is None  # a failed section is not measured

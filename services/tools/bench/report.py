@@ -13,6 +13,8 @@ Runs the suite of :mod:`services.tools.bench` (it ships with the package):
                15 s with ``--quick``)
     secure     the cost of secure mode: realtime latency, missed deadlines, CPU and lockstep ticks/s
                of plain (peers), client (through the router) and secure (mutual TLS + access control)
+    demo       one realtime ``clarkeflow demo`` (the logger included): CPU of the chain and of the
+               observers over the move, against issue 11's budgets
 
 and writes ``DIR/bench.json`` (format: README "Benchmarks"), ``DIR/bench.png`` (scaling curves) and
 prints a table. ``--quick`` is the same report from tiny counts (seconds; for CI's smoke test).
@@ -33,11 +35,12 @@ import traceback
 from pathlib import Path
 from typing import Any, Callable
 
-from services.tools.bench import lockstep, math_core, messages, realtime, secure, soak, system, transport
+from services.tools.bench import demo_cpu, lockstep, math_core, messages, realtime, secure, soak, system, transport
 from services.tools.bench.realtime import chain_cpu_percent
 from services.tools.host_cpu import STEAL_NOTE_PERCENT, HostMeter
+from services.tools.process_cpu import BUDGET_PERCENT
 
-SECTIONS = ("math", "messages", "transport", "realtime", "lockstep", "secure", "soak")
+SECTIONS = ("math", "messages", "transport", "realtime", "lockstep", "secure", "demo", "soak")
 ON_REQUEST = ("soak",)
 """Sections a full run leaves out unless ``--only`` names them (the soak runs for an hour)."""
 
@@ -96,11 +99,12 @@ def targets(report: dict) -> list[dict]:
     rt100 = next((r for r in rt if r.get("rate_hz") == 100), {})
     rt250 = next((r for r in rt if r.get("rate_hz") == 250), {})
     ls4 = next((r for r in ls if r.get("segments") == 4 and r.get("n") == 5), {})
+    demo = (report.get("demo") or {}).get("cpu") or {} if isinstance(report.get("demo"), dict) else {}  # None on error
     rows: list[dict] = []
     sections = (report.get("machine") or {}).get("sections") or {}
 
     def add(name: str, value: Any, bound: str, ok: Callable[[Any], bool]) -> None:
-        section = name.split()[0] if name.split()[0] in ("realtime", "lockstep") else None
+        section = name.split()[0] if name.split()[0] in ("realtime", "lockstep", "demo") else None
         rows.append({"target": name, "value": value, "bound": bound,
                      "met": None if value is None else bool(ok(value)),
                      "host_steal_percent": (sections.get(section) or {}).get("steal_percent") if section else None})
@@ -122,6 +126,10 @@ def targets(report: dict) -> list[dict]:
         if r.get("rate_hz", 0) >= 500:
             add(f"realtime {r['rate_hz']} Hz x {r['segments']} missed [%]", missed_percent(r), "< 1 (aim)",
                 lambda v: v < 1)
+    add("demo chain CPU [% of a core]", demo.get("chain"), f"<= {BUDGET_PERCENT['chain']:g}",
+        lambda v: v <= BUDGET_PERCENT["chain"])
+    add("demo observers CPU [% of a core]", demo.get("observers"), f"<= {BUDGET_PERCENT['observers']:g}",
+        lambda v: v <= BUDGET_PERCENT["observers"])
     add("lockstep 4x5 speed-up over real time", ls4.get("speedup"), ">= 8", lambda v: v >= 8)
     add("lockstep 4x5 vs minimal chain", ls4.get("vs_minimal"), "<= 1.5", lambda v: v <= 1.5)
     add("tick time vs segments exponent", sc.get("lockstep_tick_time_vs_segments"), "<= ~1.1 (linear)",
@@ -218,6 +226,14 @@ def table(report: dict) -> str:
                 lines.append(f"  {r['segments']} x {r['n']}, CPU ms/tick in the service loops / Zenoh's threads: chain "
                              f"{split(r['cpu_ms_per_tick_by_group'])}, minimal chain (same messages) "
                              f"{split(same['cpu_ms_per_tick_by_group'])}")
+    dm = report.get("demo")
+    if isinstance(dm, dict) and "error" not in dm:
+        cpu = dm["cpu"]
+        per = ", ".join(f"{k} {_fmt(v)}" for k, v in sorted(cpu["percent"].items(), key=lambda kv: -kv[1])
+                        if k != "total")
+        lines.append(f"\ndemo (realtime, logger included, {dm['ticks']} ticks, missed {dm['missed']}): CPU % of one "
+                     f"core over the move: chain {_fmt(cpu['chain'])}, observers {_fmt(cpu['observers'])}")
+        lines.append(f"  {per}")
     sk = report.get("soak")
     if isinstance(sk, dict) and "error" not in sk:
         r = sk["recording"]
@@ -368,6 +384,8 @@ def run_bench(quick: bool, only: list[str], out: Path, log_dir: Path | None = No
                 rtt_peer = tr.get("rtt_peer_us") if isinstance(tr, dict) else None
             mod = realtime if name == "realtime" else lockstep
             report[name] = section(name, lambda: mod.run(quick, rtt_us=rtt_peer, log_dir=logs(name)))
+        elif name == "demo":
+            report["demo"] = section("demo", lambda: demo_cpu.run(quick, logs("demo")))
         elif name == "soak":
             report["soak"] = section("soak", lambda: soak.run(quick, minutes, logs("soak"), say))
     report["scaling"] = scaling(report)
