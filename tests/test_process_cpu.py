@@ -48,3 +48,15 @@ def test_budget_groups_sum_the_chain_and_the_observers_by_role():
     assert budget_groups({"router": 3.0, "total": 3.0}) == {"chain": None, "observers": 3.0}
     assert role_of("controller/3") == "controller" and role_of("sim") == "sim"
     assert BUDGET_PERCENT == {"chain": 35.0, "observers": 25.0}
+
+
+def test_the_thread_split_is_read_only_when_asked_for():
+    me = {"me": os.getpid()}
+    split, plain = CpuMeter(me), CpuMeter(me, threads=False)
+    for m in (split, plain):
+        m.start()
+    sum(i * i for i in range(200_000))  # some CPU in the main thread
+    for m in (split, plain):
+        m.stop()
+    assert set(split.thread_seconds["me"]) == {"main", "python", "zenoh"} and split.thread_seconds["me"]["main"] >= 0
+    assert plain.thread_seconds == {} and "me" in plain.seconds

@@ -171,7 +171,7 @@ def run_demo(config_path: str, out: Path, lockstep: bool, seed: int | None, move
                 node.detail.update(sup.status_detail())
                 if cpu is None and rec.latest("plan") is not None:
                     cpu = CpuMeter({**{p.spec.alive_name: p.popen.pid for p in sup.running()},
-                                    "demo": os.getpid(), "router": router.pid})
+                                    "demo": os.getpid(), "router": router.pid}, threads=False)
                     cpu.start()
                 status = rec.latest_status("planner")
                 if status is not None and status.state == State.DONE:

@@ -72,10 +72,15 @@ def thread_cpu_seconds(pid: int) -> dict[str, float]:
 
 
 class CpuMeter:
-    """CPU percent (of one core) per named process over a window: ``start()``, then ``stop()``."""
+    """CPU percent (of one core) per named process over a window: ``start()``, then ``stop()``.
 
-    def __init__(self, pids: dict[str, int]) -> None:
+    ``threads`` also splits each process's time by thread group (:func:`thread_cpu_seconds`, in
+    :attr:`thread_seconds`): one ``/proc`` read per thread instead of one per process, so the demo,
+    which reads while the chain runs, leaves it off."""
+
+    def __init__(self, pids: dict[str, int], threads: bool = True) -> None:
         self.pids = dict(pids)
+        self.threads = threads
         self._t0 = 0.0
         self._c0: dict[str, float | None] = {}
         self.wall_s = 0.0
@@ -85,17 +90,19 @@ class CpuMeter:
 
     def start(self) -> None:
         self._c0 = {name: cpu_seconds(pid) for name, pid in self.pids.items()}
-        self._th0 = {name: thread_cpu_seconds(pid) for name, pid in self.pids.items()}
+        if self.threads:
+            self._th0 = {name: thread_cpu_seconds(pid) for name, pid in self.pids.items()}
         self._t0 = time.monotonic()
 
     def stop(self) -> dict[str, float]:
         c1 = {name: cpu_seconds(pid) for name, pid in self.pids.items()}
-        th1 = {name: thread_cpu_seconds(pid) for name, pid in self.pids.items()}
         self.wall_s = max(time.monotonic() - self._t0, 1e-9)
         self.seconds = {name: c1[name] - self._c0[name] for name in self.pids
                         if c1.get(name) is not None and self._c0.get(name) is not None}
-        self.thread_seconds = {name: {g: th1[name][g] - self._th0[name][g] for g in th1[name]}
-                               for name in self.pids if name in self.seconds}
+        if self.threads:
+            th1 = {name: thread_cpu_seconds(pid) for name, pid in self.pids.items()}
+            self.thread_seconds = {name: {g: th1[name][g] - self._th0[name][g] for g in th1[name]}
+                                   for name in self.pids if name in self.seconds}
         return self.percent()
 
     def percent(self) -> dict[str, float]:
