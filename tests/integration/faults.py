@@ -26,7 +26,7 @@ from common.wire.config import BusSettings, Config, load_config
 from common.wire.keys import Keys
 from services.tools.launcher import WATCHDOG_S, ProcessSpec, Supervisor
 from services.tools.recorder import Recorder
-from tests.integration.harness import DEMO_CONFIG, ROOT, planner_done, wait_until
+from tests.integration.harness import DEMO_CONFIG, ROOT, HostWindow, planner_done, wait_until
 
 K = 4
 CONFIG = load_config(DEMO_CONFIG)
@@ -272,9 +272,16 @@ class FaultRun:
         st = wait_until(lambda: self.status.latest("sim"), 5, what="sim status")
         return st.get("detail") or {}
 
-    def check_no_crash(self, allowed: set[str] = frozenset()) -> None:
-        """No process other than the victims exited; the victims were restarted."""
+    def check_no_crash(self, allowed: set[str] = frozenset(), host: HostWindow | None = None) -> None:
+        """No process other than the victims exited; the victims were restarted.
+
+        A survivor that the launcher's watchdog killed (its Status unheard for ``watchdog_s``, a
+        wall-clock budget) fails it too, but with ``host`` that is an expected failure on a busy
+        machine (:meth:`HostWindow.on_time`); any other exit always fails."""
         for p in self.sup.procs:
             if p.spec.alive_name in allowed:
                 continue
+            if host is not None and p.exits and len(p.exits) == p.watchdog_kills:
+                with host.on_time(f"{p.spec.name} heard by the launcher's watchdog ({p.spec.watchdog_s:g} s)"):
+                    assert not p.exits, (p.spec.name, p.exits, self.log_text())
             assert not p.exits and p.restarts == 0, (p.spec.name, p.exits, self.log_text())

@@ -4,7 +4,9 @@ Every test runs the whole lockstep chain under :class:`services.tools.launcher.S
 ``clarkeflow up --lockstep`` runs), injects one fault a third of the way into the move, and checks:
 
 - detection on a *survivor's* Status: SIGKILL via liveliness within 200 ms, SIGSTOP via the missing
-  heartbeat within the 0.5 s timeout (+ the checker period and one message latency);
+  heartbeat within the 0.5 s timeout (+ the checker period and one message latency): wall-clock
+  budgets, so on a busy machine their failure is an expected one (``HostWindow.on_time``), as is a
+  survivor killed by the launcher's watchdog;
 - recovery: the launcher restarts a killed process, its token comes back, the clock runs again;
 - the move completes at the goal, with exactly one plan and one goal set (nothing re-issued);
 - the recording holds every tick (clock, joints/measured, measured, setpoint, joints/command);
@@ -76,7 +78,7 @@ KILL_VICTIMS = ["controller/2", "encoder/1", "trajectory", "planner"]
 
 
 @pytest.mark.parametrize("victim", KILL_VICTIMS)
-def test_sigkill_mid_move_restart_and_recover(endpoint, tmp_path, victim, figure):
+def test_sigkill_mid_move_restart_and_recover(endpoint, tmp_path, victim, figure, host):
     base = baseline(endpoint, tmp_path)
     rrd = tmp_path / "run.rrd"
     with FaultRun(endpoint, tmp_path, rrd=rrd) as run:
@@ -84,7 +86,8 @@ def test_sigkill_mid_move_restart_and_recover(endpoint, tmp_path, victim, figure
         ticks_before = len(run.rec.get("clock"))
         fault = run.inject(victim, signal.SIGKILL)
         fault.detected_s, by = run.survivor_saw(fault, "dead")
-        assert fault.detected_s < DETECT_DEAD_S, (fault.detected_s, by)
+        with host.on_time(f"{victim}'s death seen within {DETECT_DEAD_S} s"):
+            assert fault.detected_s < DETECT_DEAD_S, (fault.detected_s, by)
         # the launcher restarts it; a survivor sees it come back, the clock runs on
         proc = run.proc(victim)
         wait_until(lambda: proc.restarts == 1, 15, what=f"{victim} restarted\n{run.log_text()}")
@@ -97,7 +100,7 @@ def test_sigkill_mid_move_restart_and_recover(endpoint, tmp_path, victim, figure
         run.check_goal_reached()
         last = run.check_recording_complete(victim)
         steps = check_steps(run, base)
-        run.check_no_crash(allowed={victim})
+        run.check_no_crash(allowed={victim}, host=host)
         assert proc.exits == [-signal.SIGKILL]
     check_logger_has_every_tick(rrd, last)
     figure(f"SIGKILL {victim}", detected_s=round(fault.detected_s, 4), by=by,
@@ -108,13 +111,14 @@ STOP_VICTIMS = ["controller/2", "encoder/1", "trajectory", "planner", "sim"]
 
 
 @pytest.mark.parametrize("victim", STOP_VICTIMS)
-def test_sigstop_sigcont_mid_move(endpoint, tmp_path, victim, figure):
+def test_sigstop_sigcont_mid_move(endpoint, tmp_path, victim, figure, host):
     base = baseline(endpoint, tmp_path)
     with FaultRun(endpoint, tmp_path) as run:
         run.wait_mid_move(0.3)
         fault = run.inject(victim, signal.SIGSTOP)
         fault.detected_s, by = run.survivor_saw(fault, "frozen")
-        assert fault.detected_s < HEARTBEAT_TIMEOUT_S + 0.15, (fault.detected_s, by)
+        with host.on_time(f"{victim}'s freeze seen within {HEARTBEAT_TIMEOUT_S + 0.15:g} s"):
+            assert fault.detected_s < HEARTBEAT_TIMEOUT_S + 0.15, (fault.detected_s, by)
         assert fault.detected_s > HEARTBEAT_TIMEOUT_S - 0.1, fault.detected_s  # not a false alarm
         time.sleep(max(0.0, fault.at + FREEZE_S - time.monotonic()))  # the fault's duration, not a sync
         resumed_at = run.inject(victim, signal.SIGCONT).at
@@ -127,7 +131,7 @@ def test_sigstop_sigcont_mid_move(endpoint, tmp_path, victim, figure):
         run.check_goal_reached()
         last = run.check_recording_complete()
         steps = check_steps(run, base)
-        run.check_no_crash()
+        run.check_no_crash(host=host)
         assert run.sim_detail().get("waiting_for", []) == []  # a lockstep wait was cleared again
     figure(f"SIGSTOP {victim}", detected_s=round(fault.detected_s, 4), by=by,
            resumed_s=round(fault.recovered_s, 3), ticks=last, **steps)

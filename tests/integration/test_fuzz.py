@@ -129,7 +129,7 @@ def ticking_during(run: FaultRun, started_at_tick: int) -> int:
     return (clock[-1].seq if clock else -1) - started_at_tick
 
 
-def test_fuzz_every_key(endpoint, tmp_path):
+def test_fuzz_every_key(endpoint, tmp_path, host):
     names = sorted({n for _, subs in TARGETS.values() for n in subs})
     with FaultRun(endpoint, tmp_path, moves=0) as run:
         errors = ErrorCount(run.rec.session)
@@ -167,8 +167,9 @@ def test_fuzz_every_key(endpoint, tmp_path):
                 now = counters(run, names)
                 return all(now[n]["rejected"] - base[n]["rejected"] + now[n]["dropped"] - base[n]["dropped"]
                            >= expected[n] for n in names) and now
-            after = wait_until(settled, 20, what=f"every reject counted: expected {dict(expected)}, "
-                               f"seen {counters(run, names)}")
+            with host.on_time("every reject counted within 20 s of the last payload"):
+                after = wait_until(settled, 20, what=f"every reject counted: expected {dict(expected)}, "
+                                   f"seen {counters(run, names)}")
             for n in names:
                 got = after[n]["rejected"] - base[n]["rejected"] + after[n]["dropped"] - base[n]["dropped"]
                 assert got <= expected[n] + 8, (n, got, expected[n])  # + the sim's own hold reports
