@@ -39,14 +39,18 @@ def budget_groups(percent: dict[str, float]) -> dict[str, float | None]:
     return out
 
 
+def _stat_seconds(raw: str) -> float:
+    """utime + stime (s) of a ``/proc/.../stat`` text."""
+    fields = raw[raw.rindex(")") + 2:].split()  # after "pid (comm) "; fields[0] is the state
+    return (int(fields[11]) + int(fields[12])) / USER_HZ  # utime, stime (fields 14, 15 of stat)
+
+
 def cpu_seconds(pid: int) -> float | None:
     """User + system CPU time of a process (all its threads) in s, from /proc/<pid>/stat."""
     try:
-        raw = Path(f"/proc/{pid}/stat").read_text()
+        return _stat_seconds(Path(f"/proc/{pid}/stat").read_text())
     except OSError:
         return None
-    fields = raw[raw.rindex(")") + 2:].split()  # after "pid (comm) "; fields[0] is the state
-    return (int(fields[11]) + int(fields[12])) / USER_HZ  # utime, stime (fields 14, 15 of stat)
 
 
 def thread_cpu_seconds(pid: int) -> dict[str, float]:
@@ -64,8 +68,7 @@ def thread_cpu_seconds(pid: int) -> dict[str, float]:
             raw = Path(f"/proc/{pid}/task/{tid}/stat").read_text()
         except OSError:
             continue  # the thread ended
-        fields = raw[raw.rindex(")") + 2:].split()
-        secs = (int(fields[11]) + int(fields[12])) / USER_HZ
+        secs = _stat_seconds(raw)
         group = "main" if tid == str(pid) else ("python" if comm.startswith("python") else "zenoh")
         out[group] += secs
     return out

@@ -99,7 +99,8 @@ def targets(report: dict) -> list[dict]:
     rt100 = next((r for r in rt if r.get("rate_hz") == 100), {})
     rt250 = next((r for r in rt if r.get("rate_hz") == 250), {})
     ls4 = next((r for r in ls if r.get("segments") == 4 and r.get("n") == 5), {})
-    demo = (report.get("demo") or {}).get("cpu") or {} if isinstance(report.get("demo"), dict) else {}  # None on error
+    dm = report.get("demo")
+    demo = (dm.get("cpu") or {}) if isinstance(dm, dict) else {}  # a failed section has no "cpu"
     rows: list[dict] = []
     sections = (report.get("machine") or {}).get("sections") or {}
 
