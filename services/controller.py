@@ -34,6 +34,7 @@ limiter passes the source through) and ``held`` (the source is held).
 
 from __future__ import annotations
 
+import math
 import time
 from dataclasses import dataclass
 
@@ -96,6 +97,7 @@ class ControllerCore:
         self.external: msg.Setpoint | None = None
         self.external_at = 0.0
         self.last = Desired(start, _ZERO.copy(), _ZERO.copy())
+        self.last_measured: np.ndarray | None = None  # rho_m of the last command (m)
         self.hold_at: np.ndarray | None = None
         self.holding = ""
         self.limited_ticks = 0
@@ -183,6 +185,7 @@ class ControllerCore:
         pos, vel, acc = self.limiter.step(target.rho, target.rho_dot, target.rho_ddot)
         self.limited_ticks += self.limiter.limited
         self.last = Desired(pos, vel, acc, target.held)
+        self.last_measured = rho_m
         u = self.law.update_one(pos, vel, rho_m)
         return u, self.layout.decode_one(u)
 
@@ -193,10 +196,14 @@ class ControllerCore:
                 "source": self.source, "locked": bool(self.limiter.locked), "held": bool(d.held)}
 
     def status_detail(self, now: float) -> dict:
-        """Status detail: source, hold reason ("" = not holding), limiter state, external age (s)."""
+        """Status detail: source, hold reason ("" = not holding), limiter state, external age (s), and
+        the last command's tracking error |rho_d - rho_m| (m; None before the first)."""
         age = round(now - self.external_at, 3) if self.external is not None else None
+        error = None
+        if self.last_measured is not None:
+            error = math.hypot(self.last.rho[0] - self.last_measured[0], self.last.rho[1] - self.last_measured[1])
         return {"source": self.source, "holding": self.holding, "locked": bool(self.limiter.locked),
-                "limited_ticks": self.limited_ticks, "external_age_s": age}
+                "limited_ticks": self.limited_ticks, "external_age_s": age, "error_m": error}
 
 
 class ControllerService:

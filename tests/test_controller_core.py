@@ -208,7 +208,13 @@ def test_command_extras_report_what_was_tracked():
     assert extras == {"desired": {"rho": (0.0, 0.0), "rho_dot": (0.0, 0.0), "rho_ddot": (0.0, 0.0)},
                       "source": msg.SetpointSource.TRAJECTORY, "locked": True, "held": False}
     detail = run.core.status_detail(now=0.0)
-    assert set(detail) == {"source", "holding", "locked", "limited_ticks", "external_age_s"}
+    assert set(detail) == {"source", "holding", "locked", "limited_ticks", "external_age_s", "error_m"}
+    run.tick(rho_m=(0.003, -0.004))  # 5 mm from where it is told to be
+    detail = run.core.status_detail(now=0.0)
+    d = run.core.last.rho
+    assert detail["error_m"] == pytest.approx(math.hypot(d[0] - 0.003, d[1] + 0.004)) and detail["error_m"] > 0.004
+    assert isinstance(detail["error_m"], float)
+    assert ControllerCore(CONFIG, 0).status_detail(now=0.0)["error_m"] is None  # before the first command
 
 
 def test_switch_time_config_slows_the_hand_over():

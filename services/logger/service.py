@@ -23,6 +23,10 @@ Sinks (any combination; none given, or only an unreachable viewer = ``--rrd out/
 - ``--connect-viewer [URL]``: streams to a running viewer (``rerun``); skipped with a warning if
   nothing listens there, so a missing viewer never blocks or delays exit.
 
+``--messages PATH`` also keeps every sample it receives, raw, with its publisher and arrival time
+(:mod:`services.logger.message_log`): ``clarkeflow demo`` builds its summary from that file instead
+of subscribing to every stream a second time.
+
 Recording id: ``--recording-id``, else ``$CLARKEFLOW_RUN_ID``, else robot + time + pid.
 """
 
@@ -51,6 +55,7 @@ from common.wire.messages import State
 from common.runtime.cli import load, service_parser
 from services.logger.blueprint import blueprint, service_style, static_entities
 from services.logger.geometry import RobotShape, robot_geometry
+from services.logger.message_log import MessageLog
 from services.logger.parts import RESTART_ENV, Journal, Recovered, clean, journal_path, part_path, recover
 from services.logger.rows import DERIVED_EVERY, Columns, LogModel
 from services.logger.sinks import BlueprintSinks
@@ -337,8 +342,8 @@ class Logger:
     """The service: subscriptions, journal, decode, buffer, periodic column writes, rotation."""
 
     def __init__(self, node: Node, config: Config, flush_s: float = FLUSH_S, robot_every: int = ROBOT_EVERY,
-                 derived_every: int = DERIVED_EVERY) -> None:
-        self.node, self.config, self.flush_s = node, config, flush_s
+                 derived_every: int = DERIVED_EVERY, messages: MessageLog | None = None) -> None:
+        self.node, self.config, self.flush_s, self.messages = node, config, flush_s, messages
         self.root = node.keys.robot
         self.model = LogModel(config, self.root, robot_every=robot_every, derived_every=derived_every)
         self.rec: rr.RecordingStream | None = None
@@ -346,6 +351,7 @@ class Logger:
         self.writer: RerunWriter | None = None
         self.files: RrdFiles | None = None
         self._subs: list = []
+        self._polled = time.monotonic()  # when the last poll started (the message log's seen_until)
         self._types: dict[str, type | None] = {}
         self.flushes = 0
         self.rejected = 0
@@ -379,12 +385,21 @@ class Logger:
         self._subs = []
 
     def poll(self) -> int:
-        """Journal, then handle, everything the subscriptions hold now; the number of samples."""
-        frames = []
+        """Journal (and with a message log, log), then handle, everything the subscriptions hold now;
+        the number of samples."""
+        frames, log = [], self.messages
+        start = time.monotonic()
+        logged = []
         for sub in self._subs:
             while (sample := sub.try_recv()) is not None:
                 if sample.kind == zenoh.SampleKind.PUT:
-                    frames.append((str(sample.key_expr), sample.payload.to_bytes()))
+                    frame = (str(sample.key_expr), sample.payload.to_bytes())
+                    frames.append(frame)
+                    if log is not None:
+                        logged.append([frame[0], log.source(sample), frame[1]])
+        if log is not None:
+            log.append(start, self._polled, logged)
+        self._polled = start
         self.take_in(frames)
         return len(frames) + self.node.poll()
 
@@ -538,6 +553,9 @@ def main(argv: list[str], prog: str = "clarkeflow logger") -> int:
                         f"open-loop model) on every N-th tick (default {DERIVED_EVERY}; 1 = every tick; the "
                         f"streams themselves keep every tick)")
     g.add_argument("--strict", action="store_true", help="Rerun strict mode: bad data raises (tests)")
+    p.add_argument("--messages", metavar="PATH",
+                   help="also keep every sample received, raw, with its publisher and arrival time, in PATH "
+                        "(msgpack; what clarkeflow demo builds its summary from)")
     args, config, settings = load(p, argv)
     for name in ("rrd_max_mb", "rrd_rotate_s"):
         if getattr(args, name) < 0:
@@ -558,7 +576,9 @@ def main(argv: list[str], prog: str = "clarkeflow logger") -> int:
     with Node("logger", settings, scheduling=Scheduling.from_config(config, "observer"),
               transport=OBSERVER_TRANSPORT, stop_deadline_s=STOP_DEADLINE_S) as node:
         flush_s = args.flush_s or (FLUSH_S if viewers else FLUSH_FILE_S)
-        logger = Logger(node, config, flush_s=flush_s, robot_every=args.robot_every, derived_every=args.derived_every)
+        messages = MessageLog(Path(args.messages), append=restarted) if args.messages else None
+        logger = Logger(node, config, flush_s=flush_s, robot_every=args.robot_every, derived_every=args.derived_every,
+                        messages=messages)
         logger.subscribe()  # before taking over the files: the channels buffer meanwhile
         recovered = None
         files = None
@@ -580,4 +600,6 @@ def main(argv: list[str], prog: str = "clarkeflow logger") -> int:
             close_recording(rec, say)
             if files is not None:  # a complete recording needs no journal; otherwise the next logger replays it
                 files.journal.close(remove=complete)
+            if messages is not None:
+                messages.close()
     return 0

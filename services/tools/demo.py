@@ -5,6 +5,11 @@ as its own process (supervised and started in order like ``clarkeflow up``), run
 point-to-point moves to goals sampled with the seed, stops everything, writes
 ``DIR/summary.json`` and ``DIR/demo.rrd`` and prints a short summary. Exit status 0 only when
 every check in the summary holds. ``--lockstep`` makes the run deterministic for a seed.
+
+The summary is computed from every message of the run: the logger's message log
+(``DIR/messages.msgpack``), or, with ``--no-rrd`` (no logger), the demo's own recorder subscribed to
+every stream. With the logger the demo itself follows only Status and the plan: one process, not
+two, receives every stream.
 """
 
 from __future__ import annotations
@@ -31,8 +36,13 @@ from services.tools.launcher import (SUPERVISOR_STOP_DEADLINE_S, ProcessSpec, Su
                                      load_launch, secure_args)
 from services.tools.host_cpu import STEAL_NOTE_PERCENT, HostMeter
 from services.tools.process_cpu import BUDGET_PERCENT, CpuMeter, budget_groups, role_of
-from services.tools.recorder import Recorder
+from services.tools.recorder import MessageStore, Recorder
 from services.tools.summary import summarize
+
+
+MESSAGE_LOG = "messages.msgpack"
+"""The logger's message log in the output directory (``clarkeflow logger --messages``): the summary's
+source when the logger runs, so that only one process subscribes to every stream."""
 
 
 def free_port() -> int:
@@ -66,16 +76,15 @@ def wait_port(endpoint: str, timeout: float = 15.0) -> bool:
     return False
 
 
-def progress(rec: Recorder, config, t_start: float) -> str:
-    clock = rec.latest("clock")
-    t = clock.t if clock else 0.0
+def progress(rec: MessageStore, config, t_start: float) -> str:
+    """The live line: sim time (the sim's Status), the move, the largest tracking error (the
+    controllers' Status ``detail.error_m``)."""
+    sim = rec.latest_status("sim")
+    t = sim.t if sim else 0.0
     plan = rec.latest("plan")
     move = f"move {plan.goal_seq}, T = {plan.T:.2f} s" if plan else "waiting for the first plan"
-    errs = []
-    for k in range(config.K):
-        sp, me = rec.latest("setpoint", k), rec.latest("measured", k)
-        if sp and me:
-            errs.append(((sp.rho[0] - me.rho[0]) ** 2 + (sp.rho[1] - me.rho[1]) ** 2) ** 0.5)
+    errs = [e for k in range(config.K) if (st := rec.latest_status("controller", k)) is not None
+            and isinstance(e := (st.detail or {}).get("error_m"), float)]
     e = f"|e| max {max(errs) * 1e3:.3f} mm" if errs else ""
     return f"t = {t:6.2f} s  wall {time.monotonic() - t_start:5.1f} s  {move}  {e}"
 
@@ -89,6 +98,14 @@ def cpu_summary(meter: CpuMeter | None) -> dict | None:
     percent = meter.stop()
     return {"window_s": round(meter.wall_s, 2), "percent": percent, **budget_groups(percent),
             "budget": dict(BUDGET_PERCENT)}
+
+
+def logged_messages(out: Path, log_path: Path) -> MessageStore:
+    """What the logger received over the run (its message log), once every process has stopped."""
+    path = out / MESSAGE_LOG
+    if not path.exists():
+        raise RuntimeError(f"the logger left no message log at {path} (see {log_path})")
+    return MessageStore.from_log(path)
 
 
 def run_demo(config_path: str, out: Path, lockstep: bool, seed: int | None, moves: int | None,
@@ -121,8 +138,8 @@ def run_demo(config_path: str, out: Path, lockstep: bool, seed: int | None, move
             args.append("--lockstep")
         if s.service == "planner":
             args += ["--seed", str(seed), "--moves", str(moves)]
-        if s.service == "logger":
-            args += ["--rrd", str(out / "demo.rrd")]
+        if s.service == "logger":  # the logger keeps every sample for the summary (MESSAGE_LOG)
+            args += ["--rrd", str(out / "demo.rrd"), "--messages", str(out / MESSAGE_LOG)]
         spec = ProcessSpec(**{**s.__dict__, "args": tuple(args), "connect": (endpoint,)})
         if secure_dir:
             spec = replace(spec, args=spec.args + secure_args(spec, secure_dir))
@@ -142,10 +159,12 @@ def run_demo(config_path: str, out: Path, lockstep: bool, seed: int | None, move
     try:
         if not wait_port(endpoint):
             raise RuntimeError(f"the router did not come up on {endpoint} (see {log_path})")
-        # the recorder is a peer (direct links: the router relays nothing to it) unless secure mode
+        # with the logger the recorder follows Status and the plan only (the logger's message log has
+        # every stream for the summary), as the router's client; without it the recorder takes every
+        # stream as a peer (direct links: the router relays none of them to it), unless secure mode
         # routes everything through the router
-        with Recorder(endpoint, config.robot.name, mode="client" if secure_dir else "peer",
-                      secure_dir=secure_dir) as rec, \
+        with Recorder(endpoint, config.robot.name, mode="client" if secure_dir or rrd else "peer",
+                      secure_dir=secure_dir, streams=not rrd) as rec, \
                 Node("demo", BusSettings(mode="client", connect=(endpoint,), robot=config.robot.name,
                                          secure_dir=secure_dir, identity="launcher"),
                      handle_signals=True, watch_peers=False, stop_deadline_s=SUPERVISOR_STOP_DEADLINE_S) as node:
@@ -193,7 +212,7 @@ def run_demo(config_path: str, out: Path, lockstep: bool, seed: int | None, move
             missed = sim_status.missed if sim_status else 0
             processes = sup.report()
             wall = time.monotonic() - t_start
-            summary = summarize(rec, config, mode=mode, seed=seed,
+            summary = summarize(logged_messages(out, log_path) if rrd else rec, config, mode=mode, seed=seed,
                                 moves=moves, wall_time_s=wall, processes=processes, missed=missed)
             sim_detail = (sim_status.detail or {}) if sim_status else {}
             summary["missed_at"] = sim_detail.get("missed_at", [])

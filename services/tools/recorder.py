@@ -1,15 +1,19 @@
-"""A passive observer: records every message of a robot, decoded, for the demo's summary and tests.
+"""Every message of a robot, decoded, for the demo's summary and tests: a passive observer, or the logger's message log.
 
-It opens its own Zenoh session (client of a router), subscribes to ``clarke/<robot>/**`` and the
-``@status``/``@errors`` spaces, and keeps each valid message by kind and segment. Payloads that do
-not decode are kept too (``invalid``): what the services published must always decode.
+:class:`MessageStore` keeps each valid message by kind and segment. Payloads that do not decode are
+kept too (``invalid``): what the services published must always decode. It is filled either live,
+by a :class:`Recorder` (its own Zenoh session, client of a router or a peer, subscribed to
+``clarke/<robot>/**`` and the ``@status``/``@errors`` spaces), or after a run from the message log
+the logger wrote (``clarkeflow logger --messages PATH``, :mod:`services.logger.message_log`;
+:meth:`MessageStore.from_log`): the same samples, the same arrival times, the same rules, without
+a second subscriber to every stream.
 
 Traffic injected on a key can neither fail nor pass a check of the demo's summary: a sample from a
 second live publisher of a one-publisher key (:mod:`common.runtime.owners`, the rule every service
-applies to its inputs) is *foreign*: counted per key kind in :attr:`Recorder.foreign`, not
+applies to its inputs) is *foreign*: counted per key kind in :attr:`MessageStore.foreign`, not
 recorded. Every clarkeflow publisher stamps Zenoh source info; a payload without it that does not
 decode (on a shared key such as a goal, or from an external client) is listed in
-:attr:`Recorder.invalid_foreign`, not in :attr:`Recorder.invalid`.
+:attr:`MessageStore.invalid_foreign`, not in :attr:`MessageStore.invalid`.
 """
 
 from __future__ import annotations
@@ -18,15 +22,17 @@ import collections
 import os
 import threading
 import time
+from pathlib import Path
 from typing import Any
 
 import zenoh
 
 from common.wire import messages as msg
-from common.runtime.owners import ANONYMOUS, KeyOwners, source_of
+from common.runtime.owners import ANONYMOUS, KeyOwners, Source, source_of
 from common.runtime.session import OBSERVER_TRANSPORT, zenoh_config
 from common.wire.config import HEARTBEAT_TIMEOUT_S, BusSettings
 from common.wire.keys import Keys, is_shared, key_kind, message_type
+from services.logger.message_log import read_message_log
 
 
 CHANNEL_DEPTH = 1 << 19
@@ -42,23 +48,14 @@ DRAINER_NICE = 10
 """The drainer thread's nice value: the recorder watches the chain, it must not compete with it."""
 
 
-class Recorder:
-    """Records messages per (kind, segment); a context manager that closes its session.
+class MessageStore:
+    """Messages per (kind, segment), filed by :meth:`add` and decoded on first access.
 
-    A drainer thread (at nice :data:`DRAINER_NICE`) takes samples from FIFO channels every
-    :data:`DRAIN_S` and only stores the raw payload (Status is decoded at once, for
-    :meth:`latest_status`); everything else is classified and decoded on first access. This keeps
-    the recorder's share of the CPU small, and the FIFO channels hold every sample meanwhile, so a
-    busy lockstep run (about 10^4 messages/s) is recorded whole. With ``secure_dir`` it connects
-    over mutual TLS as ``identity`` (default ``observer``: read only).
+    Only the raw payload is stored at :meth:`add` (Status is decoded at once, for
+    :meth:`latest_status`); everything else is classified and decoded when it is read.
     """
 
-    def __init__(self, endpoint: str, robot: str = "demo", mode: str = "client", secure_dir: str | None = None,
-                 identity: str = "observer") -> None:
-        self.keys = Keys(robot)
-        self.session = zenoh.open(zenoh_config(BusSettings(mode=mode, connect=(endpoint,), robot=robot,
-                                                           secure_dir=secure_dir, identity=identity),
-                                               OBSERVER_TRANSPORT))
+    def __init__(self) -> None:
         self._lock = threading.Lock()
         self._arrived: list[tuple[str, bytes, bool]] = []  # (key, payload, anonymous), not yet sorted
         self._raw: dict[tuple[str, int | None], list[tuple[str, bytes, bool]]] = collections.defaultdict(list)
@@ -71,50 +68,25 @@ class Recorder:
         self.foreign: collections.Counter[str] = collections.Counter()
         """Foreign samples (not published by the services) per key kind, not recorded."""
         self._owners = KeyOwners(HEARTBEAT_TIMEOUT_S)
-        self._seen_until = time.monotonic()  # the owner rule's seen_until: the start of the last whole drain
         self.last_at = time.monotonic()
         self.status: dict[tuple[str, int | None], msg.Status] = {}
-        # FIFO channels drained by one thread (as the logger does): Zenoh's receive path only
-        # enqueues, so a busy Python side does not make the transport drop samples.
-        self._subs = [self.session.declare_subscriber(k, zenoh.handlers.FifoChannel(CHANNEL_DEPTH))
-                      for k in (f"{self.keys.root}/**", self.keys.status(), self.keys.errors())]
-        self._stop = threading.Event()
-        self._drain_lock = threading.Lock()
-        self._drainer = threading.Thread(target=self._drain, name="recorder", daemon=True)
-        self._drainer.start()
 
-    def _drain(self) -> None:
-        try:
-            os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), DRAINER_NICE)
-        except (AttributeError, OSError):
-            pass  # not Linux: the thread keeps the process's priority
-        while not self._stop.is_set():
-            try:
-                self.sync()
-            except zenoh.ZError:
-                return  # session closed
-            self._stop.wait(DRAIN_S)
+    @classmethod
+    def from_log(cls, path: str | Path) -> "MessageStore":
+        """The store of every sample in the logger's message log at ``path``, filed as a live
+        :class:`Recorder` would have filed them (same arrival times for the owner rule)."""
+        store = cls()
+        for now, seen_until, key, source, payload in read_message_log(path):
+            store.add(key, payload, source, now, seen_until)
+        return store
 
-    def sync(self) -> None:
-        """Take everything the channels hold now (the drainer does it every DRAIN_S; every read
-        does it first, so what a caller reads is complete up to the moment it asks)."""
-        with self._drain_lock:  # one taker at a time keeps the arrival order
-            start = time.monotonic()
-            for sub in self._subs:
-                while (sample := sub.try_recv()) is not None:
-                    self._on_sample(sample)
-            self._seen_until = start  # what had arrived when this pass started is taken
-
-    def _on_sample(self, sample: zenoh.Sample) -> None:
-        if sample.kind != zenoh.SampleKind.PUT:
-            return
-        key = str(sample.key_expr)
-        source = source_of(sample)
-        if not is_shared(key) and not self._owners.admit(key, source, time.monotonic(), self._seen_until)[0]:
+    def add(self, key: str, payload: bytes, source: Source, now: float, seen_until: float) -> None:
+        """File one PUT sample of ``source`` that arrived at ``now`` (monotonic s); ``seen_until``:
+        every sample that arrived before it had been taken (:meth:`KeyOwners.admit`)."""
+        if not is_shared(key) and not self._owners.admit(key, source, now, seen_until)[0]:
             with self._lock:
                 self.foreign[key_kind(key)[0]] += 1
             return
-        payload = sample.payload.to_bytes()
         status = None
         if "/@status/" in key:
             try:
@@ -126,7 +98,7 @@ class Recorder:
                 self.status[(status.service, status.segment)] = status
             self._arrived.append((key, payload, source == ANONYMOUS))
             self.count += 1
-            self.last_at = time.monotonic()
+            self.last_at = now
 
     def _sort_arrived(self) -> None:
         """File what arrived under its (kind, segment) (caller holds the lock)."""
@@ -210,6 +182,64 @@ class Recorder:
         self._read_sync()
         with self._lock:
             return self.status.get((service, segment))
+
+    def _read_sync(self) -> None:
+        """Before a read: take what has arrived (a live store; this one is complete as it is)."""
+
+
+class Recorder(MessageStore):
+    """A :class:`MessageStore` filled live from its own Zenoh session; a context manager that closes it.
+
+    A drainer thread (at nice :data:`DRAINER_NICE`) takes samples from FIFO channels every
+    :data:`DRAIN_S` and files them (:meth:`MessageStore.add`). This keeps the recorder's share of
+    the CPU small, and the FIFO channels hold every sample meanwhile, so a busy lockstep run (about
+    10^4 messages/s) is recorded whole. ``streams=False`` subscribes to the ``@status`` and
+    ``@errors`` spaces and the plan only (a few samples per 0.1 s: what ``clarkeflow demo`` follows
+    while the logger keeps the streams). With ``secure_dir`` it connects over mutual TLS as
+    ``identity`` (default ``observer``: read only).
+    """
+
+    def __init__(self, endpoint: str, robot: str = "demo", mode: str = "client", secure_dir: str | None = None,
+                 identity: str = "observer", streams: bool = True) -> None:
+        super().__init__()
+        self.keys = Keys(robot)
+        self.session = zenoh.open(zenoh_config(BusSettings(mode=mode, connect=(endpoint,), robot=robot,
+                                                           secure_dir=secure_dir, identity=identity),
+                                               OBSERVER_TRANSPORT))
+        self._seen_until = time.monotonic()  # the owner rule's seen_until: the start of the last whole drain
+        # FIFO channels drained by one thread (as the logger does): Zenoh's receive path only
+        # enqueues, so a busy Python side does not make the transport drop samples.
+        data = f"{self.keys.root}/**" if streams else self.keys.plan
+        self._subs = [self.session.declare_subscriber(k, zenoh.handlers.FifoChannel(CHANNEL_DEPTH))
+                      for k in (data, self.keys.status(), self.keys.errors())]
+        self._stop = threading.Event()
+        self._drain_lock = threading.Lock()
+        self._drainer = threading.Thread(target=self._drain, name="recorder", daemon=True)
+        self._drainer.start()
+
+    def _drain(self) -> None:
+        try:
+            os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), DRAINER_NICE)
+        except (AttributeError, OSError):
+            pass  # not Linux: the thread keeps the process's priority
+        while not self._stop.is_set():
+            try:
+                self.sync()
+            except zenoh.ZError:
+                return  # session closed
+            self._stop.wait(DRAIN_S)
+
+    def sync(self) -> None:
+        """Take everything the channels hold now (the drainer does it every DRAIN_S; every read
+        does it first, so what a caller reads is complete up to the moment it asks)."""
+        with self._drain_lock:  # one taker at a time keeps the arrival order
+            start = time.monotonic()
+            for sub in self._subs:
+                while (sample := sub.try_recv()) is not None:
+                    if sample.kind == zenoh.SampleKind.PUT:
+                        self.add(str(sample.key_expr), sample.payload.to_bytes(), source_of(sample),
+                                 time.monotonic(), self._seen_until)
+            self._seen_until = start  # what had arrived when this pass started is taken
 
     def _read_sync(self) -> None:
         try:

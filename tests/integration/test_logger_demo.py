@@ -1,8 +1,8 @@
 """A short lockstep demo with the logger (real processes), its ``.rrd`` read back in Python.
 
 One module-scoped run of ``services.tools.demo.run_demo`` (the logger started first, Rerun strict mode in
-every process through ``RERUN_STRICT=1``); the demo's own recorder is captured so the recording is
-compared with what was published.
+every process through ``RERUN_STRICT=1``); the recording is compared with what was published, as the
+logger's message log (the demo's summary's source) holds it.
 """
 
 from __future__ import annotations
@@ -23,7 +23,7 @@ from services.tools.launcher import default_launch_path
 from services.logger.geometry import RobotShape
 from services.logger.read import read_recording
 from services.logger.rows import entity_tree
-from services.tools.recorder import Recorder
+from services.tools.recorder import MessageStore
 from tests.integration.harness import DEMO_CONFIG
 
 pytestmark = pytest.mark.integration
@@ -33,15 +33,9 @@ STREAMS = ("setpoint", "measured", "command", "joints/measured", "joints/command
 
 
 def run_demo_capturing(out: Path, lockstep: bool, run_id: str, moves: int = 1):
-    captured = {}
-
-    class CapturingRecorder(Recorder):
-        def __init__(self, *args, **kwargs):
-            super().__init__(*args, **kwargs)
-            captured["rec"] = self
-
+    """``run_demo`` with the logger; ``rec``: every message of the run, from the logger's message log
+    (what the summary is computed from; ``test_logger_service`` checks that log against a recorder)."""
     mp = pytest.MonkeyPatch()
-    mp.setattr(demo, "Recorder", CapturingRecorder)
     mp.setenv("RERUN_STRICT", "1")
     mp.setenv("CLARKEFLOW_RUN_ID", run_id)
     t0 = time.monotonic()
@@ -50,8 +44,8 @@ def run_demo_capturing(out: Path, lockstep: bool, run_id: str, moves: int = 1):
                                 launch_path=str(default_launch_path()), rrd=True, quiet=True, timeout_s=300.0)
     finally:
         mp.undo()
-    return SimpleNamespace(summary=summary, rec=captured["rec"], out=out, wall=time.monotonic() - t0,
-                           log=(out / "services.log").read_text())
+    return SimpleNamespace(summary=summary, rec=MessageStore.from_log(out / demo.MESSAGE_LOG), out=out,
+                           wall=time.monotonic() - t0, log=(out / "services.log").read_text())
 
 
 @pytest.fixture(scope="module")
@@ -114,9 +108,8 @@ def test_recorded_values_match_what_was_published(run):
             np.testing.assert_allclose(times, ticks * CONFIG.sim.dt, rtol=0, atol=1e-9)
         last = rec.get("measured", k)[-1]
         ticks, _, rho = recording.scalars(f"demo/seg/{k}/measured")
-        # the logger holds the last tick the demo's recorder saw (the two observers stop independently:
-        # the logger may also hold the one tick published while the recorder was closing)
-        assert last.seq in ticks and ticks[-1] - last.seq in (0, 1), (ticks[-1], last.seq)
+        # the recording ends at the last tick the logger received
+        assert ticks[-1] == last.seq, (ticks[-1], last.seq)
         np.testing.assert_array_equal(rho[list(ticks).index(last.seq)], last.rho)
 
 

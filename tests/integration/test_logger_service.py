@@ -17,6 +17,7 @@ from common.wire import messages as msg
 from common.runtime.node import alive_services
 from services.tools.demo import free_port
 from services.logger.read import read_recording
+from services.tools.recorder import MessageStore
 from tests.integration.harness import DEMO_CONFIG, wait_until
 from tests.test_logger import synthetic_run
 
@@ -91,6 +92,26 @@ def test_bad_input_is_reported_and_recorded(services, recorder, session, keys, t
     assert any("not msgpack" in t for t in text) and any("missing field 'rho'" in t for t in text), text
     ticks, _, rho = rec.scalars("demo/seg/0/measured")
     assert ticks.tolist() == [3] and rho[0].tolist() == list(good.rho)
+
+
+def test_the_message_log_holds_every_stream_sample_a_recorder_of_the_same_traffic_holds(services, recorder, session,
+                                                                                          keys, tmp_path):
+    """``--messages``: read back (:meth:`MessageStore.from_log`), the logger's message log files every
+    data sample as the independent recorder on the router does: the same messages per key, the same
+    payloads that do not decode."""
+    log = tmp_path / "messages.msgpack"
+    p = start_logger(services, recorder, "--rrd", str(tmp_path / "m.rrd"), "--messages", str(log))
+    items = synthetic_run(services_config(), ticks=60)
+    publish(session, items)
+    session.put(keys.measured(2), b"\xc1not msgpack")
+    wait_logged(recorder, len(items) + 1)
+    code, _ = stop_timed(services, p)
+    assert code == 0, services.log("logger")
+    logged = MessageStore.from_log(log)
+    data = {where: v for where, v in recorder.data.items() if not where[0].startswith("@")}
+    assert data and {where: v for where, v in logged.data.items() if not where[0].startswith("@")} == data
+    assert logged.invalid_foreign == recorder.invalid_foreign == [(keys.measured(2), logged.invalid_foreign[0][1])]
+    assert logged.latest_status("logger") is not None  # the @status space too, the logger's own included
 
 
 def test_sigterm_flushes_and_closes_a_complete_file(services, recorder, session, tmp_path):

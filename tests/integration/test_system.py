@@ -123,12 +123,14 @@ def test_lockstep_run_checked_on_the_bus(services, recorder, session, endpoint):
 
 @pytest.fixture(scope="module")
 def demo_runs(tmp_path_factory):
-    """Two ``run_demo`` lockstep runs with the default seed (what ``clarkeflow demo --lockstep`` does)."""
+    """Two ``run_demo`` lockstep runs with the default seed (what ``clarkeflow demo --lockstep`` does):
+    the first without the logger (the summary from the demo's recorder), the second with it (from
+    the logger's message log)."""
     out = []
     for i in range(2):
         d = tmp_path_factory.mktemp(f"demo{i}")
         summary = run_demo(str(DEMO_CONFIG), d, lockstep=True, seed=None, moves=None,
-                           launch_path=str(default_launch_path()), rrd=False, timeout_s=RUN_TIMEOUT_S, quiet=True)
+                           launch_path=str(default_launch_path()), rrd=i == 1, timeout_s=RUN_TIMEOUT_S, quiet=True)
         assert json.loads((d / "summary.json").read_text()) == json.loads(json.dumps(summary))
         out.append(summary)
     return out
@@ -169,7 +171,9 @@ def test_demo_summary(demo_runs):
 
 
 def test_lockstep_demo_is_deterministic(demo_runs):
+    """Same seed, same figures, whichever observer the summary is made from."""
     a, b = demo_runs
+    assert (out := Path(b["recording"]).with_name("messages.msgpack")).stat().st_size > 0, out
     assert a["per_segment"] == b["per_segment"]
     assert a["checks"] == b["checks"]
 
