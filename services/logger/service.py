@@ -387,9 +387,8 @@ class Logger:
     def poll(self) -> int:
         """Journal (and with a message log, log), then handle, everything the subscriptions hold now;
         the number of samples."""
-        frames, log = [], self.messages
+        frames, logged, log = [], [], self.messages
         start = time.monotonic()
-        logged = []
         for sub in self._subs:
             while (sample := sub.try_recv()) is not None:
                 if sample.kind == zenoh.SampleKind.PUT:
