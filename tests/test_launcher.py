@@ -1,6 +1,8 @@
 """Tests for services.tools.launcher without Zenoh: descriptor validation, per-segment expansion,
 ``clarkeflow up --check``, and the supervisor's restart/stop logic on stand-in processes."""
 
+import os
+import signal
 import subprocess
 import sys
 import time
@@ -191,7 +193,9 @@ def fake(name, script, *argv, **kw):
 
 
 SLEEP_TERM_0 = ("import signal, sys, time\n"
+                "from common.runtime.stop_deadline import dump_stacks_on_signal\n"
                 "signal.signal(signal.SIGTERM, lambda *a: sys.exit(0))\n"
+                "dump_stacks_on_signal()  # as every service's Node does before it has a token\n"
                 "print('ready', flush=True)\n"
                 "time.sleep(60)\n")
 
@@ -279,6 +283,62 @@ def test_supervisor_stops_everything_sigkills_the_stubborn_once_it_showed_where_
     for proc in sup.procs:
         if proc.popen is not None and proc.popen.stdout:
             proc.popen.stdout.close()
+
+
+class Silent:
+    """A stand-in for the supervisor's PeerHealth: every process silent for 100 s."""
+
+    def silent_s(self, name, now):
+        return 100.0
+
+
+@pytest.mark.parametrize("stopped", [False, True])
+def test_the_watchdog_kills_a_frozen_process_once_it_showed_where_it_hung_unless_it_is_stopped(stopped):
+    """A frozen process that can still run (its main thread blocked, the GIL held) writes its stacks
+    before the watchdog's SIGKILL; a stopped one (SIGSTOP) cannot, and is killed at once."""
+    frozen = ("import time\nfrom common.runtime.stop_deadline import dump_stacks_on_signal\n"
+              "dump_stacks_on_signal()\nprint('ready', flush=True)\ntime.sleep(60)\n")
+    sup = Supervisor([fake("frozen", frozen, watchdog_s=0.1)], "unused.toml", log=lambda text: None,
+                     stdout=subprocess.PIPE)
+    sup.health = Silent()
+    sup.start_all()
+    proc = sup.procs[0]
+    try:
+        assert proc.popen.stdout.readline().strip() == b"ready"
+        if stopped:
+            os.kill(proc.popen.pid, signal.SIGSTOP)
+            wait(lambda: launcher.process_stopped(proc.popen.pid))
+        err, pid = proc.popen.stderr, proc.popen.pid
+        time.sleep(0.2)  # past watchdog_s since the start
+        events, t0 = [], time.monotonic()
+        sup._watchdog(proc, time.monotonic(), time.monotonic() - 100.0, events)
+        took = time.monotonic() - t0
+        assert proc.popen.returncode == -signal.SIGKILL and proc.watchdog_kills == 1
+        log = err.read().decode()
+        err.close()
+        proc.popen.stdout.close()
+    finally:
+        sup.stop_all(grace_s=1.0)
+    assert len(events) == 1 and f"frozen (pid {pid}) sent no Status" in events[0], events
+    if stopped:
+        assert events[0].endswith("): SIGKILL") and took < launcher.DUMP_WAIT_S and "most recent call" not in log
+    else:
+        assert events[0].endswith("): its stacks (in its log), then SIGKILL"), events
+        assert "most recent call first" in log and 'File "<string>", line 5 in <module>' in log, log
+
+
+def test_process_stopped_reads_the_state_of_a_process():
+    child = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(30)"])
+    try:
+        assert not launcher.process_stopped(child.pid)
+        os.kill(child.pid, signal.SIGSTOP)
+        wait(lambda: launcher.process_stopped(child.pid))
+        os.kill(child.pid, signal.SIGCONT)
+        wait(lambda: not launcher.process_stopped(child.pid))
+    finally:
+        child.kill()
+        child.wait()
+    assert not launcher.process_stopped(child.pid)  # gone
 
 
 def test_children_die_with_the_launcher(tmp_path):
@@ -438,10 +498,14 @@ def test_watchdog_sigkills_a_silent_process_and_restarts_it_under_its_policy():
     sup = Supervisor([fake("frozen", SLEEP_TERM_0, watchdog_s=1.0, backoff_s=0.0),
                       fake("beating", SLEEP_TERM_0, watchdog_s=1.0),  # heard: the supervisor hears
                       fake("unwatched", SLEEP_TERM_0, watchdog_s=0.0),
-                      fake("never", SLEEP_TERM_0, watchdog_s=1.0, restart="never")], "unused.toml", log=lines.append)
+                      fake("never", SLEEP_TERM_0, watchdog_s=1.0, restart="never")], "unused.toml", log=lines.append,
+                     stdout=subprocess.PIPE)
     sup.start_all()
     frozen, beating, unwatched, never = sup.procs
+    pipes = [pipe for p in sup.procs for pipe in (p.popen.stdout, p.popen.stderr)]
     try:
+        for pipe in pipes[::2]:  # running, as a process with a token is (its stack dump handler installed)
+            assert pipe.readline().strip() == b"ready"
         for proc in sup.procs:  # pretend every process started long ago
             proc.started_at[-1] -= 10.0
         armed(sup, {"frozen": 3.0, "beating": 0.5, "unwatched": 30.0, "never": 3.0})
@@ -450,6 +514,7 @@ def test_watchdog_sigkills_a_silent_process_and_restarts_it_under_its_policy():
         assert never.exits == [-9] and never.given_up
         assert beating.exits == [] and unwatched.exits == [] and beating.popen.poll() is None
         wait(lambda: (sup.poll() or True) and frozen.restarts == 1)
+        pipes += [frozen.popen.stdout, frozen.popen.stderr]
         first_pid = frozen.pids[0]
         # the restarted process inherits the stale silence, but its own age bounds it: not killed again
         sup.poll()
@@ -461,10 +526,12 @@ def test_watchdog_sigkills_a_silent_process_and_restarts_it_under_its_policy():
         rows = {r["name"]: r for r in detail["processes"]}
         assert rows["frozen"]["watchdog_kills"] == 1 and rows["frozen"]["restarts"] == 1
         assert rows["never"]["pid"] is None and rows["beating"]["watchdog_kills"] == 0
-        assert any(f"watchdog: frozen (pid {first_pid}) sent no Status for 3.00 s (watchdog_s 1): SIGKILL" in ln
-                   for ln in lines), lines
+        assert any(f"watchdog: frozen (pid {first_pid}) sent no Status for 3.00 s (watchdog_s 1): "
+                   f"its stacks (in its log), then SIGKILL" in ln for ln in lines), lines
     finally:
         sup.stop_all(grace_s=2.0)
+        for pipe in pipes:
+            pipe.close()
     assert sup.health is None
 
 

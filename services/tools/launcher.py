@@ -41,7 +41,8 @@ PER_SEGMENT = ("encoder", "controller")
 RESTART_POLICIES = ("never", "on-failure", "always")
 STOP_GRACE_S = 5.0
 DUMP_WAIT_S = 0.5
-"""A process that ignored its SIGTERM has this long to write its stacks before its SIGKILL, s."""
+"""A process that ignored its SIGTERM, or that the watchdog replaces, has this long to write its
+stacks before its SIGKILL, s (:func:`kill_showing_stacks`)."""
 SUPERVISOR_STOP_DEADLINE_S = 3 * STOP_GRACE_S + DUMP_WAIT_S + STOP_DEADLINE_S
 """A supervisor's own stop deadline (``Node(stop_deadline_s=...)``): it waits up to three graces for
 its children (:meth:`Supervisor.stop_all`: the ordered ones, the rest, the logger), then closes, s."""
@@ -211,6 +212,32 @@ def _start_service() -> None:
     signal.pthread_sigmask(signal.SIG_BLOCK, STOP_SIGNALS)
 
 
+def process_stopped(pid: int) -> bool:
+    """Whether ``pid`` is stopped (SIGSTOP, a debugger): state ``T`` or ``t`` in ``/proc/<pid>/stat``;
+    False where that cannot be read (not Linux, gone)."""
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            return f.read().rsplit(")", 1)[1].split()[0] in ("T", "t")
+    except (OSError, IndexError):
+        return False
+
+
+def kill_showing_stacks(popens: Sequence[subprocess.Popen]) -> bool:
+    """SIGKILL (and reap) ``popens``; first, every one that can run writes its threads' stacks to its
+    log (:data:`common.runtime.stop_deadline.DUMP_SIGNAL`, :data:`DUMP_WAIT_S` for all of them): where
+    a frozen or stubborn process hung. A stopped process cannot write them and is killed at once.
+    Whether any was asked for its stacks."""
+    dumping = [p for p in popens if p.poll() is None and not process_stopped(p.pid)]
+    for p in dumping:
+        p.send_signal(DUMP_SIGNAL)
+    if dumping:
+        time.sleep(DUMP_WAIT_S)
+    for p in popens:
+        p.kill()
+        p.wait()
+    return bool(dumping)
+
+
 @dataclass
 class Proc:
     """A supervised process and its history."""
@@ -285,7 +312,8 @@ class Supervisor:
     Restarts follow each process's policy (``restart``, ``max_restarts``, ``backoff_s``). Once
     :meth:`watch` gave it a session, a watchdog also replaces *frozen* processes: one whose Status
     heartbeat has been silent for more than its ``watchdog_s`` (counted from its newest Status, at
-    most from its own start) while the process still exists is SIGKILLed in :meth:`poll` and then
+    most from its own start) while the process still exists is SIGKILLed in :meth:`poll` (once it
+    has written its stacks to its log, unless it is stopped: :func:`kill_showing_stacks`) and then
     restarted like any crashed process (exit -9, so ``on-failure`` and ``always`` restart it).
     """
 
@@ -452,14 +480,13 @@ class Supervisor:
         silent = min(silent, now - proc.started_at[-1], now - linked_since)
         if silent <= limit:
             return
-        p.kill()
-        p.wait()
+        dumped = kill_showing_stacks([p])
         proc.watchdog_kills += 1
         self.watchdog_kills += 1
         self.watchdog_events.append({"name": proc.spec.name, "pid": p.pid, "silent_s": round(silent, 3),
                                      "stamp_ns": time.time_ns()})
         events.append(f"watchdog: {proc.spec.name} (pid {p.pid}) sent no Status for {silent:.2f} s "
-                      f"(watchdog_s {limit:g}): SIGKILL")
+                      f"(watchdog_s {limit:g}): {'its stacks (in its log), then ' if dumped else ''}SIGKILL")
 
     def status_detail(self) -> dict:
         """What the supervising node's Status ``detail`` carries: every process (name, pid or None,
@@ -493,12 +520,7 @@ class Supervisor:
         for proc in hung:
             self.log(f"{proc.spec.name} (pid {proc.popen.pid}) ignored SIGTERM for {grace_s} s: "
                      f"its stacks, then SIGKILL")
-            proc.popen.send_signal(DUMP_SIGNAL)
-        if hung:
-            time.sleep(DUMP_WAIT_S)
-        for proc in hung:
-            proc.popen.kill()
-            proc.popen.wait()
+        kill_showing_stacks([proc.popen for proc in hung])
         self.poll()
         if self._own_health and self.health is not None:
             self.health.close()
