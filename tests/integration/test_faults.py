@@ -37,7 +37,7 @@ from common.runtime.node import alive_services
 from services.logger.parts import existing_parts, rerun_cli
 from services.logger.read import read_recording
 
-from tests.integration.faults import STATE_STEP_SUP_M, FaultRun
+from tests.integration.faults import DT, STATE_STEP_SUP_M, FaultRun
 from tests.integration.harness import wait_until
 
 DETECT_DEAD_S = 0.2
@@ -166,11 +166,15 @@ def test_sigkill_logger_mid_move_restarted_files_verified_and_complete(endpoint,
     """A killed logger (realtime, supervised with restart on failure): its restart finalises the file
     and writes on into the next part under the same recording id; every part passes ``rerun rrd
     verify``, no tick is written twice, and the only ticks missing are one block: those published
-    while no logger was subscribed (the restart gap, counted in the figures)."""
+    while no logger was subscribed (the restart gap, counted in the figures), and those still queued
+    in the killed logger's Zenoh channels, not yet taken into its journal (a logger at nice 10 on a
+    busy machine lags: the block may start before the kill, but never before the newest tick the
+    killed logger reported on its Status, ``t``: what it had taken is in its journal)."""
     rrd = tmp_path / "run.rrd"
     with FaultRun(endpoint, tmp_path, rrd=rrd, lockstep=False, logger_restart="on-failure") as run:
         run.wait_mid_move(0.3)
         killed_at_tick = run.rec.get("clock")[-1].seq
+        taken_tick = round(run.rec.latest_status("logger").t / DT)  # the newest Tick it had handled, by its Status
         fault = run.inject("logger", signal.SIGKILL)
         proc = run.proc("logger")
         wait_until(lambda: proc.restarts == 1, 15, what=f"logger restarted\n{run.log_text()}")
@@ -199,10 +203,11 @@ def test_sigkill_logger_mid_move_restarted_files_verified_and_complete(endpoint,
             block = sorted(t for t in published[k] if missing[0] <= t <= missing[-1])
             edge = missing[-1] - EDGE_TICKS
             assert [t for t in missing if t < edge] == [t for t in block if t < edge], missing[:20]
-            assert killed_at_tick - 20 <= missing[0] and missing[-1] <= alive_at_tick + 20, \
-                (missing[0], missing[-1], killed_at_tick, alive_at_tick)
+            assert taken_tick <= missing[0] <= killed_at_tick + 20 and missing[-1] <= alive_at_tick + 20, \
+                (missing[0], missing[-1], taken_tick, killed_at_tick, alive_at_tick)
         gaps.append(len(missing))
     figure("SIGKILL logger", gap_ticks=max(gaps), kill_to_alive_ticks=alive_at_tick - killed_at_tick,
+           backlog_ticks=killed_at_tick - taken_tick,
            restarted_alive_s=round(fault.recovered_s, 3), ticks=max(published[0]), parts=len(parts))
 
 

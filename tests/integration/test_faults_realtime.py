@@ -96,7 +96,7 @@ def baseline(endpoint, tmp_path) -> dict[str, float]:
         with FaultRun(endpoint, tmp_path / "baseline", lockstep=False) as run:
             run.wait_done()
             final = check_goal_reached(run)
-            run.check_no_crash()
+            run.check_no_crash(host=host)
             d = run.sim_detail()
             with host.on_time("the final error"):
                 assert final < NOISE, final
@@ -150,7 +150,7 @@ def test_realtime_sigstop_controller_holds_and_resumes_rate_limited(endpoint, tm
                    10, what="the sim resuming the frozen segment")
         run.wait_done()
         final = check_goal_reached(run)
-        run.check_no_crash()
+        run.check_no_crash(host=host)
         d = run.sim_detail()
         missed = run.status.latest("sim")["missed"]
         reported = run.status.first(lambda name, st: name == "sim" and SEG in (st.get("detail") or {}).get(
