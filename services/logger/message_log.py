@@ -28,7 +28,7 @@ from pathlib import Path
 import msgpack
 import zenoh
 
-from common.runtime.owners import ANONYMOUS, Source
+from common.runtime.owners import ANONYMOUS, Source, source_of
 
 ZIDS = 1024
 """Zenoh ids whose hex form is remembered (formatting one costs more than packing a sample)."""
@@ -50,17 +50,17 @@ class MessageLog:
         self.samples = 0
 
     def source(self, sample: zenoh.Sample) -> list | None:
-        """``[zid, eid]`` of the sample's source info, None without it."""
-        info = sample.source_info
-        if info is None:
+        """``[zid, eid]`` of the sample's publisher (:func:`~common.runtime.owners.source_of`), None
+        without source info."""
+        source = source_of(sample)
+        if source == ANONYMOUS:
             return None
-        sid = info.source_id
-        zid = self._zids.get(sid.zid)
+        zid = self._zids.get(source[0])
         if zid is None:
-            zid = str(sid.zid)
+            zid = str(source[0])
             if len(self._zids) < ZIDS:
-                self._zids[sid.zid] = zid
-        return [zid, sid.eid]
+                self._zids[source[0]] = zid
+        return [zid, source[1]]
 
     def append(self, t: float, seen_until: float, samples: list[list]) -> None:
         """One poll's ``[key, source, payload]`` samples, taken at ``t`` (see the module docstring)."""
