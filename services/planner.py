@@ -134,7 +134,7 @@ def run(node: Node, config: Config, seed: int, moves: int, retarget_every: float
             core.saw_plan(p)
             plan_latch.hold(p)
 
-    def on_sim_status(st: msg.Status, key: str) -> None:  # sim time at 10 Hz: no per-tick delivery
+    def on_sim_status(st: msg.Status, key: str) -> None:  # sim time at the Status rate: no per-tick delivery
         if st.service == "sim":
             clock[:] = [st.t]
             node.sim_time = st.t

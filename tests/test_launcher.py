@@ -54,7 +54,7 @@ def test_defaults_and_entry_overrides():
     assert (planner.restart, planner.host, planner.args, planner.backoff_s) == ("always", "ctl", ("--moves", "3"), 0.25)
 
 
-def test_watchdog_s_defaults_to_ten_heartbeat_timeouts_except_for_the_sim_and_0_turns_it_off():
+def test_watchdog_s_defaults_to_five_heartbeat_timeouts_except_for_the_sim_and_0_turns_it_off():
     sim, planner, logger = parse_launch(entries({"name": "sim"}, {"name": "planner", "watchdog_s": 0},
                                                 {"name": "logger", "watchdog_s": 7}), 4)
     assert sim.watchdog_s == 0.0  # a restarted sim halts: only its own entry arms the watchdog
@@ -62,7 +62,7 @@ def test_watchdog_s_defaults_to_ten_heartbeat_timeouts_except_for_the_sim_and_0_
     assert parse_launch(entries({"name": "sim", "watchdog_s": 3}), 4)[0].watchdog_s == 3.0
     assert parse_launch(entries({"name": "sim"}, {"name": "logger"}, watchdog_s=1.5), 4)[1].watchdog_s == 1.5
     assert {s.name: s.watchdog_s for s in load_launch(LAUNCH, 4)}["trajectory"] == launcher.WATCHDOG_S \
-        == 10 * launcher.HEARTBEAT_TIMEOUT_S
+        == 5 * launcher.HEARTBEAT_TIMEOUT_S == 5.0
 
 
 def test_external_encoder_is_its_own_instance():

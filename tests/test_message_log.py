@@ -4,9 +4,8 @@ from __future__ import annotations
 
 import msgpack
 
-from common.runtime.owners import ANONYMOUS
+from common.runtime.owners import ANONYMOUS, HOLD_S
 from common.wire import messages as msg
-from common.wire.config import HEARTBEAT_TIMEOUT_S
 from common.wire.keys import Keys
 from services.logger.message_log import MessageLog, read_message_log
 from services.tools.recorder import MessageStore
@@ -56,7 +55,7 @@ def test_a_frame_cut_off_by_a_kill_ends_the_log_and_a_restarted_logger_appends_a
 def test_the_store_of_a_log_applies_the_one_publisher_rule_with_the_logged_times(tmp_path):
     """B on A's key while A is live: foreign; once A was silent for the hold time (counted up to
     ``seen_until``, not to a late poll's own time), B takes the key over."""
-    path, key, hold = tmp_path / "m.msgpack", KEYS.measured(1), HEARTBEAT_TIMEOUT_S
+    path, key, hold = tmp_path / "m.msgpack", KEYS.measured(1), HOLD_S
     write(path, [(10.0, 9.98, [[key, A, clarke(1)]]),
                  (10.1, 10.0, [[key, B, clarke(50)]]),                   # A live: foreign
                  (10.0 + 3 * hold, 10.1, [[key, B, clarke(51)]]),        # a stalled poll: still foreign

@@ -11,7 +11,7 @@ import pytest
 
 from common.runtime.inputs import concrete_key
 from common.runtime.node import Node
-from common.runtime.owners import ANONYMOUS, MAX_KEYS, KeyOwners
+from common.runtime.owners import ANONYMOUS, HOLD_S, MAX_KEYS, KeyOwners
 from common.wire import messages as msg
 from common.wire.config import BusSettings
 
@@ -153,7 +153,7 @@ def test_key_owners_forget_the_longest_silent_keys_first():
 
 
 def test_a_second_live_publisher_is_rejected_and_counted_then_takes_over_once_the_owner_is_silent():
-    settings = BusSettings(mode="peer", connect=(), robot="unit", heartbeat_timeout_s=0.3)
+    settings = BusSettings(mode="peer", connect=(), robot="unit")
     with Node("test", settings, handle_signals=False, watch_peers=False) as node:
         got, shared = [], []
         node.subscribe("unit/stream", msg.Clarke, lambda m, key: got.append(m.seq))
@@ -168,7 +168,7 @@ def test_a_second_live_publisher_is_rejected_and_counted_then_takes_over_once_th
         settle(node, lambda: got == [1, 2] and node.rejected == 1)
         assert node.detail["foreign"] == {"unit/stream": 1}
         assert "second publisher anonymous" in node._last_error
-        spin_for(node, 0.4)  # the owner silent, as the node sees, for longer than the hold: the next publisher takes over
+        spin_for(node, HOLD_S + 0.1)  # the owner silent, as the node sees, for longer than the hold: the next one takes over
         put(node, "unit/stream", msg.encode(msg.Clarke(seq=0, rho=(0.0, 0.0))))
         settle(node, lambda: got == [1, 2, 0])
         owner.put(msg.Clarke(seq=3, rho=(0.0, 0.0)))  # now the first publisher is the second one
@@ -184,14 +184,14 @@ def test_a_stalled_node_taking_its_backlog_keeps_the_owner_of_a_key():
     """A node that did not look for longer than the hold (a stopped or starved process) and then
     takes a backlog that starts with a foreign sample: the owner keeps the key (before, the foreign
     sample took it over and every later sample of the owner was rejected as foreign)."""
-    settings = BusSettings(mode="peer", connect=(), robot="unit", heartbeat_timeout_s=0.3)
+    settings = BusSettings(mode="peer", connect=(), robot="unit")
     with Node("test", settings, handle_signals=False, watch_peers=False) as node:
         got = []
         node.subscribe("unit/stream", msg.Clarke, lambda m, key: got.append(m.seq))
         owner = node.publisher("unit/stream", msg.Clarke)
         owner.put(msg.Clarke(seq=1, rho=(0.0, 0.0)))
         settle(node, lambda: got == [1])
-        time.sleep(0.5)  # the node stalls (it does not spin) for longer than the hold ...
+        time.sleep(HOLD_S + 0.2)  # the node stalls (it does not spin) for longer than the hold ...
         put(node, "unit/stream", msg.encode(msg.Clarke(seq=2 ** 40, rho=(0.0, 0.0))))  # ... while a foreign
         owner.put(msg.Clarke(seq=2, rho=(0.0, 0.0)))                                   # and the owner publish
         owner.put(msg.Clarke(seq=3, rho=(0.0, 0.0)))

@@ -7,7 +7,7 @@ GIL) keeps it until the link lease expires (10 s by default, middleware.md §1.6
 
 - **dead**: the peer's token on ``clarke/<robot>/@alive/<service>[/<k>]`` went away (DELETE);
 - **frozen**: its token is up but no Status arrived on ``@status/<service>[/<k>]`` for
-  ``timeout_s`` (default :data:`HEARTBEAT_TIMEOUT_S`, 0.5 s = five missed 10 Hz heartbeats);
+  ``timeout_s`` (default :data:`HEARTBEAT_TIMEOUT_S`, 1 s = four missed 4 Hz heartbeats);
 - a peer whose token comes back is **restarted**, one whose heartbeat comes back **resumed**.
 
 Zenoh callbacks only stamp arrival times (O(µs), no decoding); one checker thread turns silence into

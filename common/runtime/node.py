@@ -41,7 +41,10 @@ from common.wire.config import BusSettings
 from common.wire.keys import Keys, is_shared, service_id
 from common.wire.outcome import Outcome
 
-STATUS_HZ = 10.0
+HEARTBEATS_PER_TIMEOUT = 4
+"""Status heartbeats per heartbeat timeout: a peer is frozen after four missed ones."""
+STATUS_HZ_RANGE = (1.0, 10.0)
+"""The contract's Status rates, Hz (ARCHITECTURE.md: 1-10 Hz)."""
 ERRORS_PER_S = 20.0
 INPUT_DEPTH = 64
 """Samples an input holds by default before the oldest is dropped."""
@@ -64,6 +67,15 @@ LATCH_RETRY_S = 0.3
 GC_THRESHOLDS = (20_000, 50, 100)
 """Generation thresholds after :meth:`Node.ready` (Python's default 700 collects gen 0 every few
 ticks; the loop allocates few cycles, so rarer collections of a frozen heap cost less)."""
+
+
+def status_rate_hz(heartbeat_timeout_s: float) -> float:
+    """The Status heartbeat rate (Hz) for a heartbeat timeout (s): :data:`HEARTBEATS_PER_TIMEOUT`
+    per timeout, within :data:`STATUS_HZ_RANGE` (the default 1 s: 4 Hz). Every Status reaches
+    each watching peer and observer, so its rate is what health watching costs: at 10 Hz the
+    heartbeats of the demo's 13 processes took about 6 % of one core (README, "Benchmarks")."""
+    low, high = STATUS_HZ_RANGE
+    return min(high, max(low, HEARTBEATS_PER_TIMEOUT / heartbeat_timeout_s))
 
 
 class RateMeter:
@@ -99,6 +111,8 @@ class Node:
     service : the service name (``sim``, ``controller``, ...).
     settings : where to connect; ``settings.robot`` names the key tree.
     segment : the segment index for per-segment services, else None.
+    status_hz : the Status heartbeat rate, Hz; None: :func:`status_rate_hz` of the settings'
+        heartbeat timeout.
     watch_peers : the peers to watch with a :class:`common.runtime.health.PeerHealth` (instance names or
         patterns such as ``"controller/*"``; services pass the peers they depend on), ``True`` for
         every service, ``False`` for none. Dead and frozen peers appear in this node's Status
@@ -117,7 +131,7 @@ class Node:
     """
 
     def __init__(self, service: str, settings: BusSettings, segment: int | None = None,
-                 status_hz: float = STATUS_HZ, handle_signals: bool = True,
+                 status_hz: float | None = None, handle_signals: bool = True,
                  watch_peers: bool | Sequence[str] = True, scheduling: Scheduling | None = None,
                  transport: dict[str, str] | None = None, stop_deadline_s: float | None = STOP_DEADLINE_S) -> None:
         self.service = service
@@ -170,8 +184,7 @@ class Node:
         self._error_pub = Publisher(self, self.keys.errors(service, segment), msg.Error,
                                     realtime=False, latched=False)
         self._alive = self.session.liveliness().declare_token(self.keys.alive(service, segment))
-        self._heartbeat_period = 1.0 / status_hz
-        self._owner_hold_s = settings.heartbeat_timeout_s
+        self._heartbeat_period = 1.0 / (status_hz or status_rate_hz(settings.heartbeat_timeout_s))
         self.rejected = 0
         self.health: PeerHealth | None = None
         if watch_peers is not False:
@@ -397,7 +410,7 @@ class Node:
         ``latched``, the latched publishers of ``key`` are also asked for their last message, so a
         late joiner catches up (replies and live samples may overlap: dedupe by ``seq``).
         """
-        owners = None if is_shared(key) else KeyOwners(self._owner_hold_s)
+        owners = None if is_shared(key) else KeyOwners()
         inp = Input(self.session, key, msg_type, handler, self.reject_payload, depth, self._token,
                     owners=owners, on_foreign=self._on_foreign, on_takeover=self._on_takeover)
         self._inputs.append(inp)
@@ -446,7 +459,7 @@ class Node:
 
         ``timeout=0`` only polls; None waits until a message or :meth:`stop`. The heartbeat thread
         ends a wait at its deadline: with ``precise`` at once (it is woken to do so: one more thread
-        wake-up, for real-time deadlines), else at its next heartbeat (up to ``1/STATUS_HZ`` later;
+        wake-up, for real-time deadlines), else at its next heartbeat (up to one heartbeat period later;
         idle waits and coarse timeouts cost nothing). A wait may end early (a stale wake): callers
         loop on their own clock.
         """

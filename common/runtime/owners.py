@@ -9,7 +9,7 @@ session's Zenoh id and the publisher's id in it) on each sample, and every
 
 - the first publisher seen on a concrete key owns it;
 - a sample from another publisher while the owner is live (its last sample on the key is less
-  than ``hold_s`` old, the heartbeat timeout) is rejected on ``@errors`` and counted in Status
+  than ``hold_s`` old, :data:`HOLD_S` by default) is rejected on ``@errors`` and counted in Status
   ``detail["foreign"]``: a second live publisher never takes a stream over silently;
 - once the owner has been silent for ``hold_s`` (it crashed, was restarted, the link was cut), the
   next publisher takes the key over; the take-over is logged. A restarted service has a new Zenoh
@@ -34,6 +34,9 @@ import collections
 
 import zenoh
 
+HOLD_S = 0.5
+"""How long a key's owner stays live after its last sample, s (50 ticks at 100 Hz): a restarted
+publisher (new Zenoh id) takes its key over this long after the old one fell silent."""
 ANONYMOUS = "anonymous"
 """The publisher of samples without source info."""
 MAX_KEYS = 1024
@@ -62,7 +65,7 @@ def describe(source: Source) -> str:
 class KeyOwners:
     """The owner of every concrete key an input has seen (see the module docstring)."""
 
-    def __init__(self, hold_s: float) -> None:
+    def __init__(self, hold_s: float = HOLD_S) -> None:
         self.hold_s = hold_s
         self._owners: collections.OrderedDict[str, list] = collections.OrderedDict()  # key -> [source, last_s]
 

@@ -28,8 +28,9 @@ from common.wire.keys import DEFAULT_ROBOT
 
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
 """Where services and ``clarkeflow router`` meet by default."""
-HEARTBEAT_TIMEOUT_S = 0.5
-"""A live service without a Status heartbeat for this long (s) is frozen (common.runtime.health)."""
+HEARTBEAT_TIMEOUT_S = 1.0
+"""A live service without a Status heartbeat for this long (s) is frozen (common.runtime.health);
+services send four heartbeats per timeout (:func:`common.runtime.node.status_rate_hz`)."""
 
 
 @dataclass(frozen=True)
@@ -101,7 +102,7 @@ class ZenohConfig:
                                   ENDPOINT)
     router_listen: tuple[str, ...] = key((DEFAULT_ENDPOINT,), "endpoints `clarkeflow router` listens on", ENDPOINT)
     heartbeat_timeout_s: float = key(HEARTBEAT_TIMEOUT_S,
-                                     "a live peer without a Status heartbeat for this long is frozen, s", POSITIVE)
+                                     "a live peer without a Status heartbeat for this long is frozen (its Status goes out four times per timeout), s", POSITIVE)
 
 
 @dataclass(frozen=True)

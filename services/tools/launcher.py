@@ -52,14 +52,14 @@ passed): the logger records the others' last messages and final Status, and writ
 footer with the machine to itself. Stopped among a dozen stopping processes on a loaded machine, at
 nice 10, its stop could run past its deadline and leave the last part without its footer."""
 MAX_BACKOFF_S = 8.0
-WATCHDOG_S = 10 * HEARTBEAT_TIMEOUT_S
-"""Default ``watchdog_s``: a process whose Status heartbeat has been silent this long (ten heartbeat
+WATCHDOG_S = 5 * HEARTBEAT_TIMEOUT_S
+"""Default ``watchdog_s``: a process whose Status heartbeat has been silent this long (five heartbeat
 timeouts, 5 s) while it still exists is SIGKILLed and restarted under its restart policy, s. Short
 enough to replace a frozen service in seconds, long enough that a process starved of CPU on a
 loaded 2-core machine (heartbeats 2.6 s apart were seen at a load average of 30) is left alone.
 Not for the sim unless its own entry sets it: a restarted sim halts (its actuator state died with
 it), so replacing a frozen sim would end the run, while a frozen one resumes on SIGCONT."""
-HEARING_S = 2 * HEARTBEAT_TIMEOUT_S
+HEARING_S = HEARTBEAT_TIMEOUT_S
 """The watchdog counts silence only while the supervisor heard at least one of its processes within
 this (1 s): when it hears nobody (its router down, its own process starved of CPU) the silence says
 nothing about any one process."""

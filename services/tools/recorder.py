@@ -30,7 +30,7 @@ import zenoh
 from common.wire import messages as msg
 from common.runtime.owners import ANONYMOUS, KeyOwners, Source, source_of
 from common.runtime.session import OBSERVER_TRANSPORT, zenoh_config
-from common.wire.config import HEARTBEAT_TIMEOUT_S, BusSettings
+from common.wire.config import BusSettings
 from common.wire.keys import Keys, is_shared, key_kind, message_type
 from services.logger.message_log import read_message_log
 
@@ -67,7 +67,7 @@ class MessageStore:
         self.count = 0
         self.foreign: collections.Counter[str] = collections.Counter()
         """Foreign samples (not published by the services) per key kind, not recorded."""
-        self._owners = KeyOwners(HEARTBEAT_TIMEOUT_S)
+        self._owners = KeyOwners()
         self.last_at = time.monotonic()
         self.status: dict[tuple[str, int | None], msg.Status] = {}
 

@@ -4,7 +4,8 @@ Every test runs the whole lockstep chain under :class:`services.tools.launcher.S
 ``clarkeflow up --lockstep`` runs), injects one fault a third of the way into the move, and checks:
 
 - detection on a *survivor's* Status: SIGKILL via liveliness within 200 ms, SIGSTOP via the missing
-  heartbeat within the 0.5 s timeout (+ the checker period and one message latency): wall-clock
+  heartbeat within the 1 s timeout (+ one message latency), and not before the timeout less one
+  heartbeat period (the last heartbeat may have gone out up to a period before the stop): wall-clock
   budgets, so on a busy machine their failure is an expected one (``HostWindow.on_time``), as is a
   survivor killed by the launcher's watchdog;
 - recovery: the launcher restarts a killed process, its token comes back, the clock runs again;
@@ -33,7 +34,8 @@ import time
 import pytest
 
 from common.wire.messages import State
-from common.runtime.node import alive_services
+from common.runtime.node import alive_services, status_rate_hz
+from common.wire.config import HEARTBEAT_TIMEOUT_S
 from services.logger.parts import existing_parts, rerun_cli
 from services.logger.read import read_recording
 
@@ -41,8 +43,8 @@ from tests.integration.faults import DT, STATE_STEP_SUP_M, FaultRun
 from tests.integration.harness import wait_until
 
 DETECT_DEAD_S = 0.2
-HEARTBEAT_TIMEOUT_S = 0.5
-FREEZE_S = 1.5
+HEARTBEAT_PERIOD_S = 1.0 / status_rate_hz(HEARTBEAT_TIMEOUT_S)
+FREEZE_S = 2.0
 _baseline: dict[str, float] = {}
 
 
@@ -119,7 +121,7 @@ def test_sigstop_sigcont_mid_move(endpoint, tmp_path, victim, figure, host):
         fault.detected_s, by = run.survivor_saw(fault, "frozen")
         with host.on_time(f"{victim}'s freeze seen within {HEARTBEAT_TIMEOUT_S + 0.15:g} s"):
             assert fault.detected_s < HEARTBEAT_TIMEOUT_S + 0.15, (fault.detected_s, by)
-        assert fault.detected_s > HEARTBEAT_TIMEOUT_S - 0.1, fault.detected_s  # not a false alarm
+        assert fault.detected_s > HEARTBEAT_TIMEOUT_S - HEARTBEAT_PERIOD_S - 0.05, fault.detected_s  # no false alarm
         time.sleep(max(0.0, fault.at + FREEZE_S - time.monotonic()))  # the fault's duration, not a sync
         resumed_at = run.inject(victim, signal.SIGCONT).at
         item = wait_until(lambda: run.status.first(

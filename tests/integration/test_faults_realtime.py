@@ -98,8 +98,9 @@ def baseline(endpoint, tmp_path) -> dict[str, float]:
             final = check_goal_reached(run)
             run.check_no_crash(host=host)
             d = run.sim_detail()
-            with host.on_time("the final error"):
+            with host.on_time("the final error, and the largest actuator-state step within 2 v_max dt"):
                 assert final < NOISE, final
+                assert 0 < d["max_state_step_m"] < 2 * V_MAX * DT, d
             _baseline.update(final_error_m=final, applied=d["max_applied_step_m"],
                              state=d["max_state_step_m"], resumes=d["resumes"], ticks=d["ticks"],
                              missed=run.status.latest("sim")["missed"])
@@ -126,8 +127,7 @@ def sim_status_after(run: FaultRun, after: float, pred):
 
 
 def test_realtime_fault_free_baseline(endpoint, tmp_path, figure):
-    base = baseline(endpoint, tmp_path)
-    assert 0 < base["state"] < 2 * V_MAX * DT, base
+    base = baseline(endpoint, tmp_path)  # checks the run's final error and state step (on time)
     figure("realtime fault-free", **base)
 
 

@@ -18,6 +18,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from common.runtime.node import status_rate_hz
+from common.wire.config import HEARTBEAT_TIMEOUT_S
 from common.wire.messages import ClockMode
 from tests.integration.harness import wait_until
 from tests.integration.system import CONFIG, K, stop_and_check_all
@@ -42,7 +44,7 @@ def test_realtime_30s_at_100hz_with_4_segments(services, recorder, endpoint, cap
     wall = time.monotonic() - t0
     wait_until(lambda: "latency_ms" in recorder.latest_status("sim").detail
                and recorder.latest_status("sim").detail["latency_ms"]["n"] > 0, 10, what="latency figures")
-    time.sleep(0.3)  # one more 10 Hz heartbeat: the final detail
+    time.sleep(0.3 + 1.0 / status_rate_hz(HEARTBEAT_TIMEOUT_S))  # one more heartbeat: the final detail
     sim = recorder.latest_status("sim")
     stop_and_check_all(services, endpoint)
     recorder.wait_quiet(0.3, timeout=5.0)

@@ -1,10 +1,10 @@
 """A service frozen for good is replaced by the supervisor's watchdog, and the move completes.
 
 The whole lockstep chain runs under :class:`services.tools.launcher.Supervisor` with its watchdog
-armed (launch key ``watchdog_s``, default 2 s, what ``clarkeflow up`` and ``clarkeflow demo`` run).
+armed (launch key ``watchdog_s``, default 5 s, what ``clarkeflow up`` and ``clarkeflow demo`` run).
 A third of the way into the move ``controller/1`` is stopped with SIGSTOP and never continued. Its
 liveliness token stays up (the link lease is 10 s), so only the silent Status heartbeat shows it:
-the survivors list it as frozen after the 0.5 s heartbeat timeout, the watchdog SIGKILLs it once it
+the survivors list it as frozen after the 1 s heartbeat timeout, the watchdog SIGKILLs it once it
 has been silent for ``watchdog_s`` and the restart policy starts a new process, which rejoins like
 after a SIGKILL (it adopts the current setpoint and measured state). Checked: a new process
 within ``watchdog_s`` + 1 s of the freeze (the issue's bound), the kill counted on the

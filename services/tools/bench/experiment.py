@@ -14,7 +14,7 @@ CPU time. Variants ``minimal`` and ``minimal-same`` run the lockstep baselines o
 
 - ``no-health``: ``Node(watch_peers=False)``: no :class:`common.runtime.health.PeerHealth` watcher (no
   subscription to every other node's ``@status``).
-- ``status-1hz``: Status heartbeat at 1 Hz instead of ``common.runtime.node.STATUS_HZ``.
+- ``status-1hz``: Status heartbeat at 1 Hz instead of ``common.runtime.node.status_rate_hz`` (4 Hz).
 - ``no-owners``: publishers without Zenoh source info and inputs without the one-publisher rule
   (:mod:`common.runtime.owners`): what telling publishers apart costs.
 - ``fifo``: inputs on FIFO instead of ring channels; ``no-schema``: encodings without the per-type
