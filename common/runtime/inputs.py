@@ -11,7 +11,7 @@ Clarke coordinates; for the sim: the joint commands). The other inputs are read 
 wakes. A blocked ``recv()`` cannot time out, so a wait with a deadline, a stop and a latched fetch
 wake it with a **session-local** sample on the input's own key (``allowed_destination =
 SESSION_LOCAL``: it never leaves the process) whose payload is a random per-process token, so
-nothing from the network can pass for it. Measured costs: README, "Benchmarks".
+nothing from the network can pass for it. Measured costs: `docs/realtime-chain.md`.
 """
 
 from __future__ import annotations

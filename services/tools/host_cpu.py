@@ -5,7 +5,7 @@ per CPU, as ``steal`` in ``/proc/stat`` (read by :mod:`common.runtime.steal`).
 While the host takes a share of every core, a real-time chain misses deadlines whatever its code
 does: on the 2-core development VM, 28 realtime demos in a row with at most 20 ms of steal each
 missed nothing, and the same demo with 11-13 s of steal in its 22 s missed 1,200-1,500 segment-ticks
-(README, "Benchmarks"). So the demo's summary and the benchmark report give the steal next to the
+(`docs/realtime-chain.md`, 2026-12-20). So the demo's summary and the benchmark report give the steal next to the
 figures it can explain. Linux only; elsewhere the steal is None.
 """
 

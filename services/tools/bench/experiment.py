@@ -31,7 +31,7 @@ CPU time. Variants ``minimal`` and ``minimal-same`` run the lockstep baselines o
 - ``rx1``: Zenoh's receive runtime with one worker thread instead of two (``ZENOH_RUNTIME``);
   ``rt1``: every Zenoh runtime (app, acc, tx, rx, net) with one worker thread.
 
-Results: README, "Benchmarks".
+Results: `docs/realtime-chain.md`.
 """
 
 from __future__ import annotations

@@ -8,8 +8,8 @@ a real Zenoh sample, a core's step, a publish), called in a loop on this thread 
 instruction counter read around it (``perf_event_open``, user space only, this thread only). A
 count does not depend on the host's load or on cache state, so two checkouts compare piece by
 piece: run it in each (``PYTHONPATH=<checkout> python <this file>``; the pieces come from the
-checkout on the path). The loop's own cost (an empty call) is subtracted. Results: README,
-"Benchmarks".
+checkout on the path). The loop's own cost (an empty call) is subtracted. Results:
+`docs/realtime-chain.md`.
 """
 
 from __future__ import annotations
