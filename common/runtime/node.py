@@ -72,8 +72,9 @@ ticks; the loop allocates few cycles, so rarer collections of a frozen heap cost
 def status_rate_hz(heartbeat_timeout_s: float) -> float:
     """The Status heartbeat rate (Hz) for a heartbeat timeout (s): :data:`HEARTBEATS_PER_TIMEOUT`
     per timeout, within :data:`STATUS_HZ_RANGE` (the default 1 s: 4 Hz). Every Status reaches
-    each watching peer and observer, so its rate is what health watching costs: at 10 Hz the
-    heartbeats of the demo's 13 processes took about 6 % of one core (README, "Benchmarks")."""
+    each watching peer and observer, so its rate is what health watching costs: with no tick
+    running, the chain's heartbeats took 10.5-14.5 % of one core at 10 Hz, 6-9 % at 4 Hz
+    (``docs/realtime-chain.md``, 2026-12-22)."""
     low, high = STATUS_HZ_RANGE
     return min(high, max(low, HEARTBEATS_PER_TIMEOUT / heartbeat_timeout_s))
 
