@@ -10,7 +10,7 @@ import time
 import pytest
 
 from common.runtime.inputs import concrete_key
-from common.runtime.node import Node
+from common.runtime.node import STATUS_HZ_RANGE, Node, status_rate_hz
 from common.runtime.owners import ANONYMOUS, HOLD_S, MAX_KEYS, KeyOwners
 from common.wire import messages as msg
 from common.wire.config import BusSettings
@@ -366,3 +366,10 @@ def test_closing_an_older_node_leaves_the_newer_nodes_deadline_listening():
                          capture_output=True, text=True, timeout=30)
     assert out.returncode == 0 and "ready" in out.stdout and "not reached" not in out.stdout, (out.stdout, out.stderr)
     assert "the stop did not finish in time" in out.stderr, out.stderr
+
+
+def test_the_status_rate_is_four_heartbeats_per_timeout_within_the_contract_range():
+    assert status_rate_hz(1.0) == 4.0  # the default timeout
+    assert status_rate_hz(0.5) == 8.0  # a shorter timeout, more heartbeats: still four per timeout
+    assert status_rate_hz(0.1) == STATUS_HZ_RANGE[1] == 10.0  # clipped to the contract's 1-10 Hz
+    assert status_rate_hz(60.0) == STATUS_HZ_RANGE[0] == 1.0
