@@ -119,6 +119,7 @@ def test_wrong_type(table, key, value, expected):
     ("limits", "v_max", 0.0, "> 0"), ("limits", "a_max", -1.0, "> 0"), ("controller", "kp", -10.0, ">= 0"),
     ("trajectory", "mode", "fast", "one of ['paper', 'exact']"),
     ("zenoh", "mode", "broker", "one of ['peer', 'client', 'router']"),
+    ("zenoh", "heartbeat_timeout_s", 0.2, ">= 0.4"),
     ("planner", "phi_max", 0.0, "> 0"), ("planner", "moves", -1, ">= 0"),
 ])
 def test_impossible_value_names_file_table_key_value_and_bound(table, key, value, bound):

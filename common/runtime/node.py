@@ -185,7 +185,9 @@ class Node:
         self._error_pub = Publisher(self, self.keys.errors(service, segment), msg.Error,
                                     realtime=False, latched=False)
         self._alive = self.session.liveliness().declare_token(self.keys.alive(service, segment))
-        self._heartbeat_period = 1.0 / (status_hz or status_rate_hz(settings.heartbeat_timeout_s))
+        if status_hz is None:
+            status_hz = status_rate_hz(settings.heartbeat_timeout_s)
+        self._heartbeat_period = 1.0 / status_hz
         self.rejected = 0
         self.health: PeerHealth | None = None
         if watch_peers is not False:

@@ -31,6 +31,9 @@ DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
 HEARTBEAT_TIMEOUT_S = 1.0
 """A live service without a Status heartbeat for this long (s) is frozen (common.runtime.health);
 services send four heartbeats per timeout (:func:`common.runtime.node.status_rate_hz`)."""
+MIN_HEARTBEAT_TIMEOUT_S = 0.4
+"""The shortest heartbeat timeout, s: four heartbeats at the contract's fastest Status rate (10 Hz).
+A shorter one would declare a beating peer frozen."""
 
 
 @dataclass(frozen=True)
@@ -101,8 +104,9 @@ class ZenohConfig:
     listen: tuple[str, ...] = key((), "endpoints every service listens on ([] = ephemeral loopback for peers)",
                                   ENDPOINT)
     router_listen: tuple[str, ...] = key((DEFAULT_ENDPOINT,), "endpoints `clarkeflow router` listens on", ENDPOINT)
-    heartbeat_timeout_s: float = key(HEARTBEAT_TIMEOUT_S,
-                                     "a live peer without a Status heartbeat for this long is frozen (its Status goes out four times per timeout), s", POSITIVE)
+    heartbeat_timeout_s: float = key(HEARTBEAT_TIMEOUT_S, "a live peer without a Status heartbeat for this long is "
+                                     "frozen (its Status goes out four times per timeout), s",
+                                     Bound(lambda s: s >= MIN_HEARTBEAT_TIMEOUT_S, f">= {MIN_HEARTBEAT_TIMEOUT_S}"))
 
 
 @dataclass(frozen=True)
