@@ -47,6 +47,16 @@ def test_cpu_line_sums_the_roles_and_names_the_budgets_in_realtime_only(capsys):
     assert "CPU over the move, % of one core: chain 30, observers 24\n" in capsys.readouterr().out
 
 
+def test_the_machine_line_gives_the_core_speed_when_it_was_timed(capsys):
+    demo.print_summary(summary([]), Path("out"))
+    assert "host steal 0.0 % of its CPU time\n" in capsys.readouterr().out
+    s = summary([])
+    s["machine"]["speed_ns_per_op"] = {"p50": 240.0, "min": 131.0, "max": 262.5, "n": 18}
+    demo.print_summary(s, Path("out"))
+    assert ("host steal 0.0 % of its CPU time, a Python loop at 240 ns/iteration (p50; 131-262.5 over 18 probes)\n"
+            in capsys.readouterr().out)
+
+
 def test_no_cpu_figures_no_line(capsys):
     demo.print_summary(summary([]), Path("out"))
     assert "CPU over the move" not in capsys.readouterr().out

@@ -34,7 +34,7 @@ from common.wire.config import ConfigError, default_config_path, load_config
 from common.wire.messages import ClockMode, State
 from services.tools.launcher import (SUPERVISOR_STOP_DEADLINE_S, ProcessSpec, Supervisor, default_launch_path,
                                      load_launch, secure_args)
-from services.tools.host_cpu import STEAL_NOTE_PERCENT, HostMeter
+from services.tools.host_cpu import STEAL_NOTE_PERCENT, HostMeter, speed_text
 from services.tools.process_cpu import BUDGET_PERCENT, CpuMeter, budget_groups, role_of
 from services.tools.recorder import MessageStore, Recorder
 from services.tools.summary import summarize
@@ -149,7 +149,7 @@ def run_demo(config_path: str, out: Path, lockstep: bool, seed: int | None, move
                                                           for s in specs]:
             check_identity(secure_dir, name)
     t_start = time.monotonic()
-    host = HostMeter()
+    host = HostMeter(speed=True)
     say = (lambda text: None) if quiet else (lambda text: print(text, file=sys.stderr, flush=True))
     # secure mode: every service is the router's client, so the chain's hops pass through it
     router = start_router(config_path, endpoint, log_file, secure_dir, realtime=bool(secure_dir) and not lockstep)
@@ -262,8 +262,10 @@ def print_summary(summary: dict, out: Path) -> None:
     mach = summary.get("machine", {})
     if mach:
         load, steal = mach["load_avg_1min"], mach["steal_percent"]
+        speed = speed_text(mach.get("speed_ns_per_op"))
         print(f"  machine: {mach['cpus']} CPUs, load {load[0]} -> {load[1]}, "
-              f"host steal {'unknown' if steal is None else f'{steal} %'} of its CPU time")
+              f"host steal {'unknown' if steal is None else f'{steal} %'} of its CPU time"
+              + (f", {speed}" if speed else ""))
         by_tick = summary.get("steal_by_tick")
         if summary["missed_deadlines"] and by_tick and by_tick["missed_ticks"]:
             print(f"  {by_tick['missed_ticks_with_steal']} of the {by_tick['missed_ticks']} ticks with a missed deadline "

@@ -53,6 +53,16 @@ def test_targets_carry_the_host_steal_of_their_section():
     line = next(x for x in text.splitlines() if "realtime 100 Hz missed deadlines" in x)
     assert "host steal 21.4 %" in line
     assert "host steal" not in next(x for x in text.splitlines() if "lockstep 4x5 speed-up" in x)
+    assert "core speed" not in text  # no section timed the core
+
+
+def test_the_table_gives_the_core_speed_of_each_section_that_timed_it():
+    speed = {"p50": 131.0, "min": 128.0, "max": 259.0, "n": 60}
+    machine = {"cores": 2, "sections": {"math": {"steal_percent": 0.0, "speed_ns_per_op": None},
+                                        "realtime": {"steal_percent": 0.0, "speed_ns_per_op": speed}}}
+    line = next(x for x in table({"machine": machine}).splitlines() if x.startswith("core speed"))
+    assert line == ("core speed per section (the host may slow a core without steal): "
+                    "realtime: a Python loop at 131 ns/iteration (p50; 128-259 over 60 probes)")
 
 
 def test_a_realtime_row_prints_its_minimal_chain_baseline():

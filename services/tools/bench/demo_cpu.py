@@ -35,4 +35,5 @@ def run(quick: bool = False, log_dir: Path | None = None) -> dict:
     if not s.get("cpu"):
         raise RuntimeError("the demo measured no CPU window (no plan was seen)")
     return {"ok": s["ok"], "ticks": s["ticks"], "missed": s["missed_deadlines"], "cpu": s["cpu"],
-            "steal_percent": s["machine"]["steal_percent"], "load_avg_1min": s["machine"]["load_avg_1min"]}
+            "steal_percent": s["machine"]["steal_percent"], "load_avg_1min": s["machine"]["load_avg_1min"],
+            "speed_ns_per_op": s["machine"].get("speed_ns_per_op")}

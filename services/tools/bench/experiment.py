@@ -186,6 +186,7 @@ def _profile() -> None:
     ``$BENCH_PROFILE_DIR/<service>.prof`` (call counts per tick are exact; times carry the
     profiler's overhead)."""
     import cProfile
+    import time
     from common.runtime import node as bus
     ready, close = bus.Node.ready, bus.Node.close
     out = Path(os.environ.get("BENCH_PROFILE_DIR", tempfile.gettempdir()))
@@ -193,7 +194,7 @@ def _profile() -> None:
     def start(self) -> None:
         ready(self)
         if getattr(self, "_bench_profile", None) is None:
-            self._bench_profile = cProfile.Profile()
+            self._bench_profile = cProfile.Profile(time.thread_time)
             self._bench_profile.enable()
 
     def stop(self) -> None:
@@ -324,21 +325,25 @@ def ab(segments: int, n: int, ticks: int, variants: list[str], out: Path, realti
        instructions: bool = False) -> list[dict]:
     """Run the chain (lockstep, or realtime at the config's 100 Hz) once per variant (``a+b``
     combines patches; ``minimal`` and ``minimal-same``: :mod:`services.tools.bench.minimal_chain`
-    and its variant with the chain's messages, lockstep); figures per variant. ``instructions``: also
-    each role's user-space instructions per tick (``minstr_per_tick``, millions; lockstep only:
-    the counting slows the run, so its ticks/s and CPU figures are not comparable)."""
+    and its variant with the chain's messages, lockstep); figures per variant, with the core's speed
+    over the run (``speed_ns_per_op``). ``instructions``: also each role's user-space instructions
+    per tick (``minstr_per_tick``, millions; lockstep only: the counting slows the run, so its
+    ticks/s and CPU figures are not comparable)."""
     from services.tools.bench import minimal_chain
     from services.tools.bench.chain import run_chain
     from services.tools.bench.instructions import CountFromTickZero, per_tick_by_role
     from services.tools.bench.system import config_copy, loadavg, summary
+    from services.tools.host_cpu import SpeedProbe
     from common.wire.messages import ClockMode
     cfg = config_copy(out, f"ab-{segments}x{n}", robot={"segments": segments, "n": n})
     rows = []
     for i, variant in enumerate(variants):
+        speed = SpeedProbe()
         if variant in MINIMAL:
             r = minimal_chain.run(segments, ticks, same_messages=variant == "minimal-same", instructions=instructions)
             row = {"variant": variant, "segments": segments, "n": n, "mode": ClockMode.LOCKSTEP,
-                   "cpu_ms_per_tick": r["cpu_ms_per_tick"], "loadavg": loadavg(), "ticks_per_s": r["ticks_per_s"]}
+                   "cpu_ms_per_tick": r["cpu_ms_per_tick"], "loadavg": loadavg(), "ticks_per_s": r["ticks_per_s"],
+                   "speed_ns_per_op": speed.stop()}
             if instructions:
                 row["minstr_per_tick"] = r["minstr_per_tick"]
             rows.append(row)
@@ -352,7 +357,8 @@ def ab(segments: int, n: int, ticks: int, variants: list[str], out: Path, realti
         skip = r.warmup()
         row = {"variant": variant, "segments": segments, "n": n, "mode": ClockMode.REALTIME if realtime else ClockMode.LOCKSTEP,
                "cpu_ms_per_tick": r.cpu_ms_per_tick()["total"],
-               "idle_cpu_percent_total": r.idle_cpu_percent.get("total"), "loadavg": loadavg()}
+               "idle_cpu_percent_total": r.idle_cpu_percent.get("total"), "loadavg": loadavg(),
+               "speed_ns_per_op": speed.stop()}
         if count is not None:
             row["minstr_per_tick"] = per_tick_by_role(count.stop(), r.ticks)
         if realtime:

@@ -20,8 +20,9 @@ and writes ``DIR/bench.json`` (format: README "Benchmarks"), ``DIR/bench.png`` (
 prints a table. ``--quick`` is the same report from tiny counts (seconds; for CI's smoke test).
 Benchmarks report figures, they do not pass or fail on them: the exit status is non-zero only when
 a section could not be measured. The machine section records the load average and the CPU time
-a hypervisor took (steal, :mod:`services.tools.host_cpu`) around each section: figures taken while
-other work runs on the machine, or on its host, are noisy.
+a hypervisor took (steal, :mod:`services.tools.host_cpu`) around each section, and how fast a core
+ran (a fixed Python loop timed every second): figures taken while other work runs on the machine,
+or on its host, are noisy, and CPU figures scale with the core's speed.
 """
 
 from __future__ import annotations
@@ -37,7 +38,7 @@ from typing import Any, Callable
 
 from services.tools.bench import demo_cpu, lockstep, math_core, messages, realtime, secure, soak, system, transport
 from services.tools.bench.realtime import chain_cpu_percent
-from services.tools.host_cpu import STEAL_NOTE_PERCENT, HostMeter
+from services.tools.host_cpu import STEAL_NOTE_PERCENT, HostMeter, speed_text
 from services.tools.process_cpu import BUDGET_PERCENT
 
 SECTIONS = ("math", "messages", "transport", "realtime", "lockstep", "secure", "demo", "soak")
@@ -159,6 +160,10 @@ def table(report: dict) -> str:
                  f"load {mach.get('loadavg_start')} -> {mach.get('loadavg_end')}, host steal "
                  f"{mach.get('steal_percent')} % of the CPU time (per section: "
                  + ", ".join(f"{k} {v.get('steal_percent')} %" for k, v in mach.get("sections", {}).items()) + ")")
+    speeds = [(k, speed_text(v.get("speed_ns_per_op"))) for k, v in mach.get("sections", {}).items()]
+    if any(text for _, text in speeds):
+        lines.append("core speed per section (the host may slow a core without steal): "
+                     + "; ".join(f"{k}: {text}" for k, text in speeds if text))
     m = report.get("math")
     if isinstance(m, dict) and "error" not in m:
         lines.append("\nmath")
@@ -354,15 +359,17 @@ def run_bench(quick: bool, only: list[str], out: Path, log_dir: Path | None = No
         say(f"[bench] {name} ...")
         t0 = time.monotonic()
         load0 = system.loadavg()
-        host = HostMeter()
+        host = HostMeter(speed=True)
         try:
             value = fn()
         except Exception:  # noqa: BLE001 - one failed section must not lose the others
             value = {"error": traceback.format_exc()}
             say(f"[bench] {name} FAILED:\n{value['error']}")
+        figures = host.figures()
         report["machine"]["sections"][name] = {"seconds": round(time.monotonic() - t0, 1),
                                                "loadavg_start": load0, "loadavg_end": system.loadavg(),
-                                               "steal_percent": host.figures()["steal_percent"]}
+                                               "steal_percent": figures["steal_percent"],
+                                               "speed_ns_per_op": figures["speed_ns_per_op"]}
         return value
 
     def logs(name: str) -> Path | None:
