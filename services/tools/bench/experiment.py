@@ -183,8 +183,9 @@ def _gc_log() -> None:
 
 def _profile() -> None:
     """cProfile each service's loop, from :meth:`Node.ready` to :meth:`Node.close`, into
-    ``$BENCH_PROFILE_DIR/<service>.prof`` (call counts per tick are exact; times carry the
-    profiler's overhead)."""
+    ``$BENCH_PROFILE_DIR/<service>.prof`` (call counts per tick are exact; times are the main
+    thread's CPU time, so a loop preempted on a saturated machine is not charged for the wait, and
+    they carry the profiler's overhead)."""
     import cProfile
     import time
     from common.runtime import node as bus
