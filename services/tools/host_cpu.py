@@ -14,7 +14,8 @@ guest's thread (SMT) runs, and books no steal, at a fraction of its speed. On th
 fixed pure-Python loop took 128-269 ns per iteration within a minute, at 0 % steal and nothing else
 running (`docs/realtime-chain.md`, 2026-12-23), and every CPU figure moves with it. So
 :class:`HostMeter` can also time that loop now and then (:class:`SpeedProbe`): the figures then say
-how fast the machine ran while they were taken.
+how fast the machine ran while they were taken. The loop runs on warm caches; a chain's tick (thread
+wake-ups, cold caches) can slow down beyond what the probe shows (the same doc, tenth session).
 """
 
 from __future__ import annotations
