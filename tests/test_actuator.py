@@ -48,11 +48,16 @@ def test_piecewise_constant_command_matches_ode_integration():
 
 
 def test_per_joint_time_constants_and_ideal_actuator():
+    """alpha = exp(-dt/tau) per joint, 0 for tau = 0 (the ideal actuator follows at once). Compared
+    within two units in the last place of 1: numpy's vectorised exp may round differently from libm's
+    by one ulp (CPU- and version-dependent), and 1 - alpha keeps that absolute error."""
     tau = np.array([0.1, 0.2, 0.0])
     act = PT1(tau, DT, np.zeros(3))
-    np.testing.assert_allclose(act.alpha, [math.exp(-0.1), math.exp(-0.05), 0.0], rtol=1e-15)
+    alpha = [math.exp(-DT / 0.1), math.exp(-DT / 0.2), 0.0]
+    ulp2 = 2 * np.finfo(float).eps
+    np.testing.assert_allclose(act.alpha, alpha, rtol=0, atol=ulp2)
     x = act.step([1.0, 1.0, 1.0])
-    np.testing.assert_allclose(x, [1 - math.exp(-0.1), 1 - math.exp(-0.05), 1.0], rtol=1e-15)
+    np.testing.assert_allclose(x, [1 - alpha[0], 1 - alpha[1], 1.0], rtol=0, atol=ulp2)
     act.reset([0.5, 0.5, 0.5])
     np.testing.assert_array_equal(act.x, 0.5)
     x = act.step(2.0)  # a scalar command broadcasts to all joints
