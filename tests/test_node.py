@@ -55,6 +55,18 @@ def test_inputs_are_drained_in_subscription_order(node):
     assert order == ["first", "second"]
 
 
+def test_one_poll_marks_every_input_seen_until_its_start(node):
+    """The owner rule counts a publisher's silence up to ``seen_until``: after a node's poll it is
+    the same instant for every input, no later than any sample that poll took."""
+    taken = []
+    first = node.subscribe("unit/first", msg.Tick, lambda m, key: taken.append(first.received_at))
+    second = node.subscribe("unit/second", msg.Tick, lambda m, key: taken.append(second.received_at))
+    put(node, "unit/second", msg.encode(msg.Tick(seq=1, t=0.0, dt=0.01)))
+    before = time.perf_counter()
+    assert node.poll() == 1
+    assert before <= first.seen_until == second.seen_until <= min(taken)
+
+
 def test_an_input_keeps_only_the_newest_depth_samples(node):
     seqs = []
     node.subscribe("unit/flood", msg.Tick, lambda m, key: seqs.append(m.seq), depth=4)

@@ -116,13 +116,16 @@ class Input(Generic[msg.T]):
         self.handler(m, key)
         return 1
 
-    def poll(self) -> int:
-        """Handle everything queued now (without blocking); the number of valid messages."""
+    def poll(self, start: float | None = None) -> int:
+        """Handle everything queued now (without blocking); the number of valid messages.
+        ``start``: ``time.perf_counter()`` (s) at or before this call (the node's poll reads the
+        clock once for all its inputs), else now."""
         n = 0
         while self.injected and not self.closed:
             self.received_at = time.perf_counter()
             n += self._handle(*self.injected.popleft())
-        start = time.perf_counter()
+        if start is None:
+            start = time.perf_counter()
         while not self.closed and (sample := self._sub.try_recv()) is not None:
             self.received_at = time.perf_counter()
             n += self._take(sample)

@@ -140,6 +140,8 @@ class Node:
         self.name = service_id(service, segment)
         self.keys = Keys(settings.robot)
         self.stop_event = threading.Event()
+        self.running = True
+        """False once :meth:`stop` was called (a plain attribute: the loops read it several times a tick)."""
         self.rate = RateMeter()
         self.sim_time = 0.0
         self.missed = 0
@@ -159,7 +161,8 @@ class Node:
         self._trigger: Input | None = None
         self._blocked: Input | None = None    # the input whose recv() the loop is in
         self._wake_at: float | None = None    # monotonic deadline of the current wait
-        self._waker = threading.Condition()
+        self._waker_lock = threading.RLock()
+        self._waker = threading.Condition(self._waker_lock)  # the loop takes the lock itself (no Python frame)
         self._waker_until = 0.0  # monotonic time the heartbeat thread sleeps until (0: awake)
         self._token = new_token()
         self._pubs: list[Publisher] = []
@@ -209,12 +212,13 @@ class Node:
     def stop(self) -> None:
         """Ask the loop to end (also from a signal handler): :attr:`running` turns False, a blocked
         :meth:`spin` returns at once."""
+        self.running = False
         self.stop_event.set()
         self._status_now.set()
         blocked = self._blocked
         if blocked is not None:
             blocked.wake()
-        with self._waker:
+        with self._waker_lock:
             self._waker.notify()
 
     def _apply(self, scheduling: Scheduling) -> None:
@@ -240,10 +244,6 @@ class Node:
         gc.collect()
         gc.freeze()
         gc.set_threshold(*GC_THRESHOLDS)
-
-    @property
-    def running(self) -> bool:
-        return not self.stop_event.is_set()
 
     def close(self) -> None:
         """Publish a final Status, undeclare everything and close the session (idempotent).
@@ -332,7 +332,7 @@ class Node:
             silent = f" (silent for {event.silent_s:.3f} s)" if event.kind == "frozen" else ""
             self.log(f"peer {event.peer} {event.kind}{silent}")
         self._status_now.set()  # the heartbeat thread publishes it: no Zenoh put from a Zenoh callback
-        with self._waker:
+        with self._waker_lock:
             self._waker.notify()
 
     def _heartbeat(self) -> None:
@@ -340,7 +340,7 @@ class Node:
         at the deadline of a wait it wakes the blocked input."""
         next_at = time.monotonic() + self._heartbeat_period
         while self.running:
-            with self._waker:
+            with self._waker_lock:
                 now = time.monotonic()
                 until = next_at if self._wake_at is None else min(next_at, self._wake_at)
                 if until > now and not self._status_now.is_set():
@@ -470,7 +470,7 @@ class Node:
         target = wait_on or self._trigger
         if n or timeout == 0 or target is None or not self.running:
             return n
-        with self._waker:
+        with self._waker_lock:
             self._blocked = target
             self._wake_at = None if timeout is None else time.monotonic() + timeout
             if precise and self._wake_at is not None and self._wake_at < self._waker_until - PRECISE_SLACK_S:
@@ -489,16 +489,18 @@ class Node:
         for it at once. A loop that knows its next deadline (the sim, in the slack of a tick) calls
         this so that the thread wakes once per tick, here, off the loop's path: neither when that
         wait starts nor at the deadline just passed, when no wait is blocked."""
-        with self._waker:
+        with self._waker_lock:
             self._wake_at = time.monotonic() + timeout
             if self._waker_until and abs(self._wake_at - self._waker_until) > PRECISE_SLACK_S:
                 self._waker.notify()
 
     def poll(self) -> int:
-        """Handle everything the inputs hold now, input by input in subscription order."""
+        """Handle everything the inputs hold now, input by input in subscription order (one clock
+        reading for all: what had arrived when this poll started is taken)."""
         n = 0
+        start = time.perf_counter()
         for inp in self._inputs:
-            n += inp.poll()
+            n += inp.poll(start)
         return n
 
     def _fetch_latched(self, inp: Input, done: threading.Event) -> None:

@@ -50,7 +50,7 @@ class ProbedSim(sim_service.Sim):
 
     def take_command(self, joints, key: str, at: float) -> None:
         now = time.perf_counter_ns()
-        k = self.node.keys.segment_of(key)
+        k = self.segment_of(key)  # the sim's own map of its command keys (no key parsing)
         before = self.plant.command_seq[k] if k is not None and 0 <= k < self.K else None
         super().take_command(joints, key, at)
         if before is not None and self.plant.command_seq[k] != before:
