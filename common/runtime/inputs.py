@@ -116,16 +116,14 @@ class Input(Generic[msg.T]):
         self.handler(m, key)
         return 1
 
-    def poll(self, start: float | None = None) -> int:
+    def poll(self, start: float) -> int:
         """Handle everything queued now (without blocking); the number of valid messages.
         ``start``: ``time.perf_counter()`` (s) at or before this call (the node's poll reads the
-        clock once for all its inputs), else now."""
+        clock once for all its inputs); it becomes :attr:`seen_until`."""
         n = 0
         while self.injected and not self.closed:
             self.received_at = time.perf_counter()
             n += self._handle(*self.injected.popleft())
-        if start is None:
-            start = time.perf_counter()
         while not self.closed and (sample := self._sub.try_recv()) is not None:
             self.received_at = time.perf_counter()
             n += self._take(sample)
