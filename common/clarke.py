@@ -288,7 +288,7 @@ class JointLayout:
     """
 
     __slots__ = ("n", "psi", "d", "d_ref", "encoder", "decoder", "is_symmetric", "decoder_norm",
-                 "condition_number", "_encoder_T", "_decoder_T", "_n_shape")
+                 "condition_number", "_encoder_T", "_decoder_T", "_decoder_rows", "_n_shape")
 
     def __init__(self, psi, d, d_ref=None):
         psi = np.asarray(psi, dtype=np.float64)
@@ -345,6 +345,7 @@ class JointLayout:
         self.condition_number = cond
         self._encoder_T = _readonly(encoder.T)
         self._decoder_T = _readonly(decoder.T)
+        self._decoder_rows = tuple(map(tuple, decoder.tolist()))  # (d_i0, d_i1) per joint, for decode_one
         self._n_shape = (n,)
 
     @classmethod
@@ -468,10 +469,14 @@ class JointLayout:
         off = rho - rho_bar.dot(self._decoder_T)
         return rho_bar, math.sqrt(off.dot(off))
 
-    def decode_one(self, rho_bar: np.ndarray) -> np.ndarray:
-        """:meth:`decode` of one float64 Clarke vector (shape (2,)) known to be finite, without
-        the checks (a service's per-tick path); bit-identical to :meth:`decode`."""
-        return rho_bar.dot(self._decoder_T)
+    def decode_one(self, rho_bar: tuple[float, float]) -> tuple[float, ...]:
+        """:meth:`decode` of one Clarke float pair (m) known to be finite, without the checks (a
+        service's per-tick path): the n joint values (m) as Python floats, ``re d_i0 + im d_i1``
+        per decoder row. Equal to :meth:`decode` up to the rounding of that two-term sum (the same
+        to the bit where numpy's product does not fuse the multiply-add, as on this project's
+        x86-64 hosts)."""
+        x, y = rho_bar
+        return tuple([x * a + y * b for a, b in self._decoder_rows])
 
     def residual(self, rho) -> np.ndarray:
         """Distance of joint values from the manifold in m; see :func:`residual`."""

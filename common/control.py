@@ -86,17 +86,18 @@ class ClarkeController:
         return (f"ClarkeController(kp={kp!r}, kd={kd!r}, tau_ff={self.tau_ff!r}, "
                 f"r_max={self.r_max!r})")
 
-    def update_one(self, rho_d: np.ndarray, rho_dot_d: np.ndarray, rho_m: np.ndarray) -> np.ndarray:
+    def update_one(self, rho_d: tuple[float, float], rho_dot_d: tuple[float, float],
+                   rho_m: tuple[float, float]) -> tuple[float, float]:
         """:meth:`update` for one step without a measured velocity, without the checks: the
-        per-tick path of a service whose inputs are float64 arrays of shape (2,) known to be
-        finite (decoded messages).
+        per-tick path of a service whose inputs are Clarke float pairs (m, m/s) known to be
+        finite (decoded messages); the command u (m) as a float pair.
 
         The same operations in the same order as :meth:`_law`, on Python floats (a fifth of the
         instructions of numpy's ufuncs on 2-vectors), so the same command to the bit; the norm of
         the saturation is numpy's ``hypot``, as there (``math.hypot`` may round differently)."""
-        rdx, rdy = rho_d.tolist()
-        vdx, vdy = rho_dot_d.tolist()
-        rmx, rmy = rho_m.tolist()
+        rdx, rdy = rho_d
+        vdx, vdy = rho_dot_d
+        rmx, rmy = rho_m
         ex, ey = rdx - rmx, rdy - rmy
         tau = self.tau_ff
         if self._kp_m is None:
@@ -108,7 +109,7 @@ class ClarkeController:
         if self.r_max is not None:
             scale = self.r_max / max(float(np.hypot(ux, uy)), self.r_max)
             ux, uy = ux * scale, uy * scale
-        return np.array((ux, uy))
+        return ux, uy
 
     def update(self, rho_d, rho_dot_d, rho_m, rho_dot_m=None):
         """Compute the Clarke command for one (or a batch of) control step(s).

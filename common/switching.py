@@ -80,8 +80,8 @@ class SetpointLimiter:
 
     Attributes
     ----------
-    pos, vel : numpy.ndarray, shape (2,)
-        The last output (m, m/s).
+    pos, vel : tuple[float, float]
+        The last output (m, m/s), as float pairs (what :meth:`step` returns).
     locked : bool
         True while the output equals the source (pass-through).
     limited : bool
@@ -93,8 +93,8 @@ class SetpointLimiter:
     >>> lim.start()                              # hand over to a source 1 mm away
     >>> for _ in range(200):
     ...     pos, vel, acc = lim.step((0.001, 0.0), (0.0, 0.0))
-    >>> lim.locked, pos.tolist()
-    (True, [0.001, 0.0])
+    >>> lim.locked, pos
+    (True, (0.001, 0.0))
     """
 
     def __init__(self, decoder, v_max: float, a_max: float, dt: float, pos=(0.0, 0.0)) -> None:
@@ -106,8 +106,8 @@ class SetpointLimiter:
             raise ValueError(f"decoder has shape {rows.shape}; expected (n, 2)")
         self._rows = [(float(a), float(b)) for a, b in rows]
         self.v_max, self.a_max, self.dt = float(v_max), float(a_max), float(dt)
-        self.pos = np.array(pos, dtype=np.float64)
-        self.vel = np.zeros(2)
+        self.pos = _xy(pos)
+        self.vel = (0.0, 0.0)
         self.locked = True
         self.limited = False
         self._a_hand = self.a_max
@@ -126,22 +126,23 @@ class SetpointLimiter:
                 norm = v
         return norm
 
-    def stopping_point(self) -> np.ndarray:
+    def stopping_point(self) -> tuple[float, float]:
         """Where the output comes to rest braking at a_max along its velocity (m, Clarke).
 
         ``pos + vel * joint_norm(vel) / (2 a_max)``: the continuous stopping distance
         ``|v|^2 / (2 A)`` with the direction's Clarke acceleration ``A = a_max / joint_norm(v_hat)``.
         """
-        vx, vy = self.vel.tolist()
-        return self.pos + self.vel * (self.joint_norm(vx, vy) / (2.0 * self.a_max))
+        (px, py), (vx, vy) = _xy(self.pos), _xy(self.vel)
+        k = self.joint_norm(vx, vy) / (2.0 * self.a_max)
+        return px + vx * k, py + vy * k
 
     def feasible(self, target_pos, target_vel) -> bool:
         """True if (target_pos, target_vel) may follow the last output within v_max and a_max."""
         tol = 1.0 + GUARD_REL_TOL
         px, py = _xy(target_pos)
         vx, vy = _xy(target_vel)
-        p0x, p0y = self.pos.tolist()
-        v0x, v0y = self.vel.tolist()
+        p0x, p0y = _xy(self.pos)
+        v0x, v0y = _xy(self.vel)
         v_lim, p_lim, a_lim = self.v_max * tol, self.v_max * self.dt * tol, self._a_hand * self.dt * tol
         dx, dy, dvx, dvy = px - p0x, py - p0y, vx - v0x, vy - v0y
         for a, b in self._rows:  # joint_norm(v) <= v_lim and joint_norm(dp) <= p_lim and ..., in one pass
@@ -152,8 +153,8 @@ class SetpointLimiter:
     # ------------------------------------------------------------------ control
     def reset(self, pos, vel=(0.0, 0.0)) -> None:
         """Put the output at ``pos``/``vel`` (m, m/s) and lock (no limiting until the source jumps)."""
-        self.pos = np.array(pos, dtype=np.float64)
-        self.vel = np.array(vel, dtype=np.float64)
+        self.pos = _xy(pos)
+        self.vel = _xy(vel)
         self.locked = True
         self._a_hand = self.a_max
 
@@ -171,7 +172,7 @@ class SetpointLimiter:
         self._a_hand = self.a_max
         self._min_time_s = float(min_time_s)
 
-    def step(self, target_pos, target_vel, target_acc=(0.0, 0.0)) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def step(self, target_pos, target_vel, target_acc=(0.0, 0.0)) -> tuple[tuple[float, float], ...]:
         """One tick toward the source; returns the output ``(pos, vel, acc)`` (m, m/s, m/s^2).
 
         Parameters
@@ -181,27 +182,25 @@ class SetpointLimiter:
 
         Returns
         -------
-        pos, vel, acc : numpy.ndarray, shape (2,)
-            New arrays. While locked they equal the source; otherwise ``pos = pos_prev + vel dt``,
+        pos, vel, acc : tuple[float, float]
+            Float pairs. While locked they equal the source; otherwise ``pos = pos_prev + vel dt``,
             ``joint_norm(vel) <= v_max`` and ``joint_norm(acc) <= a_max``.
         """
-        tp = np.array(target_pos, dtype=np.float64)
-        tv = np.array(target_vel, dtype=np.float64)
-        ta = np.array(target_acc, dtype=np.float64)
+        tp, tv, ta = _xy(target_pos), _xy(target_vel), _xy(target_acc)
         self.limited = False
         if self.locked:
             if self.feasible(tp, tv):
                 self.pos, self.vel = tp, tv
-                return tp.copy(), tv.copy(), ta
+                return tp, tv, ta
             self.locked = False
             self._a_hand = self.a_max
             self._min_time_s = 0.0
         dt = self.dt
-        p0x, p0y = self.pos.tolist()
-        v0x, v0y = self.vel.tolist()
-        tpx, tpy = tp.tolist()
-        tvx, tvy = tv.tolist()
-        a_t = self.joint_norm(*ta.tolist())
+        p0x, p0y = _xy(self.pos)
+        v0x, v0y = _xy(self.vel)
+        tpx, tpy = tp
+        tvx, tvy = tv
+        a_t = self.joint_norm(*ta)
         gx = tpx - p0x - tvx * dt
         gy = tpy - p0y - tvy * dt
         g = _hyp(gx, gy)
@@ -229,12 +228,12 @@ class SetpointLimiter:
             self.limited = True
         vx, vy = v0x + dvx, v0y + dvy
         px, py = p0x + vx * dt, p0y + vy * dt
-        acc = np.array([dvx / dt, dvy / dt])
+        acc = (dvx / dt, dvy / dt)
         if _hyp(tpx - px, tpy - py) <= LOCK_M and self.feasible(tp, tv):
             self.locked = True  # caught up: the source itself is a feasible next output
             self._a_hand = self.a_max
             self.pos, self.vel = tp, tv
-            return tp.copy(), tv.copy(), ta
-        self.pos = np.array([px, py])
-        self.vel = np.array([vx, vy])
-        return self.pos.copy(), self.vel.copy(), acc
+            return tp, tv, ta
+        self.pos = (px, py)
+        self.vel = (vx, vy)
+        return self.pos, self.vel, acc

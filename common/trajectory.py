@@ -259,7 +259,7 @@ class PointToPoint:
     ([0.005, 0.0], 0.0109375)
     """
 
-    __slots__ = ("start", "goal", "T", "t0", "t_end", "_delta", "_inv_T")
+    __slots__ = ("start", "goal", "T", "t0", "t_end", "_delta", "_inv_T", "_start_f", "_delta_f")
 
     def __init__(self, start, goal, T, t0=0.0):
         start = np.array(start, dtype=np.float64)
@@ -284,6 +284,7 @@ class PointToPoint:
         self.t_end = t0 + T
         self._delta = delta
         self._inv_T = 1.0 / T if T > 0.0 else 0.0
+        self._start_f, self._delta_f = tuple(start.tolist()), tuple(delta.tolist())  # for sample_floats
 
     def __repr__(self) -> str:
         return (f"PointToPoint(start={self.start.tolist()}, goal={self.goal.tolist()}, "
@@ -305,19 +306,33 @@ class PointToPoint:
         inv_t = self._inv_T
         delta = self._delta
         if isinstance(t, (float, int)) and not isinstance(t, bool):  # scalar hot path
-            if not math.isfinite(t):
-                raise ValueError(f"t = {t!r} is not finite (bound: a finite float)")
-            tau = min(max((t - self.t0) * inv_t, 0.0), 1.0)
-            t2 = tau * tau
-            om = 1.0 - tau
-            s = t2 * t2 * (35.0 + tau * (-84.0 + tau * (70.0 - 20.0 * tau)))
-            ds = 140.0 * t2 * tau * om * om * om
-            dds = 420.0 * t2 * om * om * (1.0 - 2.0 * tau)
+            s, ds, dds = self._profile(t)
         else:
             tau = (np.asarray(t, dtype=np.float64) - self.t0) * inv_t
             s, ds, dds = heptic(tau)  # validates finiteness
             s, ds, dds = s[..., None], ds[..., None], dds[..., None]
         return self.start + delta * s, delta * (ds * inv_t), delta * (dds * (inv_t * inv_t))
+
+    def sample_floats(self, t: float) -> tuple[tuple[float, ...], tuple[float, ...], tuple[float, ...]]:
+        """:meth:`sample` at one time t (s) as tuples of Python floats (m, m/s, m/s^2): the
+        per-tick path of the trajectory service, without numpy. The same operations in the same
+        order as :meth:`sample`, so the same values to the bit."""
+        s, ds, dds = self._profile(t)
+        inv_t = self._inv_T
+        v, a = ds * inv_t, dds * (inv_t * inv_t)
+        dl = self._delta_f
+        return (tuple([x + d * s for x, d in zip(self._start_f, dl)]), tuple([d * v for d in dl]),
+                tuple([d * a for d in dl]))
+
+    def _profile(self, t: float) -> tuple[float, float, float]:
+        """``s, s', s''`` of the heptic at the normalised time of a finite scalar t (s), clipped to [0, 1]."""
+        if not math.isfinite(t):
+            raise ValueError(f"t = {t!r} is not finite (bound: a finite float)")
+        tau = min(max((t - self.t0) * self._inv_T, 0.0), 1.0)
+        t2 = tau * tau
+        om = 1.0 - tau
+        return (t2 * t2 * (35.0 + tau * (-84.0 + tau * (70.0 - 20.0 * tau))), 140.0 * t2 * tau * om * om * om,
+                420.0 * t2 * om * om * (1.0 - 2.0 * tau))
 
 
 def _check_plan_inputs(starts, goals, layouts):
@@ -724,6 +739,11 @@ class Motion:
         """Position, velocity and acceleration at time(s) t, as :meth:`PointToPoint.sample`."""
         pos, vel, acc, _ = self.state(t)
         return pos, vel, acc
+
+    def sample_floats(self, t: float) -> tuple[tuple[float, ...], tuple[float, ...], tuple[float, ...]]:
+        """:meth:`sample` at one time t (s) as tuples of Python floats, as :meth:`PointToPoint.sample_floats`."""
+        pos, vel, acc = self.sample(float(t))
+        return tuple(pos.tolist()), tuple(vel.tolist()), tuple(acc.tolist())
 
 
 def _ramp_velocity(v0, a0, j0, Tr):

@@ -50,7 +50,7 @@ from common.switching import SetpointLimiter
 from common.runtime.cli import load, service_parser
 
 SETPOINT_CACHE = 8
-_ZERO = np.zeros(2)
+_ZERO = (0.0, 0.0)
 
 
 @dataclass
@@ -96,9 +96,9 @@ class ControllerCore:
         self.newest: msg.Setpoint | None = None
         self.external: msg.Setpoint | None = None
         self.external_at = 0.0
-        self.last = Desired(start, _ZERO.copy(), _ZERO.copy())
-        self.last_measured: np.ndarray | None = None  # rho_m of the last command (m)
-        self.hold_at: np.ndarray | None = None
+        self.last = Desired(tuple(start.tolist()), _ZERO, _ZERO)
+        self.last_measured: tuple[float, float] | None = None  # rho_m of the last command (m)
+        self.hold_at: tuple[float, float] | None = None
         self.holding = ""
         self.limited_ticks = 0
         self._first_tick = True   # the limiter starts where the robot is measured
@@ -167,8 +167,10 @@ class ControllerCore:
             return self._hold(f"setpoint stale since t = {self.newest.t:.2f} s")
         return self._live(extrapolate(self.newest, t))
 
-    def command(self, tick: int, t: float, rho_m: np.ndarray, now: float) -> tuple[np.ndarray, np.ndarray]:
-        """Clarke command u (m) and decoded joint command q (m) for tick ``tick``.
+    def command(self, tick: int, t: float, rho_m: tuple[float, float],
+                now: float) -> tuple[tuple[float, float], tuple[float, ...]]:
+        """Clarke command u (m) and decoded joint command q (m), as Python floats, for tick ``tick``
+        and the measured Clarke coordinates ``rho_m`` (m, a float pair).
 
         ``self.last`` is the desired setpoint actually used (after the limiter).
         """
@@ -192,7 +194,7 @@ class ControllerCore:
     def command_extras(self) -> dict:
         """The extra fields of the ``command`` message (what the controller tracked)."""
         d = self.last
-        return {"desired": {"rho": msg.vec2(d.rho), "rho_dot": msg.vec2(d.rho_dot), "rho_ddot": msg.vec2(d.rho_ddot)},
+        return {"desired": {"rho": d.rho, "rho_dot": d.rho_dot, "rho_ddot": d.rho_ddot},
                 "source": self.source, "locked": bool(self.limiter.locked), "held": bool(d.held)}
 
     def status_detail(self, now: float) -> dict:
@@ -268,11 +270,11 @@ class ControllerService:
         waited = time.monotonic() - self.pending_since
         if not ready and (self.lockstep or waited < self.setpoint_wait_s):
             return
-        u, q = self.core.command(m.seq, m.t, np.asarray(m.rho), time.monotonic())
+        u, q = self.core.command(m.seq, m.t, m.rho, time.monotonic())
         stamp = msg.now_ns()
         joints, command = self.outputs.values()
-        jp = joints.put(msg.Joints(seq=m.seq, t=m.t, stamp_ns=stamp, q=tuple(q.tolist())))
-        cp = command.put(msg.Clarke(seq=m.seq, t=m.t, stamp_ns=stamp, rho=msg.vec2(u)), self.core.command_extras())
+        jp = joints.put(msg.Joints(seq=m.seq, t=m.t, stamp_ns=stamp, q=q))
+        cp = command.put(msg.Clarke(seq=m.seq, t=m.t, stamp_ns=stamp, rho=u), self.core.command_extras())
         self.last_payloads = (jp, cp)
         self.last_tick = m.seq
         self.pending = None

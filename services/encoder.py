@@ -43,8 +43,8 @@ class MeasuredEncoder:
         if joints.seq < self.last_seq:
             return out.reject(f"seq: {joints.seq} is older than the last encoded {self.last_seq}", joints.seq)
         self.last_seq = joints.seq
-        return out.put("measured", msg.Clarke(seq=joints.seq, t=joints.t, stamp_ns=joints.stamp_ns,
-                                              rho=(float(rho[0]), float(rho[1]))))
+        x, y = rho.tolist()
+        return out.put("measured", msg.Clarke(seq=joints.seq, t=joints.t, stamp_ns=joints.stamp_ns, rho=(x, y)))
 
 
 def run(node: Node, layout: JointLayout, k: int) -> None:

@@ -112,9 +112,10 @@ class TrajectoryCore:
         """Sim time (s) at which the current move ends."""
         return max(traj.t_end for traj in self.trajs)
 
-    def setpoints_at(self, t: float) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
-        """Position (m), velocity (m/s), acceleration (m/s^2) of every segment at sim time t (s)."""
-        return [traj.sample(t) for traj in self.trajs]
+    def setpoints_at(self, t: float) -> list[tuple[tuple[float, float], tuple[float, float], tuple[float, float]]]:
+        """Position (m), velocity (m/s), acceleration (m/s^2) of every segment at sim time t (s), as
+        float pairs (what a Setpoint carries)."""
+        return [traj.sample_floats(t) for traj in self.trajs]
 
     def states_at(self, t: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """Setpoint state of every segment at t: position, velocity, acceleration, jerk, (K, 2) each."""
@@ -219,8 +220,7 @@ def run(node: Node, config: Config) -> None:
             node.log(f"plan {new_plan.seq}: goal set {new_plan.goal_seq}, T = {new_plan.T:.3f} s "
                      f"from t = {new_plan.t0:.2f} s")
         stamp = msg.now_ns()
-        sent[seq] = [pub.put(msg.Setpoint(seq=seq, t=t, stamp_ns=stamp, rho=msg.vec2(pos), rho_dot=msg.vec2(vel),
-                                          rho_ddot=msg.vec2(acc)))
+        sent[seq] = [pub.put(msg.Setpoint(seq=seq, t=t, stamp_ns=stamp, rho=pos, rho_dot=vel, rho_ddot=acc))
                      for pub, (pos, vel, acc) in zip(setpoint_pubs, core.setpoints_at(t))]
         for old in [s for s in sent if s < seq - 1]:
             del sent[old]

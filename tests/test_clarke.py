@@ -471,4 +471,6 @@ def test_encode_one_and_decode_one_are_encode_decode(layout, seed, scale):
     assert off == pytest.approx(float(residual(q, layout)), rel=1e-9, abs=1e-15)
     on = layout.decode(rho_bar)
     assert layout.encode_one(on)[1] <= ON_MANIFOLD_TOL_M
-    assert np.array_equal(layout.decode_one(rho_bar), on)
+    q_one = layout.decode_one(tuple(rho_bar.tolist()))
+    assert type(q_one) is tuple and all(type(x) is float for x in q_one)
+    np.testing.assert_allclose(q_one, on, rtol=1e-15, atol=1e-18)  # a two-term sum: exact but for a fused multiply-add

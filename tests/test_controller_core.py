@@ -57,7 +57,7 @@ class Run:
             self.worst["v"] = max(self.worst["v"], float(np.abs(self.dec @ d.rho_dot).max()))
             self.worst["dp"] = max(self.worst["dp"], float(np.abs(self.dec @ (d.rho - p0)).max()) / DT)
             self.worst["dv"] = max(self.worst["dv"], float(np.abs(self.dec @ (d.rho_dot - v0)).max()) / DT)
-        self.prev = (d.rho.copy(), d.rho_dot.copy())
+        self.prev = (np.array(d.rho), np.array(d.rho_dot))
         self.k += 1
         return u, q, d
 
@@ -76,7 +76,7 @@ def test_trajectory_setpoints_pass_through_unchanged_and_the_law_is_applied():
         run.core.add_setpoint(sp)
         rho_m = np.asarray(sp.rho) + rng.uniform(-1e-4, 1e-4, 2)
         u, q, d = run.tick(rho_m)
-        assert d.rho.tolist() == list(sp.rho) and d.rho_dot.tolist() == list(sp.rho_dot)
+        assert d.rho == sp.rho and d.rho_dot == sp.rho_dot
         np.testing.assert_array_equal(u, law.update(sp.rho, sp.rho_dot, rho_m))
         assert float(run.core.layout.residual(q)) <= 1e-15
     assert run.core.limiter.locked and run.within_limits()
@@ -139,12 +139,12 @@ def test_silent_external_stream_dead_reckons_then_brakes_then_reports_holding():
         run.tick()
     assert core.limiter.locked and core.holding == ""
     stop_k = run.k
-    v0 = core.last.rho_dot.copy()
+    v0 = np.array(core.last.rho_dot)
     states = []
     for i in range(200):  # silence
         _, _, d = run.tick()
         age = (run.k - 1) * DT - (stop_k - 1) * DT
-        states.append((age, d.held, core.holding, d.rho.copy(), d.rho_dot.copy()))
+        states.append((age, d.held, core.holding, np.array(d.rho), np.array(d.rho_dot)))
     assert run.within_limits()
     for age, held, holding, rho, rho_dot in states:
         assert float(rho_dot @ v0) >= -1e-15  # never backwards
@@ -174,7 +174,7 @@ def test_switching_to_external_before_any_external_setpoint_holds_and_says_so():
     for k in range(60):  # moving on the trajectory
         core.add_setpoint(traj_setpoint(k, traj))
         run.tick()
-    v0 = core.last.rho_dot.copy()
+    v0 = np.array(core.last.rho_dot)
     assert np.hypot(*v0) > 1e-3
     core.set_source(msg.SetpointSource.EXTERNAL)
     for k in range(60, 260):

@@ -32,6 +32,7 @@ def layouts():
 def check_step(layout, prev_pos, prev_vel, pos, vel, what=""):
     """The output may follow the previous one within v_max, a_max (joint infinity norms)."""
     dec = layout.decoder
+    prev_pos, prev_vel, pos, vel = (np.asarray(x) for x in (prev_pos, prev_vel, pos, vel))
     assert np.abs(dec @ vel).max() <= V_MAX * TOL + 1e-15, what
     assert np.abs(dec @ (pos - prev_pos)).max() <= V_MAX * DT * TOL + 1e-15, what
     assert np.abs(dec @ (vel - prev_vel)).max() <= A_MAX * DT * TOL + 1e-15, what
@@ -64,7 +65,7 @@ def test_limits_hold_for_any_target_sequence(layout, start, v0, targets):
     v0 = v0 * (V_MAX / max(joint_max(layout, v0), 1e-300)) * 0.9 if np.any(v0) else v0
     lim.vel = v0
     lim.start()
-    pos, vel = lim.pos.copy(), lim.vel.copy()
+    pos, vel = np.array(lim.pos), np.array(lim.vel)
     for p, v, a, ticks in targets:
         for i in range(ticks):
             new_pos, new_vel, acc = lim.step(p + v * i * DT, v, a)
@@ -87,7 +88,7 @@ def test_static_target_from_rest_locks_exactly_without_overshoot(layout, start, 
         if lim.locked:
             break
     assert lim.locked, (T, k)
-    assert pos.tolist() == list(goal) and vel.tolist() == [0.0, 0.0]
+    assert pos == tuple(goal.tolist()) and vel == (0.0, 0.0)
     assert k * DT <= T * 1.1 + 0.05  # within 10 % (+ discrete braking margin) of the continuous optimum
 
 
@@ -118,7 +119,7 @@ def test_circle_target_with_its_acceleration_locks_and_passes_through():
     lim = SetpointLimiter(layout.decoder, V_MAX, A_MAX, DT, (-0.004, 0.001))
     lim.vel = np.array([0.0, -0.006])
     lim.start()
-    prev = (lim.pos.copy(), lim.vel.copy())
+    prev = (np.array(lim.pos), np.array(lim.vel))
     for k in range(600):
         t = k * DT
         p = r * np.array([math.cos(w * t), math.sin(w * t)])
@@ -145,7 +146,7 @@ def test_locked_pass_through_returns_the_source_unchanged():
     lim = SetpointLimiter(layout.decoder, V_MAX, A_MAX, DT, (0.001, 0.0))
     pos, vel, acc = lim.step((0.001 + 5e-7, 0.0), (5e-5, 0.0), (0.005, 0.0))  # within a_max dt of rest
     assert lim.locked
-    assert pos.tolist() == [0.001 + 5e-7, 0.0] and vel.tolist() == [5e-5, 0.0] and acc.tolist() == [0.005, 0.0]
+    assert pos == (0.001 + 5e-7, 0.0) and vel == (5e-5, 0.0) and acc == (0.005, 0.0)
 
 
 def test_a_jump_of_the_source_unlocks_and_is_rate_limited():

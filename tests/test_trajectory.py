@@ -225,6 +225,21 @@ def test_scalar_fast_path_equals_array_path():
         traj.sample(np.array([0.0, np.nan]))
 
 
+@settings(max_examples=200, deadline=None)
+@given(start=st.lists(st.floats(-0.05, 0.05), min_size=1, max_size=6),
+       step=st.lists(st.floats(-0.05, 0.05), min_size=6, max_size=6),
+       T=st.just(0.0) | st.floats(1e-3, 10.0), t0=st.floats(-5.0, 5.0), t=st.floats(-20.0, 20.0))
+def test_sample_floats_is_the_scalar_sample_to_the_bit(start, step, T, t0, t):
+    goal = start if T == 0.0 else [a + b for a, b in zip(start, step)]
+    traj = PointToPoint(start, goal, T=T, t0=t0)
+    floats = traj.sample_floats(t)
+    for x, arr in zip(floats, traj.sample(t)):
+        assert type(x) is tuple and all(type(v) is float for v in x)
+        assert x == tuple(arr.tolist())  # equal floats, not within a tolerance
+    with pytest.raises(ValueError, match=r"t = nan is not finite"):
+        traj.sample_floats(float("nan"))
+
+
 @pytest.mark.parametrize("args, match", [
     (([0.0, 0.0], [0.01, 0.0], -1.0), r"T = -1.0 violates the bound T >= 0.0"),
     (([0.0, 0.0], [0.01, 0.0], 0.0), r"T = 0.0 with start != goal"),
@@ -623,6 +638,7 @@ def test_motion_scalar_and_array_sampling_agree_and_derivatives_are_consistent()
     for i in (0, 400, 1600, 1700, 4000, 8000, 12000, 14000):
         for x, y in zip(m.state(float(t[i])), arrays):
             np.testing.assert_array_equal(x, y[i])
+        assert m.sample_floats(float(t[i])) == tuple(tuple(a[i].tolist()) for a in arrays[:3])
     h = t[1] - t[0]
     for lower, upper in zip(arrays, arrays[1:]):  # d/dt by central differences
         np.testing.assert_allclose((lower[2:] - lower[:-2]) / (2 * h), upper[1:-1], rtol=0,

@@ -308,7 +308,7 @@ def test_a_newer_goal_set_replaces_the_move_continuously(mode):
         assert v_peak <= CONFIG.limits.v_max * (1 + 1e-9) and a_peak <= CONFIG.limits.a_max * (1 + 1e-9)
     for (pos, vel, acc), g in zip(core.setpoints_at(p2.t_end), -GOALS):
         np.testing.assert_allclose(pos, g, atol=1e-15)
-        assert not vel.any() and not acc.any()
+        assert not any(vel) and not any(acc)
     assert msg.decode(msg.Plan, msg.encode(p2)) == p2
 
 

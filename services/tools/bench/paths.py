@@ -92,7 +92,7 @@ def pieces() -> tuple[dict[str, Callable[[], object]], Callable[[], None]]:
     node = Node("sim", BusSettings(mode="peer", connect=(), robot="bench-paths"), handle_signals=False,
                 watch_peers=False)
     layout = config.segments[0].layout()
-    q = tuple(layout.decode_one(np.array([0.001, 0.0002])).tolist())
+    q = layout.decode_one((0.001, 0.0002))
     joints = msg.Joints(seq=5, t=0.05, stamp_ns=1, q=q)
     clarke = msg.Clarke(seq=5, t=0.05, stamp_ns=1, rho=(0.001, 0.0002))
     setpoint = msg.Setpoint(seq=5, t=0.05, stamp_ns=1, rho=(0.001, 0.0002), rho_dot=(0.001, 0.0), rho_ddot=(0.0, 0.0))
@@ -109,7 +109,7 @@ def pieces() -> tuple[dict[str, Callable[[], object]], Callable[[], None]]:
     trajectory.trajs = [PointToPoint([0.0, 0.0], [0.004, -0.002], 3.0) for _ in range(config.K)]
 
     sim = Sim(node, config, lockstep=True)
-    commands = [(msg.Joints(seq=0, t=0.0, stamp_ns=1, q=tuple(lay.decode_one(np.array([0.001, 0.0])).tolist())),
+    commands = [(msg.Joints(seq=0, t=0.0, stamp_ns=1, q=lay.decode_one((0.001, 0.0))),
                  node.keys.joints_command(k)) for k, lay in enumerate(config.layouts())]
 
     def take_commands() -> None:
