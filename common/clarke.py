@@ -20,6 +20,7 @@ Conventions (``docs/clarke_math.md`` section 1, stated again in the README):
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 
 import numpy as np
 
@@ -456,18 +457,23 @@ class JointLayout:
         """
         return self.encode(rho).dot(self._decoder_T)
 
-    def encode_one(self, rho: np.ndarray) -> tuple[np.ndarray, float]:
+    def encode_one(self, rho: Sequence[float]) -> tuple[tuple[float, float], float]:
         """One joint vector to Clarke coordinates and its distance from the manifold (the per-tick
-        path of a service, without the checks: ``rho`` is a float64 array of shape (n,) whose
-        values the caller has validated as finite).
+        path of a service, without the checks: ``rho`` holds the n joint values (m) as Python
+        floats, validated as finite by the caller, e.g. a decoded message's ``q``).
 
-        Returns ``(encode(rho), residual(rho))``: the Clarke coordinates (m, shape (2,),
-        bit-identical to :meth:`encode`) and the Euclidean distance from the manifold (m, equal to
-        :func:`residual` up to rounding).
+        Returns ``(encode(rho), residual(rho))``: the Clarke coordinates as a float pair (m,
+        bit-identical to :meth:`encode`: the same numpy product) and the Euclidean distance from
+        the manifold (m, equal to :func:`residual` up to rounding), summed on Python floats over
+        the decoded vector of :meth:`decode_one`. One numpy product instead of four calls: on
+        the chain's 2-vectors each numpy call costs more than the arithmetic it does.
         """
-        rho_bar = rho.dot(self._encoder_T)
-        off = rho - rho_bar.dot(self._decoder_T)
-        return rho_bar, math.sqrt(off.dot(off))
+        x, y = np.array(rho).dot(self._encoder_T).tolist()
+        off2 = 0.0
+        for q, (a, b) in zip(rho, self._decoder_rows):
+            e = q - (x * a + y * b)
+            off2 += e * e
+        return (x, y), math.sqrt(off2)
 
     def decode_one(self, rho_bar: tuple[float, float]) -> tuple[float, ...]:
         """:meth:`decode` of one Clarke float pair (m) known to be finite, without the checks (a

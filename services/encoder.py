@@ -10,8 +10,6 @@ With ``--external`` it is the external-input encoder instead (``services.externa
 
 from __future__ import annotations
 
-import numpy as np
-
 from common.wire import messages as msg
 from common.runtime.node import Node
 from common.runtime.scheduling import Scheduling
@@ -37,14 +35,13 @@ class MeasuredEncoder:
         out = Outcome()
         if len(joints.q) != self.layout.n:
             return out.reject(f"q: expected {self.layout.n} joint values, got {len(joints.q)}", joints.seq)
-        rho, r = self.layout.encode_one(np.array(joints.q))
+        rho, r = self.layout.encode_one(joints.q)
         if not r <= self.tol_m:  # a NaN residual (no decoded message has one) is off the manifold too
             return out.reject(f"q: off the manifold by {r:.3e} m, tolerance {self.tol_m:.1e} m", joints.seq)
         if joints.seq < self.last_seq:
             return out.reject(f"seq: {joints.seq} is older than the last encoded {self.last_seq}", joints.seq)
         self.last_seq = joints.seq
-        x, y = rho.tolist()
-        return out.put("measured", msg.Clarke(seq=joints.seq, t=joints.t, stamp_ns=joints.stamp_ns, rho=(x, y)))
+        return out.put("measured", msg.Clarke(seq=joints.seq, t=joints.t, stamp_ns=joints.stamp_ns, rho=rho))
 
 
 def run(node: Node, layout: JointLayout, k: int) -> None:

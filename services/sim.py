@@ -265,7 +265,7 @@ class Sim:
         if len(joints.q) != self.n[k]:
             node.reject(key, f"q: expected {self.n[k]} joint values, got {len(joints.q)}", joints.seq)
             return
-        q = np.array(joints.q)
+        q = joints.q
         off = self.layouts[k].encode_one(q)[1]
         if not off <= COMMAND_RESIDUAL_TOL_M:  # NaN included (no decoded message has one)
             node.reject(key, f"q: off the manifold by {off:.3e} m, tolerance {COMMAND_RESIDUAL_TOL_M:.1e} m",

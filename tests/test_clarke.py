@@ -466,11 +466,12 @@ def test_encode_one_and_decode_one_are_encode_decode(layout, seed, scale):
     """The services' per-tick encode: bit-identical Clarke coordinates, the same distance from the
     manifold (to rounding), on and off the manifold."""
     q = np.random.default_rng(seed).uniform(-scale, scale, layout.n)
-    rho_bar, off = layout.encode_one(q)
-    assert np.array_equal(rho_bar, layout.encode(q))
+    rho_bar, off = layout.encode_one(tuple(q.tolist()))
+    assert type(rho_bar) is tuple and all(type(x) is float for x in rho_bar)
+    assert rho_bar == tuple(layout.encode(q).tolist())  # the same numpy product: equal floats
     assert off == pytest.approx(float(residual(q, layout)), rel=1e-9, abs=1e-15)
-    on = layout.decode(rho_bar)
-    assert layout.encode_one(on)[1] <= ON_MANIFOLD_TOL_M
-    q_one = layout.decode_one(tuple(rho_bar.tolist()))
+    on = layout.decode(np.array(rho_bar))
+    assert layout.encode_one(tuple(on.tolist()))[1] <= ON_MANIFOLD_TOL_M
+    q_one = layout.decode_one(rho_bar)
     assert type(q_one) is tuple and all(type(x) is float for x in q_one)
     np.testing.assert_allclose(q_one, on, rtol=1e-15, atol=1e-18)  # a two-term sum: exact but for a fused multiply-add

@@ -111,7 +111,6 @@ def _bare_encoder() -> None:
     layout's encode_one), ``publisher`` (Publisher.put of a Clarke), ``owners`` (source_of + admit)."""
     import time
     import msgpack
-    import numpy as np
     import zenoh
     from common.runtime.owners import KeyOwners, source_of
     from common.wire import messages as msg
@@ -140,8 +139,7 @@ def _bare_encoder() -> None:
                 seq, t, q = m["seq"], m["t"], m["q"]
             rho = (0.0, 0.001)
             if "encode" in steps:
-                r, off = layout.encode_one(np.array(q))
-                rho = (float(r[0]), float(r[1]))
+                rho, off = layout.encode_one(q)
             if pub is not None:
                 pub.put(msg.Clarke(seq=seq, t=t, stamp_ns=time.time_ns(), rho=rho))
             else:
