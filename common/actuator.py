@@ -99,6 +99,11 @@ class PT1:
             except ValueError:
                 raise _shape_error("u", u, f"{self._shape} (the state's shape)") from None
         _check_finite("u", u)
+        return self.advance(u)
+
+    def advance(self, u: np.ndarray) -> np.ndarray:
+        """:meth:`step` without the checks (a service's per-tick path): ``u`` is a float64 array of
+        the state's shape whose values the caller has validated as finite."""
         x = u + (self.x - u) * self.alpha
         self.x = x
         return x

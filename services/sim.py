@@ -91,14 +91,15 @@ class Plant:
     One vector instead of one bank per segment: a tick costs a few numpy calls whatever K is, and
     the values are the same (the PT1 is element-wise; the noise is drawn in segment order either
     way). ``commands[k]`` and ``applied[k]`` are views of the segment's part of the newest and of
-    the last applied command vector (m)."""
+    the last applied command vector (m). Commands come validated (finite, on the manifold): the
+    actuators step without checking them again."""
 
     def __init__(self, actuators: PT1, noise: UniformNoise, slices: list[slice]) -> None:
         self.actuators, self.noise, self.slices = actuators, noise, slices
         self.command_q = actuators.x.copy()
         self.commands = [self.command_q[s] for s in slices]
         self.command_seq = [-1] * len(slices)
-        self._set_applied(actuators.x.copy())
+        self.applied_q = actuators.x.copy()
 
     @classmethod
     def from_config(cls, config: Config) -> "Plant":
@@ -126,14 +127,15 @@ class Plant:
         self.command_q[self.slices[k]] = q
         self.command_seq[k] = seq
 
+    @property
+    def applied(self) -> list[np.ndarray]:
+        """Each segment's part of the last applied command vector (views, m)."""
+        return [self.applied_q[s] for s in self.slices]
+
     def step(self, applied: np.ndarray | None = None) -> None:
         """Step every actuator with ``applied`` (concatenated; default: the newest commands)."""
-        self._set_applied((self.command_q if applied is None else applied).copy())
-        self.actuators.step(self.applied_q)
-
-    def _set_applied(self, q: np.ndarray) -> None:
-        self.applied_q = q
-        self.applied = [q[s] for s in self.slices]
+        self.applied_q = (self.command_q if applied is None else applied).copy()
+        self.actuators.advance(self.applied_q)
 
 
 class ResumeLimiter:
@@ -179,7 +181,6 @@ class Sim:
         self.dt = config.sim.dt
         self.plant = Plant.from_config(config)
         self.n = [s.n for s in config.segments]
-        self._starts = np.array([sl.start for sl in self.plant.slices])  # for per-segment maxima
         keys = node.keys
         self.clock_pub = node.publisher(keys.clock, msg.Tick)
         self.measured_pubs = [node.publisher(keys.joints_measured(k), msg.Joints) for k in range(self.K)]
@@ -195,8 +196,8 @@ class Sim:
         self.resume_after_ticks = max(2, round(config.sim.resume_after_s / self.dt))
         self.stale_ignored = 0
         self.expired_ignored = 0
-        self.max_applied_step = [0.0] * self.K
-        self.max_state_step = [0.0] * self.K
+        self.max_applied_step = 0.0  # m, over every joint and tick
+        self.max_state_step = 0.0
         self.layouts = config.layouts()
         self.latencies = LatencyHistogram()  # constant memory over hours (not every sample)
         self._published_at = 0.0
@@ -309,10 +310,8 @@ class Sim:
     def step(self) -> None:
         before, prev = self.plant.x, self.plant.applied_q
         self.plant.step(self.applied_commands())
-        applied_step = np.maximum.reduceat(np.abs(self.plant.applied_q - prev), self._starts).tolist()
-        state_step = np.maximum.reduceat(np.abs(self.plant.x - before), self._starts).tolist()
-        self.max_applied_step = list(map(max, self.max_applied_step, applied_step))
-        self.max_state_step = list(map(max, self.max_state_step, state_step))
+        self.max_applied_step = max(self.max_applied_step, float(abs(self.plant.applied_q - prev).max()))
+        self.max_state_step = max(self.max_state_step, float(abs(self.plant.x - before).max()))
         self.tick += 1
         self.node.rate.mark()
         if self.tick % 10 == 0:
@@ -340,8 +339,8 @@ class Sim:
     def update_detail(self) -> None:
         d = self.node.detail
         d["ticks"] = self.tick
-        d["max_applied_step_m"] = max(self.max_applied_step)
-        d["max_state_step_m"] = max(self.max_state_step)
+        d["max_applied_step_m"] = self.max_applied_step
+        d["max_state_step_m"] = self.max_state_step
         d["resumes"] = self.resumes
         d["stale_ignored"] = self.stale_ignored
         d["expired_ignored"] = self.expired_ignored

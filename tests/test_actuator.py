@@ -120,3 +120,13 @@ def test_uniform_noise_seeding_and_amplitudes():
         UniformNoise(1e-4, rng=1).sample((2, -1))
     with pytest.raises(ValueError, match=r"amplitude has shape \(3,\)"):
         UniformNoise([1e-4, 1e-4, 1e-4], rng=1).sample((2, 4))
+
+
+def test_advance_is_step_without_the_checks():
+    """The sim's per-tick path gives the very states step() gives (the same operations)."""
+    rng = np.random.default_rng(5)
+    checked, unchecked = PT1([0.2, 0.05, 0.0, 1.0], DT, np.zeros(4)), PT1([0.2, 0.05, 0.0, 1.0], DT, np.zeros(4))
+    for _ in range(50):
+        u = rng.uniform(-0.01, 0.01, 4)
+        assert np.array_equal(checked.step(u), unchecked.advance(u))
+    assert np.array_equal(checked.x, unchecked.x)

@@ -339,7 +339,7 @@ def test_realtime_a_backlog_replayed_after_a_hold_expires_and_the_resume_is_rate
     while s.tick < 400:
         tick([s.tick])
     assert s.expired_ignored >= 4 * 90 and s.resumes == 4, (s.expired_ignored, s.resumes)
-    assert max(s.max_applied_step) <= s.limiters[0].catch_m + 1e-12, s.max_applied_step
+    assert s.max_applied_step <= s.limiters[0].catch_m + 1e-12, s.max_applied_step
     np.testing.assert_allclose(s.plant.applied[0], q(111), atol=1e-15)
 
 # ---------------------------------------------------------------- MeasuredEncoder
