@@ -1,0 +1,107 @@
+"""Paired A/B of two checkouts: both chains run realtime at the same time, on the same cores.
+
+    python -m services.tools.bench.paired A_DIR B_DIR [--pairs 3] [--seconds 20] [--segments 4] [--n 5]
+
+Developer tool, not part of ``clarkeflow bench``. This VM's host changes its speed by tens of
+percent from one minute to the next, so a chain's CPU per tick measured in one run and compared
+with another run's mostly compares the host's minutes. Here the chain of checkout A (e.g. a
+``git worktree`` of the base commit) and that of checkout B run side by side, each with its own
+router, the realtime rate of ``deploy/demo.toml`` (100 Hz) and ``--seconds`` of ticks: both see
+the same host speed, the same neighbour and the same load, and the difference between them is
+the code's. Each side runs :func:`services.tools.bench.chain.run_chain` of its own checkout, so
+any two commits that have it compare (B starts 0.5 s after A; the two start-ups overlap neither
+window much, as the sim measures from its tick 0). Two chains together take about 70-110 % of the
+200 % two cores have: every figure is higher than a chain's alone, and the ratio B/A is the result.
+
+Prints per pair the CPU ms per tick of each side by role and thread group (``main``: the service
+loop, ``python``: other Python threads, ``zenoh``: Zenoh's threads; the mean over a role's K
+processes, as ``clarkeflow bench`` reports them), the chain's total and the missed deadlines, then
+the ratio B/A of each figure per pair and its median over the pairs.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+SIDE = """
+import json, sys, tempfile
+from pathlib import Path
+from services.tools.bench.chain import run_chain
+from services.tools.bench.system import config_copy
+segments, n, ticks = (int(x) for x in sys.argv[1:4])
+out = Path(tempfile.mkdtemp(prefix="bench-paired-"))
+cfg = config_copy(out, "paired", robot={"segments": segments, "n": n})
+r = run_chain(cfg, out / "run", lockstep=False, max_ticks=ticks, run_timeout_s=ticks * 0.05 + 120)
+print(json.dumps({"by_role": r.cpu_by_role_ms_per_tick(), "missed": r.missed, "ticks": r.ticks}))
+"""
+"""The side of one checkout (``python -c`` in that checkout: it imports that checkout's code)."""
+
+CHAIN = ("sim", "encoder", "controller", "trajectory")
+GROUPS = ("main", "python", "zenoh", "total")
+
+
+def chain_total(by_role: dict[str, dict[str, float]], segments: int) -> float:
+    """CPU ms per tick of the whole chain (sim, K encoders, K controllers, trajectory)."""
+    count = {"encoder": segments, "controller": segments}
+    return sum(by_role[role]["total"] * count.get(role, 1) for role in CHAIN if role in by_role)
+
+
+def run_pair(a: Path, b: Path, segments: int, n: int, ticks: int) -> tuple[dict, dict]:
+    """Start A's chain, then B's 0.5 s later; both sides' figures when both have finished."""
+    procs = []
+    for checkout in (a, b):
+        procs.append(subprocess.Popen([sys.executable, "-c", SIDE, str(segments), str(n), str(ticks)],
+                                      cwd=checkout, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True))
+        time.sleep(0.5)
+    results = []
+    for checkout, p in zip((a, b), procs):
+        out, err = p.communicate()
+        if p.returncode != 0:
+            raise RuntimeError(f"{checkout}: the chain failed (exit {p.returncode}): {err[-2000:]}")
+        results.append(json.loads(out.strip().splitlines()[-1]))
+    return results[0], results[1]
+
+
+def figures(side: dict, segments: int) -> dict[str, float]:
+    """``role.group`` -> CPU ms per tick, plus ``chain`` (the total) and ``missed``."""
+    out = {f"{role}.{g}": side["by_role"][role][g] for role in CHAIN if role in side["by_role"] for g in GROUPS}
+    out["chain"] = round(chain_total(side["by_role"], segments), 3)
+    out["missed"] = side["missed"]
+    return out
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="python -m services.tools.bench.paired", description=__doc__.splitlines()[0])
+    p.add_argument("a", type=Path, help="checkout A (the base)")
+    p.add_argument("b", type=Path, help="checkout B (the change)")
+    p.add_argument("--pairs", type=int, default=3)
+    p.add_argument("--seconds", type=float, default=20.0, help="realtime ticks per side, at the config's 100 Hz")
+    p.add_argument("--segments", type=int, default=4)
+    p.add_argument("--n", type=int, default=5)
+    args = p.parse_args(argv)
+    ticks = int(args.seconds * 100)
+    ratios: dict[str, list[float]] = {}
+    for i in range(args.pairs):
+        fa, fb = (figures(s, args.segments) for s in run_pair(args.a.resolve(), args.b.resolve(), args.segments,
+                                                            args.n, ticks))
+        print(f"pair {i + 1}: chain A {fa['chain']:.3f} ms/tick, B {fb['chain']:.3f} (B/A {fb['chain'] / fa['chain']:.3f}); "
+              f"missed A {fa['missed']}, B {fb['missed']}")
+        for name in fa:
+            if name != "missed" and fa[name] > 0 and name in fb:
+                ratios.setdefault(name, []).append(fb[name] / fa[name])
+        print("  " + json.dumps({"A": fa, "B": fb}))
+    print("median B/A over the pairs (CPU ms per tick; < 1: B costs less):")
+    for name, values in ratios.items():
+        if name == "chain" or name.endswith(".main") or name.endswith(".zenoh") or name.endswith(".total"):
+            print(f"  {name:20s} {statistics.median(values):.3f}  ({', '.join(f'{v:.3f}' for v in values)})")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
