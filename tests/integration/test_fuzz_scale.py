@@ -107,8 +107,46 @@ def decodes(typ: type[msg.Message], payload: bytes) -> bool:
         return False
 
 
+def payload(r: random.Random, key: str, typ: type[msg.Message]) -> tuple[str, bytes | None]:
+    """One fuzz payload for ``key`` and its kind; a replay is ``("replay", None)``: its payload, a
+    real message of the key, is picked from the run's captured traffic when it is sent."""
+    base = wire(typ, r.randrange(1, 50))
+    field = r.choice([f for f in base if f != "v"])
+    choice = r.randrange(9)
+    if choice == 0:
+        return "bytes", os.urandom(r.randrange(0, 80))
+    if choice == 1:
+        return "shape", msgpack.packb(r.choice([[1, 2, 3], "text", [[1.0], [2.0]], 7, None, {"v": 1}]))
+    if choice == 2:
+        return "version", msgpack.packb({**base, "v": r.choice([0, 2, 1.0, "1", None])})
+    if choice in (3, 4):
+        return "poisoned", msgpack.packb({**base, field: r.choice(POISON)})
+    if choice == 5:
+        return "missing", msgpack.packb({f: v for f, v in base.items() if f != field})
+    if choice == 6:
+        return "bad seq", msgpack.packb({**base, "seq": r.choice(BAD_SEQ)})
+    if choice == 7 and not is_shared(key):  # in range and valid otherwise: only the owner rule stops it
+        return "seq far ahead", msgpack.packb(wire(typ, 10 ** 6 + r.randrange(1000)))
+    return "replay", None
+
+
+def prepare(r: random.Random, count: int) -> list[tuple[str, str, bytes | None]]:
+    """``count`` (key, kind, payload) to send, generated (seeded) before the fuzzed run starts:
+    generating them takes seconds, sending them then little more than the sender's pauses, so the
+    whole fuzz fits in the run however fast the chain has become."""
+    keys = sorted(TARGETS)
+    out = []
+    for _ in range(count):
+        key = r.choice(keys)
+        kind, data = payload(r, key, TARGETS[key])
+        if data is not None and is_shared(key) and decodes(TARGETS[key], data):
+            kind, data = "bytes", os.urandom(16)  # a valid goal, plan or source is a command
+        out.append((key, kind, data))
+    return out
+
+
 class Fuzzer:
-    """Generates the payloads (seeded) and captures real ones to replay."""
+    """Sends prepared payloads and captures real ones to replay."""
 
     def __init__(self, session: zenoh.Session, rng: random.Random) -> None:
         self.rng = rng
@@ -123,42 +161,18 @@ class Fuzzer:
         if store is not None and len(store) < 200:
             store.append(sample.payload.to_bytes())
 
-    def payload(self, key: str, typ: type[msg.Message]) -> tuple[str, bytes]:
-        r = self.rng
-        base = wire(typ, r.randrange(1, 50))
-        field = r.choice([f for f in base if f != "v"])
-        choice = r.randrange(9)
-        if choice == 0:
-            return "bytes", os.urandom(r.randrange(0, 80))
-        if choice == 1:
-            return "shape", msgpack.packb(r.choice([[1, 2, 3], "text", [[1.0], [2.0]], 7, None, {"v": 1}]))
-        if choice == 2:
-            return "version", msgpack.packb({**base, "v": r.choice([0, 2, 1.0, "1", None])})
-        if choice in (3, 4):
-            return "poisoned", msgpack.packb({**base, field: r.choice(POISON)})
-        if choice == 5:
-            return "missing", msgpack.packb({f: v for f, v in base.items() if f != field})
-        if choice == 6:
-            return "bad seq", msgpack.packb({**base, "seq": r.choice(BAD_SEQ)})
-        if choice == 7 and not is_shared(key):  # in range and valid otherwise: only the owner rule stops it
-            return "seq far ahead", msgpack.packb(wire(typ, 10 ** 6 + r.randrange(1000)))
-        captured = self.captured[key]
-        if captured:
-            return "replay", r.choice(captured)
-        return "bytes", os.urandom(16)
-
-    def send(self, count: int, running: threading.Event) -> None:
-        keys = sorted(TARGETS)
-        while self.sent < count and running.is_set():
-            for _ in range(100):
-                key = self.rng.choice(keys)
-                kind, payload = self.payload(key, TARGETS[key])
-                if kind != "replay" and is_shared(key) and decodes(TARGETS[key], payload):
-                    kind, payload = "bytes", os.urandom(16)  # a valid goal, plan or source is a command
-                self.pubs[key].put(payload)
+    def send(self, prepared: list[tuple[str, str, bytes | None]], running: threading.Event) -> None:
+        for i in range(0, len(prepared), 100):
+            if not running.is_set():
+                return
+            for key, kind, data in prepared[i:i + 100]:
+                if data is None:  # a replay of a real message of this key captured earlier in the run
+                    captured = self.captured[key]
+                    kind, data = ("replay", self.rng.choice(captured)) if captured else ("bytes", os.urandom(16))
+                self.pubs[key].put(data)
                 self.kinds[kind] = self.kinds.get(kind, 0) + 1
-            self.sent += 100
-            time.sleep(0.002)  # about 25,000/s at most: a fuzz test, not a bandwidth test
+            self.sent += len(prepared[i:i + 100])
+            time.sleep(0.002)  # 50,000/s at most: a fuzz test, not a bandwidth test
 
     def close(self) -> None:
         for s in self._subs:
@@ -219,18 +233,19 @@ def test_100k_fuzz_messages_during_a_lockstep_demo_change_nothing(tmp_path, figu
     assert code == 0, clean_log[-3000:]
     clean = json.loads((tmp_path / "clean" / "summary.json").read_text())
 
+    prepared = prepare(random.Random(2024), MESSAGES)
     started, endpoint, result = threading.Event(), [], {}
     runner = threading.Thread(target=lambda: result.update(zip(("code", "log"), demo(tmp_path / "fuzzed", started, endpoint))))
     runner.start()
     assert started.wait(120), "the demo did not come up"
     session = zenoh.open(zenoh_config(BusSettings(mode="client", connect=tuple(endpoint))))
-    fuzzer = Fuzzer(session, random.Random(2024))
+    fuzzer = Fuzzer(session, random.Random(2025))
     running = threading.Event()
     running.set()
     sampler = PeakRss()
     try:
         time.sleep(1.0)  # capture real traffic to replay (the chain is starting and ticking)
-        sender = threading.Thread(target=fuzzer.send, args=(MESSAGES, running))
+        sender = threading.Thread(target=fuzzer.send, args=(prepared, running))
         t0 = time.monotonic()
         sender.start()
         while sender.is_alive():
@@ -248,7 +263,8 @@ def test_100k_fuzz_messages_during_a_lockstep_demo_change_nothing(tmp_path, figu
     fuzzed = json.loads((tmp_path / "fuzzed" / "summary.json").read_text())
     growth = {name: round(peak - clean_peak[name], 1) for name, peak in fuzzed_peak.items() if name in clean_peak}
     figure("fuzz at scale", sent=fuzzer.sent, seconds=round(fuzz_s, 1), kinds=fuzzer.kinds,
-           ticks=(clean["ticks"], fuzzed["ticks"]), foreign=fuzzed["foreign_messages"],
+           ticks=(clean["ticks"], fuzzed["ticks"]), run_wall_s=(clean["wall_time_s"], fuzzed["wall_time_s"]),
+           foreign=fuzzed["foreign_messages"],
            max_rss_over_clean_mib=max(growth.values(), default=0.0))
     assert fuzzer.sent >= MESSAGES, f"the run ended after {fuzzer.sent} payloads"
     assert fuzzed["ok"], {k: v for k, v in fuzzed["checks"].items() if not v}
