@@ -12,6 +12,8 @@ the code's. Each side runs :func:`services.tools.bench.chain.run_chain` of its o
 any two commits that have it compare (B starts 0.5 s after A; the two start-ups overlap neither
 window much, as the sim measures from its tick 0). Two chains together take about 70-110 % of the
 200 % two cores have: every figure is higher than a chain's alone, and the ratio B/A is the result.
+The side started second misses deadlines the first does not (measured both ways round, 2026-12-24:
+0 against 4-32 per pair whichever code ran second): compare CPU here, deadlines alone.
 
 Prints per pair the CPU ms per tick of each side by role and thread group (``main``: the service
 loop, ``python``: other Python threads, ``zenoh``: Zenoh's threads; the mean over a role's K
