@@ -18,8 +18,8 @@ def test_the_chain_total_counts_every_encoder_and_controller():
     by_role = {role: {"main": 0.1, "python": 0.0, "zenoh": 0.1, "total": 0.2}
                for role in ("sim", "encoder", "controller", "trajectory", "planner")}
     assert chain_total(by_role, 4) == pytest.approx(0.2 * (1 + 4 + 4 + 1))  # the planner is an observer
-    f = figures({"by_role": by_role, "missed": 3, "ticks": 100}, 4)
-    assert f["chain"] == pytest.approx(2.0) and f["missed"] == 3 and f["sim.main"] == 0.1
+    f = figures({"by_role": by_role, "missed": 3, "ticks": 100, "ticks_per_s": 99.94}, 4)
+    assert f["chain"] == pytest.approx(2.0) and f["missed"] == 3 and f["sim.main"] == 0.1 and f["ticks_per_s"] == 99.9
     assert "planner.main" not in f
 
 

@@ -1,6 +1,6 @@
 """Paired A/B of two checkouts: both chains run realtime at the same time, on the same cores.
 
-    python -m services.tools.bench.paired A_DIR B_DIR [--pairs 3] [--seconds 20] [--segments 4] [--n 5]
+    python -m services.tools.bench.paired A_DIR B_DIR [--pairs 3] [--seconds 20] [--segments 4] [--n 5] [--lockstep]
 
 Developer tool, not part of ``clarkeflow bench``. This VM's host changes its speed by tens of
 percent from one minute to the next, so a chain's CPU per tick measured in one run and compared
@@ -14,6 +14,8 @@ window much, as the sim measures from its tick 0). Two chains together take abou
 200 % two cores have: every figure is higher than a chain's alone, and the ratio B/A is the result.
 The side started second misses deadlines the first does not (measured both ways round, 2026-12-24:
 0 against 4-32 per pair whichever code ran second): compare CPU here, deadlines alone.
+``--lockstep``: both chains in lockstep instead, as many ticks as 100 Hz would have in ``--seconds``;
+each then gets about one of the two cores, and its ticks/s (``ticks_per_s``) is compared too.
 
 Prints per pair the CPU ms per tick of each side by role and thread group (``main``: the service
 loop, ``python``: other Python threads, ``zenoh``: Zenoh's threads; the mean over a role's K
@@ -36,11 +38,12 @@ import json, sys, tempfile
 from pathlib import Path
 from services.tools.bench.chain import run_chain
 from services.tools.bench.system import config_copy
-segments, n, ticks = (int(x) for x in sys.argv[1:4])
+segments, n, ticks, lockstep = (int(x) for x in sys.argv[1:5])
 out = Path(tempfile.mkdtemp(prefix="bench-paired-"))
 cfg = config_copy(out, "paired", robot={"segments": segments, "n": n})
-r = run_chain(cfg, out / "run", lockstep=False, max_ticks=ticks, run_timeout_s=ticks * 0.05 + 120)
-print(json.dumps({"by_role": r.cpu_by_role_ms_per_tick(), "missed": r.missed, "ticks": r.ticks}))
+r = run_chain(cfg, out / "run", lockstep=bool(lockstep), max_ticks=ticks, run_timeout_s=ticks * 0.05 + 120)
+print(json.dumps({"by_role": r.cpu_by_role_ms_per_tick(), "missed": r.missed, "ticks": r.ticks,
+                  "ticks_per_s": r.ticks_per_s(r.warmup())}))
 """
 """The side of one checkout (``python -c`` in that checkout: it imports that checkout's code)."""
 
@@ -54,11 +57,11 @@ def chain_total(by_role: dict[str, dict[str, float]], segments: int) -> float:
     return sum(by_role[role]["total"] * count.get(role, 1) for role in CHAIN if role in by_role)
 
 
-def run_pair(a: Path, b: Path, segments: int, n: int, ticks: int) -> tuple[dict, dict]:
+def run_pair(a: Path, b: Path, segments: int, n: int, ticks: int, lockstep: bool = False) -> tuple[dict, dict]:
     """Start A's chain, then B's 0.5 s later; both sides' figures when both have finished."""
     procs = []
     for checkout in (a, b):
-        procs.append(subprocess.Popen([sys.executable, "-c", SIDE, str(segments), str(n), str(ticks)],
+        procs.append(subprocess.Popen([sys.executable, "-c", SIDE, str(segments), str(n), str(ticks), str(int(lockstep))],
                                       cwd=checkout, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True))
         time.sleep(0.5)
     results = []
@@ -71,9 +74,10 @@ def run_pair(a: Path, b: Path, segments: int, n: int, ticks: int) -> tuple[dict,
 
 
 def figures(side: dict, segments: int) -> dict[str, float]:
-    """``role.group`` -> CPU ms per tick, plus ``chain`` (the total) and ``missed``."""
+    """``role.group`` -> CPU ms per tick, plus ``chain`` (the total), ``ticks_per_s`` and ``missed``."""
     out = {f"{role}.{g}": side["by_role"][role][g] for role in CHAIN if role in side["by_role"] for g in GROUPS}
     out["chain"] = round(chain_total(side["by_role"], segments), 3)
+    out["ticks_per_s"] = round(side["ticks_per_s"], 1)
     out["missed"] = side["missed"]
     return out
 
@@ -86,21 +90,22 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--seconds", type=float, default=20.0, help="realtime ticks per side, at the config's 100 Hz")
     p.add_argument("--segments", type=int, default=4)
     p.add_argument("--n", type=int, default=5)
+    p.add_argument("--lockstep", action="store_true", help="both chains in lockstep (see above)")
     args = p.parse_args(argv)
     ticks = int(args.seconds * 100)
     ratios: dict[str, list[float]] = {}
     for i in range(args.pairs):
         fa, fb = (figures(s, args.segments) for s in run_pair(args.a.resolve(), args.b.resolve(), args.segments,
-                                                            args.n, ticks))
+                                                            args.n, ticks, args.lockstep))
         print(f"pair {i + 1}: chain A {fa['chain']:.3f} ms/tick, B {fb['chain']:.3f} (B/A {fb['chain'] / fa['chain']:.3f}); "
-              f"missed A {fa['missed']}, B {fb['missed']}")
+              f"ticks/s A {fa['ticks_per_s']}, B {fb['ticks_per_s']}; missed A {fa['missed']}, B {fb['missed']}")
         for name in fa:
             if name != "missed" and fa[name] > 0 and name in fb:
                 ratios.setdefault(name, []).append(fb[name] / fa[name])
         print("  " + json.dumps({"A": fa, "B": fb}))
     print("median B/A over the pairs (CPU ms per tick; < 1: B costs less):")
     for name, values in ratios.items():
-        if name == "chain" or name.endswith(".main") or name.endswith(".zenoh") or name.endswith(".total"):
+        if name in ("chain", "ticks_per_s") or name.endswith((".main", ".zenoh", ".total")):
             print(f"  {name:20s} {statistics.median(values):.3f}  ({', '.join(f'{v:.3f}' for v in values)})")
     return 0
 
