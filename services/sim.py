@@ -267,7 +267,7 @@ class Sim:
             node.reject(key, f"q: expected {self.n[k]} joint values, got {len(joints.q)}", joints.seq)
             return
         q = joints.q
-        off = self.layouts[k].residual_one(q)
+        off = self.layouts[k].encode_one(q)[1]
         if not off <= COMMAND_RESIDUAL_TOL_M:  # NaN included (no decoded message has one)
             node.reject(key, f"q: off the manifold by {off:.3e} m, tolerance {COMMAND_RESIDUAL_TOL_M:.1e} m",
                         joints.seq)
