@@ -132,17 +132,19 @@ class SetpointLimiter:
         ``pos + vel * joint_norm(vel) / (2 a_max)``: the continuous stopping distance
         ``|v|^2 / (2 A)`` with the direction's Clarke acceleration ``A = a_max / joint_norm(v_hat)``.
         """
-        (px, py), (vx, vy) = _xy(self.pos), _xy(self.vel)
+        (px, py), (vx, vy) = self.pos, self.vel
         k = self.joint_norm(vx, vy) / (2.0 * self.a_max)
         return px + vx * k, py + vy * k
 
     def feasible(self, target_pos, target_vel) -> bool:
         """True if (target_pos, target_vel) may follow the last output within v_max and a_max."""
+        return self._feasible(*_xy(target_pos), *_xy(target_vel))
+
+    def _feasible(self, px: float, py: float, vx: float, vy: float) -> bool:
+        """:meth:`feasible` of a target given as floats (m, m/s)."""
         tol = 1.0 + GUARD_REL_TOL
-        px, py = _xy(target_pos)
-        vx, vy = _xy(target_vel)
-        p0x, p0y = _xy(self.pos)
-        v0x, v0y = _xy(self.vel)
+        p0x, p0y = self.pos
+        v0x, v0y = self.vel
         v_lim, p_lim, a_lim = self.v_max * tol, self.v_max * self.dt * tol, self._a_hand * self.dt * tol
         dx, dy, dvx, dvy = px - p0x, py - p0y, vx - v0x, vy - v0y
         for a, b in self._rows:  # joint_norm(v) <= v_lim and joint_norm(dp) <= p_lim and ..., in one pass
@@ -189,15 +191,15 @@ class SetpointLimiter:
         tp, tv, ta = _xy(target_pos), _xy(target_vel), _xy(target_acc)
         self.limited = False
         if self.locked:
-            if self.feasible(tp, tv):
+            if self._feasible(*tp, *tv):
                 self.pos, self.vel = tp, tv
                 return tp, tv, ta
             self.locked = False
             self._a_hand = self.a_max
             self._min_time_s = 0.0
         dt = self.dt
-        p0x, p0y = _xy(self.pos)
-        v0x, v0y = _xy(self.vel)
+        p0x, p0y = self.pos
+        v0x, v0y = self.vel
         tpx, tpy = tp
         tvx, tvy = tv
         a_t = self.joint_norm(*ta)
@@ -229,7 +231,7 @@ class SetpointLimiter:
         vx, vy = v0x + dvx, v0y + dvy
         px, py = p0x + vx * dt, p0y + vy * dt
         acc = (dvx / dt, dvy / dt)
-        if _hyp(tpx - px, tpy - py) <= LOCK_M and self.feasible(tp, tv):
+        if _hyp(tpx - px, tpy - py) <= LOCK_M and self._feasible(tpx, tpy, tvx, tvy):
             self.locked = True  # caught up: the source itself is a feasible next output
             self._a_hand = self.a_max
             self.pos, self.vel = tp, tv
