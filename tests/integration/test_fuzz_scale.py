@@ -1,6 +1,6 @@
 """10^5 malformed, absurd and stale messages during a lockstep demo change nothing (issue 15's scenario).
 
-``clarkeflow demo --lockstep --seed 6 --moves 3`` runs twice: clean, and with a plain Zenoh client
+``clarkeflow demo --lockstep --seed 6 --moves 8`` runs twice: clean, and with a plain Zenoh client
 (the test's own session, no source info, like any other framework's client) sending
 :data:`MESSAGES` payloads to every key a service reads while the run goes on:
 
@@ -48,7 +48,11 @@ from tests.integration.harness import DEMO_CONFIG, ROOT
 pytestmark = pytest.mark.slow
 
 MESSAGES = 100_000
-SEED, MOVES = 6, 3
+SEED, MOVES = 6, 8
+"""Eight moves (about 65 s of sim time): the fuzzed run must outlast the 10^5 payloads, which take
+19-27 s here at the sender's pace. With three moves a faster chain ended the run after 97,900 of
+them; sending faster instead (all in 8-10 s) stalled the flooded chain for over 0.5 s, so that the
+fuzzer's far-ahead ticks took the clock key over (`docs/realtime-chain.md`, thirteenth session)."""
 K = 4
 KEYS = Keys("demo")
 TARGETS: dict[str, type[msg.Message]] = {KEYS.clock: msg.Tick, KEYS.plan: msg.Plan}
@@ -107,46 +111,8 @@ def decodes(typ: type[msg.Message], payload: bytes) -> bool:
         return False
 
 
-def payload(r: random.Random, key: str, typ: type[msg.Message]) -> tuple[str, bytes | None]:
-    """One fuzz payload for ``key`` and its kind; a replay is ``("replay", None)``: its payload, a
-    real message of the key, is picked from the run's captured traffic when it is sent."""
-    base = wire(typ, r.randrange(1, 50))
-    field = r.choice([f for f in base if f != "v"])
-    choice = r.randrange(9)
-    if choice == 0:
-        return "bytes", os.urandom(r.randrange(0, 80))
-    if choice == 1:
-        return "shape", msgpack.packb(r.choice([[1, 2, 3], "text", [[1.0], [2.0]], 7, None, {"v": 1}]))
-    if choice == 2:
-        return "version", msgpack.packb({**base, "v": r.choice([0, 2, 1.0, "1", None])})
-    if choice in (3, 4):
-        return "poisoned", msgpack.packb({**base, field: r.choice(POISON)})
-    if choice == 5:
-        return "missing", msgpack.packb({f: v for f, v in base.items() if f != field})
-    if choice == 6:
-        return "bad seq", msgpack.packb({**base, "seq": r.choice(BAD_SEQ)})
-    if choice == 7 and not is_shared(key):  # in range and valid otherwise: only the owner rule stops it
-        return "seq far ahead", msgpack.packb(wire(typ, 10 ** 6 + r.randrange(1000)))
-    return "replay", None
-
-
-def prepare(r: random.Random, count: int) -> list[tuple[str, str, bytes | None]]:
-    """``count`` (key, kind, payload) to send, generated (seeded) before the fuzzed run starts:
-    generating them takes seconds, sending them then little more than the sender's pauses, so the
-    whole fuzz fits in the run however fast the chain has become."""
-    keys = sorted(TARGETS)
-    out = []
-    for _ in range(count):
-        key = r.choice(keys)
-        kind, data = payload(r, key, TARGETS[key])
-        if data is not None and is_shared(key) and decodes(TARGETS[key], data):
-            kind, data = "bytes", os.urandom(16)  # a valid goal, plan or source is a command
-        out.append((key, kind, data))
-    return out
-
-
 class Fuzzer:
-    """Sends prepared payloads and captures real ones to replay."""
+    """Generates the payloads (seeded) and captures real ones to replay."""
 
     def __init__(self, session: zenoh.Session, rng: random.Random) -> None:
         self.rng = rng
@@ -161,18 +127,42 @@ class Fuzzer:
         if store is not None and len(store) < 200:
             store.append(sample.payload.to_bytes())
 
-    def send(self, prepared: list[tuple[str, str, bytes | None]], running: threading.Event) -> None:
-        for i in range(0, len(prepared), 100):
-            if not running.is_set():
-                return
-            for key, kind, data in prepared[i:i + 100]:
-                if data is None:  # a replay of a real message of this key captured earlier in the run
-                    captured = self.captured[key]
-                    kind, data = ("replay", self.rng.choice(captured)) if captured else ("bytes", os.urandom(16))
-                self.pubs[key].put(data)
+    def payload(self, key: str, typ: type[msg.Message]) -> tuple[str, bytes]:
+        r = self.rng
+        base = wire(typ, r.randrange(1, 50))
+        field = r.choice([f for f in base if f != "v"])
+        choice = r.randrange(9)
+        if choice == 0:
+            return "bytes", os.urandom(r.randrange(0, 80))
+        if choice == 1:
+            return "shape", msgpack.packb(r.choice([[1, 2, 3], "text", [[1.0], [2.0]], 7, None, {"v": 1}]))
+        if choice == 2:
+            return "version", msgpack.packb({**base, "v": r.choice([0, 2, 1.0, "1", None])})
+        if choice in (3, 4):
+            return "poisoned", msgpack.packb({**base, field: r.choice(POISON)})
+        if choice == 5:
+            return "missing", msgpack.packb({f: v for f, v in base.items() if f != field})
+        if choice == 6:
+            return "bad seq", msgpack.packb({**base, "seq": r.choice(BAD_SEQ)})
+        if choice == 7 and not is_shared(key):  # in range and valid otherwise: only the owner rule stops it
+            return "seq far ahead", msgpack.packb(wire(typ, 10 ** 6 + r.randrange(1000)))
+        captured = self.captured[key]
+        if captured:
+            return "replay", r.choice(captured)
+        return "bytes", os.urandom(16)
+
+    def send(self, count: int, running: threading.Event) -> None:
+        keys = sorted(TARGETS)
+        while self.sent < count and running.is_set():
+            for _ in range(100):
+                key = self.rng.choice(keys)
+                kind, payload = self.payload(key, TARGETS[key])
+                if kind != "replay" and is_shared(key) and decodes(TARGETS[key], payload):
+                    kind, payload = "bytes", os.urandom(16)  # a valid goal, plan or source is a command
+                self.pubs[key].put(payload)
                 self.kinds[kind] = self.kinds.get(kind, 0) + 1
-            self.sent += len(prepared[i:i + 100])
-            time.sleep(0.002)  # 50,000/s at most: a fuzz test, not a bandwidth test
+            self.sent += 100
+            time.sleep(0.002)  # about 25,000/s at most: a fuzz test, not a bandwidth test
 
     def close(self) -> None:
         for s in self._subs:
@@ -233,19 +223,18 @@ def test_100k_fuzz_messages_during_a_lockstep_demo_change_nothing(tmp_path, figu
     assert code == 0, clean_log[-3000:]
     clean = json.loads((tmp_path / "clean" / "summary.json").read_text())
 
-    prepared = prepare(random.Random(2024), MESSAGES)
     started, endpoint, result = threading.Event(), [], {}
     runner = threading.Thread(target=lambda: result.update(zip(("code", "log"), demo(tmp_path / "fuzzed", started, endpoint))))
     runner.start()
     assert started.wait(120), "the demo did not come up"
     session = zenoh.open(zenoh_config(BusSettings(mode="client", connect=tuple(endpoint))))
-    fuzzer = Fuzzer(session, random.Random(2025))
+    fuzzer = Fuzzer(session, random.Random(2024))
     running = threading.Event()
     running.set()
     sampler = PeakRss()
     try:
         time.sleep(1.0)  # capture real traffic to replay (the chain is starting and ticking)
-        sender = threading.Thread(target=fuzzer.send, args=(prepared, running))
+        sender = threading.Thread(target=fuzzer.send, args=(MESSAGES, running))
         t0 = time.monotonic()
         sender.start()
         while sender.is_alive():
