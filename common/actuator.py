@@ -9,10 +9,12 @@ from __future__ import annotations
 
 import numpy as np
 
+from collections.abc import Iterator, Sequence
+
 from .clarke import _check_finite, _raise_nonfinite, _shape_error, validate_scalar
 from .sampling import as_generator
 
-__all__ = ["PT1", "UniformNoise"]
+__all__ = ["PT1", "FloatPT1", "UniformNoise"]
 
 
 class PT1:
@@ -109,6 +111,47 @@ class PT1:
         return x
 
 
+class FloatPT1:
+    """A bank of :class:`PT1` over a joint vector, on Python floats (a service's per-tick path).
+
+    The same parameters, checks and update as ``PT1(tau, dt, x0)`` for a 1-D ``x0``, element by
+    element: ``x_{k+1} = u_k + (x_k - u_k) * alpha`` with the same three roundings per element as
+    :meth:`PT1.advance`, so the states are bit-identical. On a tick's few joint values a numpy call
+    costs more than its arithmetic.
+
+    Attributes
+    ----------
+    x : list of float, length n
+        Current state (m; a new list after every step).
+    alpha : list of float
+        ``exp(-dt/tau)`` per element (0 where tau = 0).
+
+    Examples
+    --------
+    >>> act = FloatPT1(tau=0.2, dt=0.01, x0=[0.0, 0.0])
+    >>> for _ in range(20):
+    ...     x = act.advance([1.0, -1.0])
+    >>> [round(v, 6) for v in x]   # as PT1's example
+    [0.632121, -0.632121]
+    """
+
+    __slots__ = ("x", "alpha")
+
+    def __init__(self, tau, dt, x0) -> None:
+        model = PT1(tau, dt, x0)
+        if model.x.ndim != 1:
+            raise _shape_error("x0", model.x, "(n,) (one joint vector)")
+        self.x: list[float] = model.x.tolist()
+        self.alpha: list[float] = np.broadcast_to(model.alpha, model.x.shape).tolist()
+
+    def advance(self, u: Sequence[float]) -> list[float]:
+        """One sampling period with the command held at ``u`` (n floats the caller has validated as
+        finite, m); returns the new state (also stored in ``.x``)."""
+        x = [ui + (xi - ui) * a for xi, ui, a in zip(self.x, u, self.alpha)]
+        self.x = x
+        return x
+
+
 class UniformNoise:
     """Additive measurement noise, uniform on ``[-amplitude, amplitude)``.
 
@@ -160,6 +203,14 @@ class UniformNoise:
             except ValueError:
                 raise _shape_error("amplitude", a, f"broadcastable to {shape}") from None
         return self.rng.uniform(-1.0, 1.0, size=shape) * a
+
+    def rows(self, n: int, block: int = 256) -> Iterator[list[float]]:
+        """Endless samples of shape ``(n,)`` as lists of Python floats (m), drawn ``block`` rows at a
+        time: the same values in the same order as successive ``sample(n)`` calls (the generator
+        fills its output element by element), for one numpy call per ``block`` rows instead of two
+        per row."""
+        while True:
+            yield from self.sample((block, n)).tolist()
 
     def __call__(self, shape_or_like):
         """Samples of a shape (int or tuple) or shaped like an array-like; see the class docs."""

@@ -289,7 +289,8 @@ class JointLayout:
     """
 
     __slots__ = ("n", "psi", "d", "d_ref", "encoder", "decoder", "is_symmetric", "decoder_norm",
-                 "condition_number", "_encoder_T", "_decoder_T", "_decoder_rows", "_n_shape")
+                 "condition_number", "_encoder_T", "_decoder_T", "_decoder_rows", "_encoder_cols",
+                 "_n_shape")
 
     def __init__(self, psi, d, d_ref=None):
         psi = np.asarray(psi, dtype=np.float64)
@@ -347,6 +348,7 @@ class JointLayout:
         self._encoder_T = _readonly(encoder.T)
         self._decoder_T = _readonly(decoder.T)
         self._decoder_rows = tuple(map(tuple, decoder.tolist()))  # (d_i0, d_i1) per joint, for decode_one
+        self._encoder_cols = tuple(map(tuple, encoder.T.tolist()))  # (e_0i, e_1i) per joint, for residual_one
         self._n_shape = (n,)
 
     @classmethod
@@ -469,11 +471,26 @@ class JointLayout:
         the chain's 2-vectors each numpy call costs more than the arithmetic it does.
         """
         x, y = np.array(rho).dot(self._encoder_T).tolist()
+        return (x, y), self._off_manifold(rho, x, y)
+
+    def residual_one(self, rho: Sequence[float]) -> float:
+        """:func:`residual` of one joint vector given as Python floats (validated as finite by the
+        caller), without numpy: the check of the sim's every command, whose Clarke coordinates
+        nobody needs. The projection is summed on Python floats, so the distance (m) equals
+        :func:`residual`'s up to rounding (not to the bit)."""
+        x = y = 0.0
+        for q, (a, b) in zip(rho, self._encoder_cols):
+            x += q * a
+            y += q * b
+        return self._off_manifold(rho, x, y)
+
+    def _off_manifold(self, rho: Sequence[float], x: float, y: float) -> float:
+        """``|rho - decode((x, y))|`` (m) on Python floats, for the Clarke coordinates (x, y) of rho."""
         off2 = 0.0
         for q, (a, b) in zip(rho, self._decoder_rows):
             e = q - (x * a + y * b)
             off2 += e * e
-        return (x, y), math.sqrt(off2)
+        return math.sqrt(off2)
 
     def decode_one(self, rho_bar: tuple[float, float]) -> tuple[float, ...]:
         """:meth:`decode` of one Clarke float pair (m) known to be finite, without the checks (a

@@ -56,11 +56,12 @@ from __future__ import annotations
 import math
 import os
 import time
+from collections.abc import Sequence
 
 import numpy as np
 
 from common.wire import messages as msg
-from common.actuator import PT1, UniformNoise
+from common.actuator import FloatPT1, UniformNoise
 from common.runtime.latency import LatencyHistogram
 from common.runtime.node import Node, alive_services
 from common.runtime.scheduling import Scheduling
@@ -88,18 +89,22 @@ class Plant:
     """The simulated robot: every segment's actuators as one PT1 bank over the concatenated joint
     vector (segment k at ``slices[k]``, in segment order) and its measurement noise.
 
-    One vector instead of one bank per segment: a tick costs a few numpy calls whatever K is, and
-    the values are the same (the PT1 is element-wise; the noise is drawn in segment order either
-    way). ``commands[k]`` and ``applied[k]`` are views of the segment's part of the newest and of
-    the last applied command vector (m). Commands come validated (finite, on the manifold): the
-    actuators step without checking them again."""
+    One bank instead of one per segment: the values are the same (the PT1 is element-wise; the
+    noise is drawn in segment order either way). The tick's path computes on Python floats (a
+    :class:`~common.actuator.FloatPT1`, the noise drawn in blocks by
+    :meth:`~common.actuator.UniformNoise.rows`): on 20 joint values each numpy call would cost
+    more than its arithmetic, and the values are bit-identical to the numpy bank's. ``command_q``
+    and ``applied_q`` are the newest and the last applied command (m, concatenated lists of
+    floats); ``commands``, ``applied``, ``x`` and :meth:`state` are numpy copies for inspection.
+    Commands come validated (finite, on the manifold): the actuators step without checking them
+    again."""
 
-    def __init__(self, actuators: PT1, noise: UniformNoise, slices: list[slice]) -> None:
-        self.actuators, self.noise, self.slices = actuators, noise, slices
-        self.command_q = actuators.x.copy()
-        self.commands = [self.command_q[s] for s in slices]
+    def __init__(self, actuators: FloatPT1, noise: UniformNoise, slices: list[slice]) -> None:
+        self.actuators, self.slices = actuators, slices
+        self._noise = noise.rows(len(actuators.x))
+        self.command_q = list(actuators.x)
         self.command_seq = [-1] * len(slices)
-        self.applied_q = actuators.x.copy()
+        self.applied_q = list(actuators.x)
 
     @classmethod
     def from_config(cls, config: Config) -> "Plant":
@@ -107,34 +112,43 @@ class Plant:
         starts = [seg.layout().decode(np.asarray(seg.start, dtype=float)) for seg in config.segments]
         bounds = np.cumsum([0] + [len(x) for x in starts])
         slices = [slice(int(a), int(b)) for a, b in zip(bounds[:-1], bounds[1:])]
-        return cls(PT1(config.sim.tau, config.sim.dt, np.concatenate(starts)), UniformNoise(config.sim.noise, rng), slices)
+        return cls(FloatPT1(config.sim.tau, config.sim.dt, np.concatenate(starts)),
+                   UniformNoise(config.sim.noise, rng), slices)
 
     @property
     def x(self) -> np.ndarray:
         """The actuator state of every joint (m, concatenated in segment order)."""
-        return self.actuators.x
+        return np.array(self.actuators.x)
 
     def state(self, k: int) -> np.ndarray:
         """Segment k's actuator state (m)."""
-        return self.actuators.x[self.slices[k]]
+        return np.array(self.actuators.x[self.slices[k]])
 
-    def measure(self) -> np.ndarray:
-        """Noisy measurement of every joint (m, concatenated in segment order)."""
-        x = self.actuators.x
-        return x + self.noise.sample(x.shape)
-
-    def command(self, k: int, q: np.ndarray, seq: int) -> None:
-        self.command_q[self.slices[k]] = q
-        self.command_seq[k] = seq
+    @property
+    def commands(self) -> list[np.ndarray]:
+        """Each segment's newest command (m)."""
+        return [np.array(self.command_q[s]) for s in self.slices]
 
     @property
     def applied(self) -> list[np.ndarray]:
-        """Each segment's part of the last applied command vector (views, m)."""
-        return [self.applied_q[s] for s in self.slices]
+        """Each segment's last applied command (m)."""
+        return [np.array(self.applied_q[s]) for s in self.slices]
 
-    def step(self, applied: np.ndarray | None = None) -> None:
+    def measure(self) -> list[float]:
+        """Noisy measurement of every joint (m, concatenated in segment order)."""
+        return [x + e for x, e in zip(self.actuators.x, next(self._noise))]
+
+    def command(self, k: int, q: Sequence[float], seq: int) -> None:
+        """Make ``q`` (segment k's n joint values, m) its newest command, for tick ``seq``."""
+        s = self.slices[k]
+        if len(q) != s.stop - s.start:
+            raise ValueError(f"q: expected {s.stop - s.start} joint values for segment {k}, got {len(q)}")
+        self.command_q[s] = map(float, q)
+        self.command_seq[k] = seq
+
+    def step(self, applied: Sequence[float] | None = None) -> None:
         """Step every actuator with ``applied`` (concatenated; default: the newest commands)."""
-        self.applied_q = (self.command_q if applied is None else applied).copy()
+        self.applied_q = list(self.command_q if applied is None else applied)
         self.actuators.advance(self.applied_q)
 
 
@@ -159,17 +173,18 @@ class ResumeLimiter:
     def start(self) -> None:
         self.speed, self.active = 0.0, True
 
-    def follow(self, applied: np.ndarray, target: np.ndarray) -> np.ndarray:
-        """The next applied command (m, shape (n,)) toward ``target``."""
-        e = target - applied
-        dist = float(np.max(np.abs(e)))
-        cap = min(self.v_max, float(np.sqrt(2.0 * self.a_max * dist)))
+    def follow(self, applied: Sequence[float], target: Sequence[float]) -> list[float]:
+        """The next applied command (m, n floats) toward ``target`` (n floats)."""
+        e = [b - a for a, b in zip(applied, target)]
+        dist = max(map(abs, e))
+        cap = min(self.v_max, math.sqrt(2.0 * self.a_max * dist))
         self.speed = min(cap, self.speed + self.a_max * self.dt)
         step = self.speed * self.dt
         if step >= dist or dist <= self.catch_m:
             self.active = False
-            return target.copy()
-        return applied + e * (step / dist)
+            return [float(b) for b in target]
+        f = step / dist
+        return [a + d * f for a, d in zip(applied, e)]
 
 
 class Sim:
@@ -220,7 +235,7 @@ class Sim:
         if not self.lockstep:
             self._tick_stamps[self.tick] = (stamp, self._published_at)
             self._tick_stamps.pop(self.tick - TICK_STAMPS_KEPT, None)
-        q = self.plant.measure().tolist()
+        q = self.plant.measure()
         for pub, sl in zip(self.measured_pubs, self.plant.slices):
             self._outgoing.append(pub.put(msg.Joints(seq=self.tick, t=t, stamp_ns=stamp, q=tuple(q[sl]))))
         self._outgoing.append(self.clock_pub.put(
@@ -267,7 +282,7 @@ class Sim:
             node.reject(key, f"q: expected {self.n[k]} joint values, got {len(joints.q)}", joints.seq)
             return
         q = joints.q
-        off = self.layouts[k].encode_one(q)[1]
+        off = self.layouts[k].residual_one(q)
         if not off <= COMMAND_RESIDUAL_TOL_M:  # NaN included (no decoded message has one)
             node.reject(key, f"q: off the manifold by {off:.3e} m, tolerance {COMMAND_RESIDUAL_TOL_M:.1e} m",
                         joints.seq)
@@ -296,22 +311,23 @@ class Sim:
     def commands_complete(self) -> bool:
         return min(self.plant.command_seq) == self.tick  # a command's seq is never ahead of the tick
 
-    def applied_commands(self) -> np.ndarray:
-        """The joint commands to apply this tick (concatenated): newest, or rate-limited while resuming."""
+    def applied_commands(self) -> list[float]:
+        """The joint commands to apply this tick (concatenated, m): newest, or rate-limited while resuming."""
         plant = self.plant
         if not any(lim.active for lim in self.limiters):
             return plant.command_q
-        out = plant.command_q.copy()
-        for lim, sl, prev, target in zip(self.limiters, plant.slices, plant.applied, plant.commands):
+        out = list(plant.command_q)
+        for lim, sl in zip(self.limiters, plant.slices):
             if lim.active:
-                out[sl] = lim.follow(prev, target)
+                out[sl] = lim.follow(plant.applied_q[sl], plant.command_q[sl])
         return out
 
     def step(self) -> None:
-        before, prev = self.plant.x, self.plant.applied_q
-        self.plant.step(self.applied_commands())
-        self.max_applied_step = max(self.max_applied_step, float(abs(self.plant.applied_q - prev).max()))
-        self.max_state_step = max(self.max_state_step, float(abs(self.plant.x - before).max()))
+        plant = self.plant
+        before, prev = plant.actuators.x, plant.applied_q
+        plant.step(self.applied_commands())
+        self.max_applied_step = max(self.max_applied_step, max(abs(a - b) for a, b in zip(plant.applied_q, prev)))
+        self.max_state_step = max(self.max_state_step, max(abs(a - b) for a, b in zip(plant.actuators.x, before)))
         self.tick += 1
         self.node.rate.mark()
         if self.tick % 10 == 0:

@@ -6,7 +6,10 @@ import math
 import numpy as np
 import pytest
 
-from common.actuator import PT1, UniformNoise
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from common.actuator import PT1, FloatPT1, UniformNoise
 
 TAU, DT = 0.2, 0.01  # Table I demonstration
 
@@ -130,3 +133,44 @@ def test_advance_is_step_without_the_checks():
         u = rng.uniform(-0.01, 0.01, 4)
         assert np.array_equal(checked.step(u), unchecked.advance(u))
     assert np.array_equal(checked.x, unchecked.x)
+
+
+@settings(max_examples=60, deadline=None)
+@given(n=st.integers(1, 12), seed=st.integers(0, 2**32 - 1), scale=st.sampled_from([1e-6, 1e-3, 1.0, 1e3]),
+       ideal=st.booleans())
+def test_float_pt1_is_the_numpy_bank_to_the_bit(n, seed, scale, ideal):
+    """The sim's bank on Python floats: the very states of PT1.advance, with the same parameters."""
+    rng = np.random.default_rng(seed)
+    tau = rng.uniform(0.01, 1.0, n)
+    if ideal:
+        tau[0] = 0.0
+    x0 = rng.uniform(-scale, scale, n)
+    bank, floats = PT1(tau, DT, x0), FloatPT1(tau, DT, x0)
+    assert floats.x == x0.tolist() and floats.alpha == bank.alpha.tolist()
+    for _ in range(20):
+        u = rng.uniform(-scale, scale, n)
+        x = floats.advance(u.tolist())
+        assert all(type(v) is float for v in x)
+        assert x == bank.advance(u).tolist() and floats.x is x
+
+
+def test_float_pt1_checks_like_pt1():
+    with pytest.raises(ValueError, match="tau"):
+        FloatPT1(-0.1, DT, [0.0])
+    with pytest.raises(ValueError, match="x0"):
+        FloatPT1(0.2, DT, [0.0, float("nan")])
+    with pytest.raises(ValueError, match=r"x0 has shape \(2, 2\)"):
+        FloatPT1(0.2, DT, np.zeros((2, 2)))
+    assert FloatPT1(0.2, DT, [1.0, 2.0]).alpha == [math.exp(-DT / 0.2)] * 2  # a scalar tau, per joint
+
+
+@pytest.mark.parametrize("amplitude", [1e-4, [1e-4, 0.0, 2e-4]])
+@pytest.mark.parametrize("block", [1, 7, 256])
+def test_noise_rows_are_successive_samples(amplitude, block):
+    """Drawn a block at a time, the rows are the values (and the order) of one sample(n) per row."""
+    n = np.size(amplitude) if np.ndim(amplitude) else 3
+    rows, one_by_one = UniformNoise(amplitude, rng=11).rows(n, block), UniformNoise(amplitude, rng=11)
+    for _ in range(3 * block + 5):
+        row = next(rows)
+        assert all(type(v) is float for v in row)
+        assert row == one_by_one.sample(n).tolist()

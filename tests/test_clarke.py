@@ -470,8 +470,10 @@ def test_encode_one_and_decode_one_are_encode_decode(layout, seed, scale):
     assert type(rho_bar) is tuple and all(type(x) is float for x in rho_bar)
     assert rho_bar == tuple(layout.encode(q).tolist())  # the same numpy product: equal floats
     assert off == pytest.approx(float(residual(q, layout)), rel=1e-9, abs=1e-15)
+    assert layout.residual_one(tuple(q.tolist())) == pytest.approx(off, rel=1e-9, abs=1e-15)
     on = layout.decode(np.array(rho_bar))
     assert layout.encode_one(tuple(on.tolist()))[1] <= ON_MANIFOLD_TOL_M
+    assert layout.residual_one(tuple(on.tolist())) <= ON_MANIFOLD_TOL_M
     q_one = layout.decode_one(rho_bar)
     assert type(q_one) is tuple and all(type(x) is float for x in q_one)
     np.testing.assert_allclose(q_one, on, rtol=1e-15, atol=1e-18)  # a two-term sum: exact but for a fused multiply-add

@@ -27,12 +27,12 @@ def test_percentiles_are_exact_to_one_bin(samples, q):
 def test_summary_and_constant_memory():
     h = LatencyHistogram()
     assert np.isnan(h.percentile_s(50))
-    size = h.counts.nbytes
+    size = len(h.counts)
     rng = np.random.default_rng(1)
     for s in rng.exponential(0.002, 200_000):
         h.add(float(s))
     h.add(-1.0)  # a clock step backwards counts as 0
-    assert h.counts.nbytes == size and h.n == 200_001
+    assert len(h.counts) == size and h.n == 200_001  # one count per bin, whatever the samples
     summary = h.summary_ms()
     assert summary["p50"] == pytest.approx(1e3 * 0.002 * np.log(2), rel=0.02)
     assert summary["p99"] == pytest.approx(1e3 * 0.002 * np.log(100), rel=0.02)

@@ -17,14 +17,14 @@ class LatencyHistogram:
 
     def __init__(self, resolution_s: float = 1e-5, range_s: float = 0.1) -> None:
         self.resolution_s = resolution_s
-        self.counts = np.zeros(int(round(range_s / resolution_s)) + 1, dtype=np.int64)
+        self.counts = [0] * (int(round(range_s / resolution_s)) + 1)  # a list: no numpy call per sample
         self.n = 0
         self.max_s = 0.0
 
     def add(self, latency_s: float) -> None:
         """One sample (s; negative counts as 0)."""
         i = int(latency_s / self.resolution_s) if latency_s > 0 else 0
-        self.counts[min(i, self.counts.size - 1)] += 1
+        self.counts[min(i, len(self.counts) - 1)] += 1
         self.n += 1
         if latency_s > self.max_s:
             self.max_s = latency_s
