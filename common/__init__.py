@@ -17,7 +17,7 @@ Dependencies point one way: math <- wire <- runtime <- services <- tools.
 """
 
 from . import actuator, clarke, control, kinematics, sampling, trajectory
-from .actuator import PT1, UniformNoise
+from .actuator import PT1, FloatPT1, UniformNoise
 from .clarke import (LAYOUT_RANK_TOL, ON_MANIFOLD_TOL_M, SYMMETRY_TOL, JointLayout, residual,
                      transcode, validate_clarke, validate_joints, validate_scalar)
 from .control import ClarkeController
