@@ -19,7 +19,7 @@ def test_resume_respects_v_max_a_max_and_stays_on_manifold():
     while lim.active and steps < 10_000:
         # a moving, noisy target (what a restarted controller commands): 15 mm away, drifting
         target = layout.decode(np.array([0.015, 0.005]) + 2e-4 * rng.uniform(-1, 1, 2))
-        nxt = lim.follow(applied, target)
+        nxt = np.array(lim.follow(applied, target))  # n floats
         step = float(np.max(np.abs(nxt - applied)))
         if lim.active:
             assert step <= v_max * dt * (1 + 1e-9), step
