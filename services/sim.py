@@ -77,6 +77,10 @@ MISSED_AT_KEPT = 20
 (and ``detail["late_commands"]`` the first this many commands that came after their deadline)."""
 TICK_STAMPS_KEPT = 64
 """Realtime: the publication times of this many recent ticks are kept, to time late commands."""
+NOISE_BLOCK_TICKS = 64
+"""The measurement noise is drawn for this many ticks at once (:meth:`UniformNoise.rows`). The
+draw falls on one tick's path to its measured joints: for 20 joints it takes about 33 µs warm
+(256 ticks: 130 µs), against 4.5 µs for one tick's draw; 0.6 µs per tick amortised."""
 
 
 def on_time(arrival: float, deadline: float) -> bool:
@@ -91,8 +95,8 @@ class Plant:
 
     One bank instead of one per segment: the values are the same (the PT1 is element-wise; the
     noise is drawn in segment order either way). The tick's path computes on Python floats (a
-    :class:`~common.actuator.FloatPT1`, the noise drawn in blocks by
-    :meth:`~common.actuator.UniformNoise.rows`): on 20 joint values each numpy call would cost
+    :class:`~common.actuator.FloatPT1`, the noise drawn :data:`NOISE_BLOCK_TICKS` ticks at a time
+    by :meth:`~common.actuator.UniformNoise.rows`): on 20 joint values each numpy call would cost
     more than its arithmetic, and the values are bit-identical to the numpy bank's. ``command_q``
     and ``applied_q`` are the newest and the last applied command (m, concatenated lists of
     floats); ``commands``, ``applied``, ``x`` and :meth:`state` are numpy copies for inspection.
@@ -101,7 +105,7 @@ class Plant:
 
     def __init__(self, actuators: FloatPT1, noise: UniformNoise, slices: list[slice]) -> None:
         self.actuators, self.slices = actuators, slices
-        self._noise = noise.rows(len(actuators.x))
+        self._noise = noise.rows(len(actuators.x), NOISE_BLOCK_TICKS)
         self.command_q = list(actuators.x)
         self.command_seq = [-1] * len(slices)
         self.applied_q = list(actuators.x)
