@@ -7,9 +7,9 @@ zero-order hold; the measured joint values carry additive uniform noise. Array r
 
 from __future__ import annotations
 
-import numpy as np
-
 from collections.abc import Iterator, Sequence
+
+import numpy as np
 
 from .clarke import _check_finite, _raise_nonfinite, _shape_error, validate_scalar
 from .sampling import as_generator
