@@ -204,7 +204,7 @@ class UniformNoise:
                 raise _shape_error("amplitude", a, f"broadcastable to {shape}") from None
         return self.rng.uniform(-1.0, 1.0, size=shape) * a
 
-    def rows(self, n: int, block: int = 256) -> Iterator[list[float]]:
+    def rows(self, n: int, block: int) -> Iterator[list[float]]:
         """Endless samples of shape ``(n,)`` as lists of Python floats (m), drawn ``block`` rows at a
         time: the same values in the same order as successive ``sample(n)`` calls (the generator
         fills its output element by element), for one numpy call per ``block`` rows instead of two
