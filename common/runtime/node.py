@@ -33,7 +33,7 @@ from common.runtime.health import HealthEvent, PeerHealth
 from common.runtime.inputs import Handler, Input, new_token
 from common.runtime.owners import KeyOwners
 from common.runtime.publisher import Latch, Publisher
-from common.runtime.scheduling import Scheduling, apply_scheduling
+from common.runtime.scheduling import Scheduling, apply_scheduling, renice
 from common.runtime.session import open_session
 from common.runtime.stop_deadline import STOP_SIGNALS, StopDeadline, dump_stacks_on_signal
 from common.wire import messages as msg
@@ -236,6 +236,19 @@ class Node:
         self._mode_known = True
         if not lockstep and self._scheduling is not None and self._scheduling.realtime_only:
             self._apply(self._scheduling)
+
+    def default_priority(self) -> None:
+        """A niced observer's stop (a logger's final flush and file footer) runs at the default
+        priority where the OS permits (nice 0 needs root or ``CAP_SYS_NICE``): still niced, a loaded
+        machine starves it past its stop deadline and the rows not yet written stay in the journal
+        (measured: with five busy loops the logger's stop took 3.3-3.7 s of its 4)."""
+        s = self._scheduling
+        if s is None or not s.nice:
+            return
+        why = renice(0)
+        self.detail.setdefault("scheduling", {})["nice"] = s.nice if why else 0
+        if why:
+            self.log(f"stopping at nice {s.nice}: {why}")
 
     def ready(self) -> None:
         """Start-up is over: freeze what start-up allocated out of the garbage collector's reach

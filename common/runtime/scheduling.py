@@ -79,6 +79,17 @@ def _threads() -> list[int]:
         return [0]
 
 
+def renice(nice: int) -> str:
+    """Set every thread of the calling process to ``nice`` (threads created later inherit it);
+    "" when done, else why not (lowering the value needs root or ``CAP_SYS_NICE``)."""
+    try:
+        for tid in _threads():
+            os.setpriority(os.PRIO_PROCESS, tid, nice)
+    except OSError as e:
+        return f"nice {nice}: {e.strerror}"
+    return ""
+
+
 def apply_scheduling(s: Scheduling) -> Outcome:
     """Apply ``s`` to every thread of the calling process (threads created later inherit it)."""
     done: dict = {"policy": "other", "priority": 0, "nice": 0}
@@ -103,12 +114,11 @@ def apply_scheduling(s: Scheduling) -> Outcome:
             problems.append(f"{POLICIES[s.policy]} priority {s.priority}: {e.strerror} "
                             "(needs root or CAP_SYS_NICE; see README, Real-time scheduling)")
     if s.nice:
-        try:
-            for tid in threads:
-                os.setpriority(os.PRIO_PROCESS, tid, s.nice)
+        why = renice(s.nice)
+        if why:
+            problems.append(why)
+        else:
             done["nice"] = os.getpriority(os.PRIO_PROCESS, 0)
-        except OSError as e:
-            problems.append(f"nice {s.nice}: {e.strerror}")
     if s.mlockall:
         libc = ctypes.CDLL(ctypes.util.find_library("c"), use_errno=True)
         if libc.mlockall(_MCL_CURRENT | _MCL_FUTURE) == 0:

@@ -508,6 +508,7 @@ class Logger:
             if now >= next_report:
                 self._report(cpu0, wall0)
                 next_report = now + REPORT_S
+        node.default_priority()  # the final flush must not starve behind the machine's load
         self.poll()  # what arrived before the stop
         self.unsubscribe()
         self.flush(final=True)

@@ -36,7 +36,7 @@ import pytest
 from common.wire.messages import State
 from common.runtime.node import alive_services, status_rate_hz
 from common.wire.config import HEARTBEAT_TIMEOUT_S
-from services.logger.parts import existing_parts, rerun_cli
+from services.logger.parts import existing_parts, journal_path, rerun_cli
 from services.logger.read import read_recording
 
 from tests.integration.faults import DT, STATE_STEP_SUP_M, FaultRun
@@ -222,9 +222,13 @@ def peers_frozen(status: dict) -> list[str]:
 
 
 def check_logger_has_every_tick(rrd, last_tick: int) -> None:
-    """Nothing lost: the logger's recording holds every tick the sim published, across the fault."""
+    """Nothing lost: the logger's recording holds every tick the sim published, across the fault.
+    The logger's stop completed (a stop cut short by its deadline leaves the journal of the rows
+    it had not written yet), so the file is the whole recording."""
+    assert not journal_path(rrd).exists(), "the logger's stop was cut short: its journal is left"
     recording = read_recording(rrd)
     for k in range(4):
         ticks, _, _ = recording.scalars(f"demo/seg/{k}/joints/measured")
-        missing = set(range(last_tick + 1)) - set(ticks.tolist())
-        assert not missing, f"segment {k}: the recording lacks ticks {sorted(missing)[:10]}"
+        missing = sorted(set(range(last_tick + 1)) - set(ticks.tolist()))
+        assert not missing, (f"segment {k}: the recording lacks {len(missing)} of {last_tick + 1} ticks, "
+                             f"from {missing[0]} to {missing[-1]}: {missing[:10]}")
