@@ -241,7 +241,7 @@ class Node:
         """A niced observer's stop (a logger's final flush and file footer) runs at the default
         priority where the OS permits (nice 0 needs root or ``CAP_SYS_NICE``): still niced, a loaded
         machine starves it past its stop deadline and the rows not yet written stay in the journal
-        (measured: with five busy loops the logger's stop took 3.3-3.7 s of its 4)."""
+        (measured: with five busy loops the logger's stop took 3.2-3.7 s of its 4)."""
         s = self._scheduling
         if s is None or not s.nice:
             return

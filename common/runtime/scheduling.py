@@ -82,11 +82,13 @@ def _threads() -> list[int]:
 def renice(nice: int) -> str:
     """Set every thread of the calling process to ``nice`` (threads created later inherit it);
     "" when done, else why not (lowering the value needs root or ``CAP_SYS_NICE``)."""
-    try:
-        for tid in _threads():
+    for tid in _threads():
+        try:
             os.setpriority(os.PRIO_PROCESS, tid, nice)
-    except OSError as e:
-        return f"nice {nice}: {e.strerror}"
+        except ProcessLookupError:
+            continue  # the thread ended since the listing
+        except OSError as e:
+            return f"nice {nice}: {e.strerror}"
     return ""
 
 
