@@ -248,7 +248,7 @@ class Node:
         why = renice(0)
         self.detail.setdefault("scheduling", {})["nice"] = s.nice if why else 0
         if why:
-            self.log(f"stopping at nice {s.nice}: {why}")
+            self.log(f"stopping at nice {s.nice}: back to nice 0 not permitted ({why})")
 
     def ready(self) -> None:
         """Start-up is over: freeze what start-up allocated out of the garbage collector's reach
