@@ -17,6 +17,7 @@ from __future__ import annotations
 import ctypes
 import ctypes.util
 import os
+from collections.abc import Callable
 from dataclasses import dataclass
 
 from common.wire.config import Config
@@ -79,16 +80,23 @@ def _threads() -> list[int]:
         return [0]
 
 
+def _each_thread(set_one: Callable[[int], object]) -> None:
+    """``set_one(tid)`` for every thread of this process; a thread that ended since the listing is
+    skipped, any other OSError is raised."""
+    for tid in _threads():
+        try:
+            set_one(tid)
+        except ProcessLookupError:
+            continue
+
+
 def renice(nice: int) -> str:
     """Set every thread of the calling process to ``nice`` (threads created later inherit it);
     "" when done, else why not (lowering the value needs root or ``CAP_SYS_NICE``)."""
-    for tid in _threads():
-        try:
-            os.setpriority(os.PRIO_PROCESS, tid, nice)
-        except ProcessLookupError:
-            continue  # the thread ended since the listing
-        except OSError as e:
-            return f"nice {nice}: {e.strerror}"
+    try:
+        _each_thread(lambda tid: os.setpriority(os.PRIO_PROCESS, tid, nice))
+    except OSError as e:
+        return f"nice {nice}: {e.strerror}"
     return ""
 
 
@@ -98,19 +106,16 @@ def apply_scheduling(s: Scheduling) -> Outcome:
     problems = []
     if not hasattr(os, "sched_setscheduler"):
         return Outcome(done, "real-time scheduling is not available on this OS: default scheduling")
-    threads = _threads()
     if s.cpus:
         try:
-            for tid in threads:
-                os.sched_setaffinity(tid, set(s.cpus))
+            _each_thread(lambda tid: os.sched_setaffinity(tid, set(s.cpus)))
             done["cpus"] = sorted(os.sched_getaffinity(0))
         except OSError as e:
             problems.append(f"cpus {list(s.cpus)}: {e.strerror}")
     if s.policy != "other":
         policy = getattr(os, POLICIES[s.policy])
         try:
-            for tid in threads:
-                os.sched_setscheduler(tid, policy, os.sched_param(s.priority))
+            _each_thread(lambda tid: os.sched_setscheduler(tid, policy, os.sched_param(s.priority)))
             done.update(policy=s.policy, priority=s.priority)
         except OSError as e:
             problems.append(f"{POLICIES[s.policy]} priority {s.priority}: {e.strerror} "
