@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 from dataclasses import replace
 from pathlib import Path
 
@@ -36,6 +37,13 @@ OBSERVER_TRANSPORT = {
 }
 """Transport settings of observers with deep receive queues (README, "Viewing a run in Rerun", soaks)."""
 
+RUNTIME = "(rx: (worker_threads: 1))"
+"""Zenoh's runtimes in every clarkeflow process unless ``$ZENOH_RUNTIME`` sets them (Zenoh reads it
+when the process opens its first session): the receive runtime with one worker thread instead of
+Zenoh's two. On two cores the second worker's wake-ups cost more than its parallelism brings: the
+realtime chain took 0.95x the CPU per tick with one (paired, docs/realtime-chain.md, sixteenth
+session)."""
+
 
 def zenoh_config(settings: BusSettings, transport: dict[str, str] | None = None) -> zenoh.Config:
     """Build the Zenoh config; multicast scouting is off unless a config file turns it on.
@@ -45,7 +53,9 @@ def zenoh_config(settings: BusSettings, transport: dict[str, str] | None = None)
     Precedence for mode and endpoints: command-line flags (``settings.explicit``), then the Zenoh
     config file (``--zenoh-config`` or ``$ZENOH_CONFIG``), then the TOML values in ``settings``.
     In secure mode (``settings.secure_dir``) see :func:`secure_settings` first.
+    Also sets ``$ZENOH_RUNTIME`` to :data:`RUNTIME` unless the environment sets it.
     """
+    os.environ.setdefault("ZENOH_RUNTIME", RUNTIME)
     if settings.secure_dir:
         settings = secure_settings(settings)
     file = settings.config_file

@@ -1,0 +1,61 @@
+"""Zenoh's runtimes in a clarkeflow process: one receive worker thread unless ``$ZENOH_RUNTIME`` says otherwise.
+
+Each variant runs in a fresh process (Zenoh reads ``$ZENOH_RUNTIME`` once, when the process opens
+its first session) with two sessions linked over loopback TCP, and counts the process's Zenoh
+receive threads (``rx-<i>``) by name.
+"""
+
+import json
+import os
+import socket
+import subprocess
+import sys
+import textwrap
+
+from common.runtime.session import RUNTIME
+
+PROBE = textwrap.dedent('''
+    import json, os, sys, time, zenoh
+    from common.runtime.session import zenoh_config
+    from common.wire.config import BusSettings
+
+    ep = f"tcp/127.0.0.1:{sys.argv[1]}"
+    a = zenoh.open(zenoh_config(BusSettings(mode="peer", connect=(), listen=(ep,))))
+    b = zenoh.open(zenoh_config(BusSettings(mode="peer", connect=(ep,), listen=())))
+    sub = b.declare_subscriber("probe/x", zenoh.handlers.FifoChannel(100))
+    pub = a.declare_publisher("probe/x")
+    deadline = time.monotonic() + 10.0
+    while sub.try_recv() is None and time.monotonic() < deadline:  # the link carries samples
+        pub.put(b"x")
+        time.sleep(0.05)
+    names = [open(f"/proc/self/task/{t}/comm").read().strip() for t in os.listdir("/proc/self/task")]
+    print(json.dumps({"rx": sorted(n for n in names if n.startswith("rx-")), "env": os.environ.get("ZENOH_RUNTIME")}))
+    sub.undeclare(); pub.undeclare(); b.close(); a.close()
+''')
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def probe(env_runtime: str | None) -> dict:
+    env = {k: v for k, v in os.environ.items() if k != "ZENOH_RUNTIME"}
+    if env_runtime is not None:
+        env["ZENOH_RUNTIME"] = env_runtime
+    out = subprocess.run([sys.executable, "-c", PROBE, str(free_port())], capture_output=True, text=True,
+                         timeout=60, check=True, env=env).stdout
+    return json.loads(out.strip().splitlines()[-1])
+
+
+def test_one_receive_worker_by_default():
+    r = probe(None)
+    assert r["env"] == RUNTIME
+    assert r["rx"] == ["rx-0"], r
+
+
+def test_the_environment_wins():
+    r = probe("(rx: (worker_threads: 3))")
+    assert r["env"] == "(rx: (worker_threads: 3))"
+    assert r["rx"] == ["rx-0", "rx-1", "rx-2"], r
