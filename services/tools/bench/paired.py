@@ -15,7 +15,10 @@ window much, as the sim measures from its tick 0). Two chains together take abou
 The side started second misses deadlines the first does not (measured both ways round, 2026-12-24:
 0 against 4-32 per pair whichever code ran second): compare CPU here, deadlines alone.
 ``--lockstep``: both chains in lockstep instead, as many ticks as 100 Hz would have in ``--seconds``;
-each then gets about one of the two cores, and its ticks/s (``ticks_per_s``) is compared too.
+each then gets about one of the two cores, and its ticks/s (``ticks_per_s``) is compared too. In
+lockstep the side started second ran ahead whichever code it had (2026-12-24: B/A 1.03 and 1.17 of
+the ticks/s, 0.955 and 0.950 of the CPU, for the same two checkouts both ways round): run both
+orders, and trust a lockstep difference only where they agree.
 
 Prints per pair the CPU ms per tick of each side by role and thread group (``main``: the service
 loop, ``python``: other Python threads, ``zenoh``: Zenoh's threads; the mean over a role's K
