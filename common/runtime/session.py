@@ -41,8 +41,8 @@ RUNTIME = "(rx: (worker_threads: 1))"
 """Zenoh's runtimes in every clarkeflow process unless ``$ZENOH_RUNTIME`` sets them (Zenoh reads it
 when the process opens its first session): the receive runtime with one worker thread instead of
 Zenoh's two. On two cores the second worker's wake-ups cost more than its parallelism brings: the
-realtime chain took 0.95-0.97x the CPU per tick with one, the lockstep rate was unchanged
-(docs/realtime-chain.md, sixteenth session)."""
+realtime chain took 0.95-0.97x the CPU per tick with one; the lockstep rate moved by between 0 and
+-8 % (docs/realtime-chain.md, sixteenth session)."""
 
 
 def zenoh_config(settings: BusSettings, transport: dict[str, str] | None = None) -> zenoh.Config:
