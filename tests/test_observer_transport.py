@@ -7,13 +7,13 @@ memory each queued sample costs with Zenoh's defaults and with :data:`OBSERVER_T
 """
 
 import json
-import socket
 import subprocess
 import sys
 import textwrap
 
 from common.runtime.session import OBSERVER_TRANSPORT, TRANSPORT_DEFAULTS, zenoh_config
 from common.wire.config import BusSettings
+from services.tools.demo import free_port
 
 PROBE = textwrap.dedent('''
     import json, os, sys, time, zenoh
@@ -42,12 +42,6 @@ PROBE = textwrap.dedent('''
     print(json.dumps({"queued": queued, "kib": 1024 * (after - before)}))
     sub.undeclare(); pub.undeclare(); sub_session.close(); pub_session.close()
 ''')
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def kib_per_queued_sample(variant: str) -> float:

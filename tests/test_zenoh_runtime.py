@@ -7,12 +7,12 @@ receive threads (``rx-<i>``) by name.
 
 import json
 import os
-import socket
 import subprocess
 import sys
 import textwrap
 
 from common.runtime.session import RUNTIME
+from services.tools.demo import free_port
 
 PROBE = textwrap.dedent('''
     import json, os, sys, time, zenoh
@@ -32,12 +32,6 @@ PROBE = textwrap.dedent('''
     print(json.dumps({"rx": sorted(n for n in names if n.startswith("rx-")), "env": os.environ.get("ZENOH_RUNTIME")}))
     sub.undeclare(); pub.undeclare(); b.close(); a.close()
 ''')
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def probe(env_runtime: str | None) -> dict:
