@@ -7,7 +7,8 @@ the selected source, computes u = rho_d + tau_ff rho_dot_d + K_P (rho_d - rho_m)
 
 Setpoint source (``source`` key, ``{"source": "trajectory"|"external"}``):
 
-* ``trajectory`` uses the setpoint of the same tick (lockstep waits for it; realtime waits
+* ``trajectory`` uses the setpoint of the same tick, from its own message or from the ``preview`` of
+  an earlier one (lockstep waits for it; realtime waits
   ``[controller] setpoint_wait_s`` and then extrapolates the newest one, for at most ``stale_s``
   of sim time; beyond that the source is held).
 * ``external`` uses the newest ``external/setpoint`` extrapolated by its wall-clock age since
@@ -49,7 +50,8 @@ from common.control import ClarkeController
 from common.switching import SetpointLimiter
 from common.runtime.cli import load, service_parser
 
-SETPOINT_CACHE = 8
+SETPOINT_CACHE = 8 + msg.MAX_PREVIEW
+"""Trajectory setpoints kept (ticks), the newest ones: a whole preview and a few ticks before it."""
 _ZERO = (0.0, 0.0)
 
 
@@ -106,6 +108,14 @@ class ControllerCore:
 
     # ---- inputs
     def add_setpoint(self, sp: msg.Setpoint) -> None:
+        """Store a trajectory setpoint, and each tick of its preview as the setpoint of that tick."""
+        if sp.preview:
+            for tick in sp.ticks():
+                self._add(tick)
+        else:
+            self._add(sp)
+
+    def _add(self, sp: msg.Setpoint) -> None:
         self.setpoints[sp.seq] = sp
         if len(self.setpoints) > SETPOINT_CACHE:
             del self.setpoints[min(self.setpoints)]

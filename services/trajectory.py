@@ -3,9 +3,14 @@
 Collects one goal per segment (``seg/<k>/goal``, a set shares its ``seq``), plans from the
 current setpoints with ``common.trajectory.plan`` (mode ``[trajectory] mode``: the paper's
 manifold limits by default) synchronised to the longest duration, publishes the ``plan``
-(latched: late joiners get it) and, on every clock tick k, one ``setpoint`` per segment for tick
-k + 1: one tick ahead, so the controllers never wait for it (the path planner -> trajectory ->
-controller is off the chain's critical path sim -> encoder -> controller -> sim).
+(latched: late joiners get it) and the ``setpoint``s ahead of the ticks: when clock tick k arrives
+and tick k + 1 has no setpoint yet, one message per segment with the setpoints of the
+``[trajectory] preview_ticks`` ticks P from k + 1 (Setpoint ``preview``), so the controllers never
+wait for them (the path planner -> trajectory -> controller is off the chain's critical path
+sim -> encoder -> controller -> sim) and the generator sends one message per segment every P ticks.
+The rows are a commitment: a window is planned and sampled tick by tick when it is sent, so a goal
+set that is in before its window starts at its own tick, as with P = 1; one that arrives later
+starts at the first tick not yet sent (up to P - 1 ticks late).
 
 A goal set is planned at the first tick at or after its goals' ``t`` (the start time the planner
 asks for). From rest it is the paper's rest-to-rest plan. A newer goal set that arrives while a
@@ -203,27 +208,58 @@ class ResendGate:
         return True
 
 
+class SetpointWindows:
+    """Which setpoints go out on each tick, without Zenoh: windows of ``preview`` ticks.
+
+    When tick k arrives and tick k + 1 has no setpoint yet, the window of ticks k + 1 .. k + P is
+    planned and sampled tick by tick (:meth:`TrajectoryCore.maybe_plan` at each tick's time, as
+    with P = 1), from tick k itself at the start, after a restart or after a gap. Sim time of
+    tick j is ``j dt`` (as the sim computes it), the arriving tick's own ``t`` for tick k.
+    """
+
+    def __init__(self, core: TrajectoryCore, preview: int) -> None:
+        self.core, self.preview = core, preview
+        self.served = -1     # newest tick seen
+        self.committed = -1  # newest tick whose setpoints are out
+
+    def advance(self, seq: int, t: float, dt: float) -> list[tuple[list[msg.Plan], list[msg.Setpoint]]]:
+        """Tick ``seq`` (newer than :attr:`served`) arrived: the windows to send, each as the plans
+        made in it and one Setpoint per segment (its first tick, the rest in ``preview``)."""
+        self.served = seq
+        out = []
+        while self.committed < seq + 1:
+            first = max(self.committed + 1, seq)
+            own = first == seq and t < (seq + 1) * dt  # a sim whose t runs ahead: k dt (rows must increase)
+            out.append(self._window(first, t if own else first * dt, dt))
+            self.committed = first + self.preview - 1
+        return out
+
+    def _window(self, first: int, t_first: float, dt: float) -> tuple[list[msg.Plan], list[msg.Setpoint]]:
+        plans, rows = [], []
+        for j in range(first, first + self.preview):
+            t = t_first if j == first else j * dt
+            new_plan = self.core.maybe_plan(t)
+            if new_plan is not None:
+                plans.append(new_plan)
+            rows.append((t, self.core.setpoints_at(t)))
+        stamp = msg.now_ns()
+        t0, first_row = rows[0]
+        setpoints = [msg.Setpoint(seq=first, t=t0, stamp_ns=stamp, rho=pos, rho_dot=vel, rho_ddot=acc,
+                                  preview=tuple((t, *sps[k][0], *sps[k][1], *sps[k][2]) for t, sps in rows[1:]))
+                     for k, (pos, vel, acc) in enumerate(first_row)]
+        return plans, setpoints
+
+
 def run(node: Node, config: Config) -> None:
-    """Plans from the goals and, when tick k arrives, publishes the setpoints of tick k + 1 (and of
-    tick k itself for the first tick it sees): a controller finds its setpoint already there."""
+    """Plans from the goals and publishes the setpoints ahead of the ticks (:class:`SetpointWindows`):
+    a controller finds its setpoint already there."""
     keys = node.keys
     core = TrajectoryCore(config)
+    windows = SetpointWindows(core, config.trajectory.preview_ticks)
     plan_pub = node.publisher(keys.plan, msg.Plan, realtime=False, latched=True)
     setpoint_pubs = [node.publisher(keys.setpoint(k), msg.Setpoint) for k in range(core.K)]
-    sent: dict[int, list[bytes]] = {}  # tick -> setpoint payloads published for it (the newest two)
+    sent: list[tuple[int, int, list[bytes]]] = []  # first and last tick, payloads: the newest two windows
     resends = ResendGate(config.sim.resend_s / 2)
-
-    def publish_setpoints(seq: int, t: float) -> None:
-        new_plan = core.maybe_plan(t)
-        if new_plan is not None:
-            plan_pub.put(new_plan)
-            node.log(f"plan {new_plan.seq}: goal set {new_plan.goal_seq}, T = {new_plan.T:.3f} s "
-                     f"from t = {new_plan.t0:.2f} s")
-        stamp = msg.now_ns()
-        sent[seq] = [pub.put(msg.Setpoint(seq=seq, t=t, stamp_ns=stamp, rho=pos, rho_dot=vel, rho_ddot=acc))
-                     for pub, (pos, vel, acc) in zip(setpoint_pubs, core.setpoints_at(t))]
-        for old in [s for s in sent if s < seq - 1]:
-            del sent[old]
 
     def on_plan(p: msg.Plan, key: str) -> None:
         if sent:  # serving ticks: this generator plans itself (its own plans come back here too)
@@ -242,19 +278,22 @@ def run(node: Node, config: Config) -> None:
             node.reject(key, why, g.seq)
 
     def on_tick(tick: msg.Tick, key: str) -> None:
-        newest = max(sent, default=-1)
-        if tick.seq < newest - 1:
+        if tick.seq < windows.served:
             return  # older than what we serve
-        if tick.seq + 1 <= newest:  # the sim re-sent the tick: the same setpoints again (once per copy in time)
-            if not resends.allow(tick.seq, time.monotonic()):
-                return
-            for seq in (tick.seq, tick.seq + 1):
-                for pub, payload in zip(setpoint_pubs, sent.get(seq, ())):
-                    pub.put_raw(payload)
+        if tick.seq == windows.served:  # the sim re-sent the tick: the same setpoints again (once per copy in time)
+            if resends.allow(tick.seq, time.monotonic()):
+                for first, last, payloads in sent:
+                    if first <= tick.seq + 1 and tick.seq <= last:  # the windows of ticks k and k + 1
+                        for pub, payload in zip(setpoint_pubs, payloads):
+                            pub.put_raw(payload)
             return
-        if tick.seq not in sent:  # the first tick seen (start, restart, or after a gap)
-            publish_setpoints(tick.seq, tick.t)
-        publish_setpoints(tick.seq + 1, (tick.seq + 1) * tick.dt)  # k dt, as the sim computes t
+        for plans, setpoints in windows.advance(tick.seq, tick.t, tick.dt):
+            for p in plans:
+                plan_pub.put(p)
+                node.log(f"plan {p.seq}: goal set {p.goal_seq}, T = {p.T:.3f} s from t = {p.t0:.2f} s")
+            first = setpoints[0].seq
+            sent.append((first, first + windows.preview - 1, [pub.put(sp) for pub, sp in zip(setpoint_pubs, setpoints)]))
+            del sent[:-2]
         node.sim_time = tick.t
         node.rate.mark()
         node.clock_mode(tick.lockstep)

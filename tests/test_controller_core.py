@@ -265,3 +265,27 @@ def test_an_external_source_selected_before_the_first_tick_is_still_rate_limited
         run.core.add_external(ext_setpoint(k, (0.006, 0.0)), now=k * DT)
         _, _, d = run.tick(np.zeros(2))
     assert run.within_limits() and not run.core.limiter.locked and d.rho[0] < 0.006
+
+
+def test_a_preview_gives_every_tick_the_setpoint_of_its_own_message():
+    """Setpoints that arrive five ticks at a time (one message and its ``preview``) give the same
+    commands, to the bit, as one message per tick; the cache keeps whole previews."""
+    traj = PointToPoint(np.zeros(2), np.array([0.004, -0.002]), 2.0)
+    one, five = Run(), Run()
+    rng = np.random.default_rng(7)
+    for k in range(250):
+        one.core.add_setpoint(traj_setpoint(k, traj))
+        if k % 5 == 0:
+            rows = [traj_setpoint(j, traj) for j in range(k, k + 5)]
+            preview = tuple((s.t, *s.rho, *s.rho_dot, *s.rho_ddot) for s in rows[1:])
+            five.core.add_setpoint(msg.Setpoint(seq=k, t=rows[0].t, rho=rows[0].rho, rho_dot=rows[0].rho_dot,
+                                                rho_ddot=rows[0].rho_ddot, preview=preview))
+            assert five.core.ready(k + 4) and not five.core.ready(k + 5)
+        rho_m = np.asarray(one.core.last.rho) + rng.uniform(-1e-4, 1e-4, 2)
+        assert one.tick(rho_m)[:2] == five.tick(rho_m)[:2]
+    assert five.core.newest.seq == 249
+    big = ControllerCore(CONFIG, 0)
+    rows = tuple((j * DT, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0) for j in range(1, msg.MAX_PREVIEW + 1))
+    big.add_setpoint(msg.Setpoint(seq=0, t=0.0, preview=rows))
+    big.add_setpoint(msg.Setpoint(seq=msg.MAX_PREVIEW + 1, t=(msg.MAX_PREVIEW + 1) * DT, preview=rows[:0]))
+    assert all(big.ready(j) for j in range(msg.MAX_PREVIEW + 2))

@@ -158,6 +158,47 @@ def rows_of(cols):
     return ticks, times, values
 
 
+def previewed(run, preview=5):
+    """The same run with each segment's setpoints sent ``preview`` ticks per message (Setpoint
+    ``preview``), the message at the first tick of its window."""
+    out, window = [], {}
+    for key, m in run:
+        if not isinstance(m, msg.Setpoint):
+            out.append((key, m))
+            continue
+        rows = window.setdefault(key, [])
+        rows.append(m)
+        if len(rows) == 1:
+            out.append((key, None))  # its place in the stream, filled when the window is complete
+            window[key + "/at"] = len(out) - 1
+        if len(rows) == preview or m.seq == max(x.seq for k, x in run if k == key):
+            first = rows[0]
+            out[window.pop(key + "/at")] = (key, msg.Setpoint(
+                seq=first.seq, t=first.t, stamp_ns=first.stamp_ns, rho=first.rho, rho_dot=first.rho_dot,
+                rho_ddot=first.rho_ddot, preview=tuple((r.t, *r.rho, *r.rho_dot, *r.rho_ddot) for r in rows[1:])))
+            del window[key]
+    return out
+
+
+def test_setpoints_with_a_preview_become_the_same_columns():
+    run = synthetic_run(CONFIG)
+    five = previewed(run)
+    assert sum(isinstance(m, msg.Setpoint) for _, m in five) == CONFIG.K * 12
+    cols = []
+    for stream in (run, five):
+        model = LogModel(CONFIG, derived_every=1)
+        for key, m in stream:
+            model.add(key, m)
+        cols.append(collect(model))
+    assert cols[0].keys() == cols[1].keys()
+    for entity in cols[0]:
+        for a, b in zip(rows_of(cols[0][entity]), rows_of(cols[1][entity])):
+            if isinstance(a, list):
+                assert a == b, entity
+            else:
+                np.testing.assert_array_equal(a, b, err_msg=str(entity))  # NaN equals NaN here
+
+
 def test_messages_become_columns_on_message_timelines():
     run = synthetic_run(CONFIG)
     model = LogModel(CONFIG, derived_every=1)

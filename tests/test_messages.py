@@ -38,6 +38,11 @@ EXAMPLES = {
                        input_seq=7),
 }
 
+#: A Setpoint with the setpoints of the two ticks after it (rows [t, rho, rho_dot, rho_ddot]).
+PREVIEWED = msg.Setpoint(seq=4, t=0.04, stamp_ns=6, rho=(1e-3, 2e-3), rho_dot=(3e-4, -4e-4), rho_ddot=(-5e-5, 6e-5),
+                         preview=((0.05, 1.1e-3, 2.1e-3, 3.1e-4, -4.1e-4, -5.1e-5, 6.1e-5),
+                                  (0.06, 1.2e-3, 2.2e-3, 3.2e-4, -4.2e-4, -5.2e-5, 6.2e-5)))
+
 #: The vector fields of each type, with their fixed length (None: any length >= 3).
 VECTORS = {"Clarke": {"rho": 2}, "Setpoint": {"rho": 2, "rho_dot": 2, "rho_ddot": 2}, "Joints": {"q": None}}
 
@@ -310,7 +315,10 @@ _FIELDS = {"v": st.one_of(st.just(1), _VALUE), "seq": st.one_of(st.integers(-3, 
            "t": st.one_of(st.floats(-2e10, 2e10), _VALUE), "stamp_ns": st.one_of(st.integers(0, 2**63), _VALUE),
            "dt": st.one_of(st.floats(-1.0, 2e6), _VALUE), "lockstep": st.one_of(st.booleans(), _VALUE),
            "rho": _VEC, "rho_dot": _VEC, "rho_ddot": _VEC, "q": _VEC, "q_dot": _VEC, "stop": _VALUE,
-           "source": st.one_of(st.sampled_from(["trajectory", "external"]), _VALUE)}
+           "source": st.one_of(st.sampled_from(["trajectory", "external"]), _VALUE),
+           "preview": st.one_of(st.lists(st.lists(st.floats(0.0, 2e6), min_size=6, max_size=8), max_size=3),
+                                st.lists(st.just([0.05, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0]), max_size=2),
+                                st.lists(_VEC, max_size=2), _VALUE)}
 
 
 @PROPERTY
@@ -352,11 +360,54 @@ def test_fast_path_takes_the_messages_services_send(name):
 
 def test_spelt_out_wire_maps_are_the_generic_one():
     """Setpoint (four per tick) and Tick spell their maps out; they are Message.to_wire's, in the
-    same order, also for numpy floats."""
+    same order, also for numpy floats (an empty preview left off)."""
     for name in ("Setpoint", "Tick"):
         m = EXAMPLES[name]
-        assert list(m.to_wire().items()) == list(msg.Message.to_wire(m).items())
+        generic = msg.Message.to_wire(m)
+        if name == "Setpoint":
+            assert generic.pop("preview") == []  # an empty preview is left off the wire
+        assert list(m.to_wire().items()) == list(generic.items())
+    assert list(PREVIEWED.to_wire().items()) == list(msg.Message.to_wire(PREVIEWED).items())
     np_sp = msg.Setpoint(seq=1, t=0.01, rho=tuple(np.array([1e-3, 2e-3])))
     np_tick = msg.Tick(seq=1, t=np.float64(0.01), dt=np.float64(0.01), lockstep=True)
     for m in (np_sp, np_tick):
-        assert encode(m) == msgpack.packb(msg.Message.to_wire(m), use_bin_type=True)
+        generic = msg.Message.to_wire(m)
+        generic.pop("preview", None)
+        assert encode(m) == msgpack.packb(generic, use_bin_type=True)
+
+
+# ---------------------------------------------------------------- a Setpoint's preview
+def test_preview_round_trips_and_expands_to_one_setpoint_per_tick():
+    m = decode(msg.Setpoint, encode(PREVIEWED))
+    assert m == PREVIEWED
+    assert msg.Setpoint._fast(msgpack.unpackb(encode(PREVIEWED))) == PREVIEWED
+    ticks = m.ticks()
+    assert [s.seq for s in ticks] == [4, 5, 6] and [s.t for s in ticks] == [0.04, 0.05, 0.06]
+    assert ticks[0] == dataclasses.replace(PREVIEWED, preview=())
+    assert ticks[2].rho == (1.2e-3, 2.2e-3) and ticks[2].rho_dot == (3.2e-4, -4.2e-4)
+    assert ticks[2].rho_ddot == (-5.2e-5, 6.2e-5) and ticks[2].source is PREVIEWED.source
+    assert "preview" not in EXAMPLES["Setpoint"].to_wire()  # a message without one is as before
+
+
+_ROW = [0.05, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0]
+
+
+@pytest.mark.parametrize("preview,reason", [
+    ({"0": _ROW}, "preview: expected a list of rows"),
+    ([_ROW[:6]], r"preview\[0\]: expected a row of 7 numbers"),
+    ([[0.05, 0.0, math.nan, 0.0, 0.0, 0.0, 0.0]], r"preview\[0\]\[1:\]\[1\]: must be finite"),
+    ([[0.04] + _ROW[1:]], r"preview\[0\]\[0\]: t = 0.04 must be after the previous time 0.04"),
+    ([_ROW, _ROW], r"preview\[1\]\[0\]: t = 0.05 must be after the previous time 0.05"),
+    ([["0.05"] + _ROW[1:]], r"preview\[0\]\[0\]: expected a number"),
+    ([[0.04 + 0.01 * i] + _ROW[1:] for i in range(1, msg.MAX_PREVIEW + 2)], "rows exceed the bound 100"),
+])
+def test_bad_previews_are_rejected_with_the_row(preview, reason):
+    payload = pack({**wire("Setpoint"), "preview": preview})
+    assert msg.Setpoint._fast(msgpack.unpackb(payload)) is None
+    with pytest.raises(MessageError, match=reason):
+        decode(msg.Setpoint, payload)
+
+
+def test_a_preview_past_the_largest_seq_is_rejected():
+    with pytest.raises(MessageError, match="rows after seq"):
+        decode(msg.Setpoint, pack({**wire("Setpoint"), "seq": msg.MAX_SEQ, "preview": [_ROW]}))

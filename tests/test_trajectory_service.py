@@ -362,3 +362,84 @@ def test_a_backlog_of_one_re_sent_tick_is_answered_once_per_gap():
     assert not gate.allow(184, 10.0) and not gate.allow(184, 10.1)  # queued copies drained at once
     assert gate.allow(184, 10.2)  # the sim's next re-send, a resend period later
     assert gate.allow(185, 10.21) and gate.allow(184, 10.22)  # another tick is never held back
+
+
+# ---------------------------------------------------------------- setpoint windows (preview)
+from services.trajectory import SetpointWindows  # noqa: E402
+
+DT = CONFIG.sim.dt
+
+
+def run_windows(preview, ticks, goals_at, start_at=0):
+    """Tick ``start_at`` .. ticks - 1 through SetpointWindows; ``goals_at[tick]`` = (seq, start t, rhos, stop)
+    added when that tick arrives, before it is served. Returns the setpoints per tick and segment
+    (expanded), the plans, and the number of Setpoint messages per segment."""
+    core = TrajectoryCore(CONFIG)
+    windows = SetpointWindows(core, preview)
+    per_tick, plans, messages = {}, [], 0
+    for tick in range(start_at, ticks):
+        if tick in goals_at:
+            seq, t0, rhos, stop = goals_at[tick]
+            for k, rho in enumerate(rhos):
+                assert core.add_goal(k, msg.Clarke(seq=seq, t=t0, rho=tuple(map(float, rho)), stop=stop)) is None
+        for new_plans, setpoints in windows.advance(tick, tick * DT, DT):
+            plans += new_plans
+            messages += 1
+            assert [sp.seq for sp in setpoints] == [setpoints[0].seq] * CONFIG.K
+            assert len(setpoints[0].preview) == preview - 1
+            for k, sp in enumerate(setpoints):
+                decoded = msg.decode(msg.Setpoint, msg.encode(sp))  # what goes on the wire is valid
+                for one in decoded.ticks():
+                    per_tick[(one.seq, k)] = (one.t, one.rho, one.rho_dot, one.rho_ddot)
+    return per_tick, [(p.seq, p.goal_seq, p.t0, p.T, p.replaces) for p in plans], messages
+
+
+MOVES = {0: (1, 0.0, GOALS, False), 40: (2, 0.75, -GOALS / 2, False), 120: (3, 2.0, GOALS / 3, False)}
+
+
+@pytest.mark.parametrize("preview", [2, 5, 7, 20])
+def test_a_preview_sends_the_setpoints_and_plans_of_one_message_per_tick(preview):
+    """With goal sets that are in before their windows, every tick's setpoint and every plan (its
+    start tick included, mid-move replans too) equal those of one message per tick, to the bit;
+    the generator sends one message per segment every ``preview`` ticks."""
+    ticks = 300
+    base, base_plans, base_messages = run_windows(1, ticks, MOVES)
+    mine, plans, messages = run_windows(preview, ticks, MOVES)
+    assert base_messages == ticks + 1  # tick 0 and 1 at the first tick, then one per tick
+    assert len(base_plans) == 3 and base_plans[1][4] == 1  # the second replaces the first mid-move
+    assert plans == base_plans
+    assert {key: mine[key] for key in base} == base
+    assert messages == -(-(ticks + 1) // preview)  # windows from tick 0: ceil((ticks + 1) / P)
+
+
+def test_a_goal_set_later_than_its_window_starts_at_the_first_tick_not_sent():
+    """A stop due at once (t = 0): with P = 1 it starts at the tick after it arrived. With P = 5 the
+    windows are ticks 0-4, 5-9, ..., 55-59 (sent at tick 54), 60-64 (sent at tick 59): arriving at
+    tick 59 it starts at tick 60 as well, arriving at tick 55 at tick 60 too (4 = P - 1 ticks late,
+    the most), and the ticks in between keep the setpoints sent."""
+    on_time = {0: MOVES[0], 59: (2, 0.0, GOALS, True)}
+    assert run_windows(1, 200, on_time)[1][1][2] == pytest.approx(60 * DT)
+    assert run_windows(5, 200, on_time)[1][1][2] == pytest.approx(60 * DT)
+    late = {0: MOVES[0], 55: (2, 0.0, GOALS, True)}
+    base, base_plans, _ = run_windows(1, 200, late)
+    mine, plans, _ = run_windows(5, 200, late)
+    assert base_plans[1][2] == pytest.approx(56 * DT)
+    assert plans[1][2] == pytest.approx(60 * DT)
+    assert all(mine[(tick, k)] == base[(tick, k)] for tick in range(56) for k in range(CONFIG.K))
+    assert mine[(59, 0)] != base[(59, 0)]  # base brakes from 56; the window of 55-59 holds the move
+    moving = run_windows(1, 200, {0: MOVES[0]})[0]
+    assert all(mine[(tick, k)] == moving[(tick, k)] for tick in range(60) for k in range(CONFIG.K))
+
+
+def test_windows_start_at_the_first_tick_seen_and_after_a_gap():
+    core = TrajectoryCore(CONFIG)
+    windows = SetpointWindows(core, 5)
+    first = windows.advance(30, 30 * DT, DT)  # a restart: the current tick too
+    assert [(sp[0].seq, len(sp[0].preview)) for _, sp in first] == [(30, 4)]
+    assert windows.advance(31, 31 * DT, DT) == []  # inside the window: nothing to send
+    assert [sp[0].seq for _, sp in windows.advance(34, 34 * DT, DT)] == [35]
+    assert [sp[0].seq for _, sp in windows.advance(50, 50 * DT, DT)] == [50]  # a gap: from the tick itself
+    assert windows.served == 50 and windows.committed == 54
+    ahead = SetpointWindows(TrajectoryCore(CONFIG), 3).advance(7, 8.5 * DT, DT)  # a sim whose t runs ahead
+    rows = ahead[0][1][0]
+    assert rows.t == 7 * DT and [r[0] for r in rows.preview] == [8 * DT, 9 * DT]

@@ -165,13 +165,17 @@ class ControllerConfig:
 
 @dataclass(frozen=True)
 class TrajectoryConfig:
-    """``[trajectory]``: the trajectory generator's duration rule."""
+    """``[trajectory]``: the trajectory generator's duration rule, replanning and setpoint preview."""
 
     mode: PlanMode = key(PlanMode.PAPER, "manifold limits: paper or exact")
     t_user: float = key(0.0, "minimum duration of a move, s", NON_NEGATIVE)
     on_new_goal: str = key("replan", "a newer goal set mid-move: replan from the moving state at once, or queue it "
                                      "until the move ends", Bound(lambda m: m in ("replan", "queue"),
                                                                    "one of ['replan', 'queue']"))
+    preview_ticks: int = key(5, "ticks of setpoints per message (1 = one message per tick): the generator "
+                                "commits to them, so a goal set that arrives after its start tick was "
+                                "committed starts up to preview_ticks - 1 ticks late",
+                             Bound(lambda p: 1 <= p <= 101, "1-101"))
 
 
 @dataclass(frozen=True)

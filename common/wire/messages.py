@@ -46,6 +46,8 @@ rate or duration of a continuum robot comes near it); checked before any arithme
 inputs are one Error each and never an overflow."""
 MAX_TIME_S = 1e10
 """Largest sim time ``t`` (s), about 300 years."""
+MAX_PREVIEW = 100
+"""Most rows of a Setpoint's ``preview`` (ticks ahead in one message)."""
 
 T = TypeVar("T", bound="Message")
 
@@ -344,18 +346,35 @@ class Clarke(Message):
 
 @dataclass(slots=True)
 class Setpoint(Message):
-    """Desired Clarke position (m), velocity (m/s), acceleration (m/s^2), and where it comes from."""
+    """Desired Clarke position (m), velocity (m/s), acceleration (m/s^2), and where it comes from.
+
+    Optional ``preview``: the setpoints of the ticks that follow, ``seq + 1``, ``seq + 2``, ...,
+    one row ``[t, rho_re, rho_im, rho_dot_re, rho_dot_im, rho_ddot_re, rho_ddot_im]`` each (sim
+    time in s, increasing), at most :data:`MAX_PREVIEW` rows; left off the wire when empty. A
+    trajectory generator with ``[trajectory] preview_ticks = P > 1`` sends one message every P
+    ticks and commits to its rows; :meth:`ticks` expands it to one Setpoint per tick.
+    """
 
     rho: tuple[float, float] = (0.0, 0.0)
     rho_dot: tuple[float, float] = (0.0, 0.0)
     rho_ddot: tuple[float, float] = (0.0, 0.0)
     source: SetpointSource = SetpointSource.TRAJECTORY
+    preview: tuple[tuple[float, ...], ...] = _opt(())
     TYPE: ClassVar[str] = "Setpoint"
 
-    def to_wire(self) -> dict[str, Any]:  # Message.to_wire's map, spelt out (four per tick)
-        return {"v": SCHEMA_VERSION, "seq": self.seq, "t": self.t, "stamp_ns": self.stamp_ns,
+    def to_wire(self) -> dict[str, Any]:  # Message.to_wire's map, spelt out (the chain's per-tick type)
+        wire = {"v": SCHEMA_VERSION, "seq": self.seq, "t": self.t, "stamp_ns": self.stamp_ns,
                 "rho": _plain(self.rho), "rho_dot": _plain(self.rho_dot), "rho_ddot": _plain(self.rho_ddot),
                 "source": _plain(self.source)}
+        if self.preview:
+            wire["preview"] = [_plain(row) for row in self.preview]
+        return wire
+
+    def ticks(self) -> list[Setpoint]:
+        """This setpoint (without its preview) and one Setpoint per preview row, for ticks seq, seq + 1, ..."""
+        first = Setpoint(self.seq, self.t, self.stamp_ns, self.rho, self.rho_dot, self.rho_ddot, self.source)
+        return [first] + [Setpoint(self.seq + i, row[0], self.stamp_ns, row[1:3], row[3:5], row[5:7], self.source)
+                          for i, row in enumerate(self.preview, 1)]
 
     @classmethod
     def _body(cls, m):
@@ -364,6 +383,7 @@ class Setpoint(Message):
             "rho_dot": _vector("rho_dot", m["rho_dot"], 2),
             "rho_ddot": _vector("rho_ddot", m["rho_ddot"], 2),
             "source": _choice("source", m["source"], SetpointSource),
+            "preview": _preview(m.get("preview", []), _finite("t", m["t"], MAX_TIME_S), _int("seq", m["seq"], 0, MAX_SEQ)),
         }
 
     @classmethod
@@ -375,7 +395,50 @@ class Setpoint(Message):
         member = SetpointSource._value2member_map_.get(source) if type(source) is str else None
         if member is None or not (_pair(rho) and _pair(rho_dot) and _pair(rho_ddot)):
             return None
-        return cls(m["seq"], m["t"], m.get("stamp_ns", 0), tuple(rho), tuple(rho_dot), tuple(rho_ddot), member)
+        rows = m.get("preview")
+        if rows is None:
+            preview = ()
+        elif _preview_ok(rows, m["t"]) and m["seq"] + len(rows) <= MAX_SEQ:
+            preview = tuple(map(tuple, rows))
+        else:
+            return None
+        return cls(m["seq"], m["t"], m.get("stamp_ns", 0), tuple(rho), tuple(rho_dot), tuple(rho_ddot), member,
+                   preview)
+
+
+def _preview_ok(rows: Any, t: float) -> bool:
+    """True if ``rows`` is a well-formed preview after sim time ``t`` (the fast path)."""
+    if type(rows) is not list or len(rows) > MAX_PREVIEW:
+        return False
+    for row in rows:
+        if type(row) is not list or len(row) != 7:
+            return False
+        t_row = row[0]
+        if type(t_row) is not float or not t < t_row <= MAX_TIME_S or not _plain_floats(row[1:]):
+            return False
+        t = t_row
+    return True
+
+
+def _preview(rows: Any, t: float, seq: int) -> tuple[tuple[float, ...], ...]:
+    """A Setpoint's ``preview`` checked row by row: a time (s, increasing after ``t``) and six
+    finite floats each; the rows' ticks (after ``seq``) stay within MAX_SEQ."""
+    if not isinstance(rows, list):
+        raise MessageError(f"preview: expected a list of rows, got {type(rows).__name__}")
+    if len(rows) > MAX_PREVIEW:
+        raise MessageError(f"preview: {len(rows)} rows exceed the bound {MAX_PREVIEW}")
+    if seq + len(rows) > MAX_SEQ:
+        raise MessageError(f"preview: {len(rows)} rows after seq {seq} exceed the bound {MAX_SEQ}")
+    out = []
+    for i, row in enumerate(rows):
+        if not isinstance(row, (list, tuple)) or len(row) != 7:
+            raise MessageError(f"preview[{i}]: expected a row of 7 numbers [t, rho, rho_dot, rho_ddot]")
+        t_row = _finite(f"preview[{i}][0]", row[0], MAX_TIME_S)
+        if not t < t_row:
+            raise MessageError(f"preview[{i}][0]: t = {t_row!r} must be after the previous time {t!r}")
+        out.append((t_row, *_vector(f"preview[{i}][1:]", row[1:], 6)))
+        t = t_row
+    return tuple(out)
 
 
 @dataclass(slots=True)

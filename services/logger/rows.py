@@ -238,9 +238,10 @@ class LogModel:
         if kind == "clock":
             self._clock(m, tick)
         elif kind == "setpoint":
-            self._sp[k].append((tick, t, m.rho, m.rho_dot, m.rho_ddot))
-            self._pair(k, tick, t, sp=m.rho)
-            self.desired.add(k, tick, t, m.rho)
+            for sp in m.ticks() if m.preview else (m,):  # a preview: the setpoints of the next ticks
+                self._sp[k].append((sp.seq, sp.t, sp.rho, sp.rho_dot, sp.rho_ddot))
+                self._pair(k, sp.seq, sp.t, sp=sp.rho)
+                self.desired.add(k, sp.seq, sp.t, sp.rho)
         elif kind == "measured":
             self._me[k].append((tick, t, m.rho))
             self._pair(k, tick, t, me=m.rho)

@@ -48,11 +48,17 @@ DRAINER_NICE = 10
 """The drainer thread's nice value: the recorder watches the chain, it must not compete with it."""
 
 
+def _per_tick(m: msg.Message) -> list[msg.Message]:
+    """A message as the store files it: a Setpoint with a preview as one Setpoint per tick."""
+    return m.ticks() if isinstance(m, msg.Setpoint) and m.preview else [m]
+
+
 class MessageStore:
     """Messages per (kind, segment), filed by :meth:`add` and decoded on first access.
 
     Only the raw payload is stored at :meth:`add` (Status is decoded at once, for
-    :meth:`latest_status`); everything else is classified and decoded when it is read.
+    :meth:`latest_status`); everything else is classified and decoded when it is read. A Setpoint
+    with a ``preview`` is read as one Setpoint per tick (:meth:`common.wire.messages.Setpoint.ticks`).
     """
 
     def __init__(self) -> None:
@@ -118,10 +124,10 @@ class MessageStore:
         out, services = self._decoded[where], self._decoded_services[where]
         for key, payload, anonymous in raw[start:]:
             try:
-                m = msg.decode(typ, payload)
-                out.append(m)
+                ms = _per_tick(msg.decode(typ, payload))
+                out.extend(ms)
                 if not anonymous:
-                    services.append(m)
+                    services.extend(ms)
             except msg.MessageError as e:
                 (self._invalid_foreign if anonymous else self._invalid).append((key, str(e)))
         self._done[where] = len(raw)
@@ -141,7 +147,7 @@ class MessageStore:
             self._sort_arrived()
             for key, payload, _ in reversed(self._raw.get((kind, segment), [])):
                 try:
-                    return msg.decode(message_type(kind), payload)
+                    return _per_tick(msg.decode(message_type(kind), payload))[-1]
                 except msg.MessageError:
                     continue
         return None

@@ -13,10 +13,13 @@ costs is the floor of the transport and of Python's hand-offs for the chain's 3 
 writes its tick rate to ``--out``; :func:`run` starts everything and returns the figures.
 
 ``--same-messages`` adds what clarkeflow's chain sends besides the 3 hops, so that the two send the
-same messages per tick (21 puts, 17 deliveries for 4 segments): the sim also publishes a ``clock``
-tick, a trajectory process answers it with one setpoint per segment (for the next tick, as
-clarkeflow's does), and each controller waits for the setpoint of its tick too and publishes a
-second, Clarke-sized message (clarkeflow's ``command``, which only observers read).
+same messages per tick: the sim also publishes a ``clock`` tick, a trajectory process answers it
+with one Setpoint-sized message per segment (for the next tick, as clarkeflow's does), and each
+controller waits for the setpoint of its tick too and publishes a second, Clarke-sized message
+(clarkeflow's ``command``, which only observers read). With ``--preview P`` (the default:
+``[trajectory] preview_ticks``, as clarkeflow's generator) the setpoints go out as clarkeflow's
+do: one message per segment every P ticks, with P - 1 rows of 7 floats for the ticks after its
+own. For 4 segments that is 21 puts and 17 deliveries per tick with P = 1, 17.8 and 13.8 with P = 5.
 
 ``--rate HZ`` (the ``realtime`` section's baseline): the sim publishes tick k at ``start + k / HZ``
 on wall time instead of when tick k - 1 is complete, and every process runs ``SCHED_FIFO`` at the
@@ -41,12 +44,14 @@ import msgpack
 import zenoh
 
 from common.runtime.scheduling import Scheduling, apply_scheduling
-from common.wire.config import RealtimeConfig
+from common.wire.config import RealtimeConfig, TrajectoryConfig
 from services.tools.bench.instructions import InstructionCounter, per_tick_by_role
 from services.tools.bench.system import System, by_group_ms_per_tick, by_role_ms_per_tick, summary, wait_file
 from services.tools.process_cpu import CpuMeter
 
 ROOT_KEY = "bench/minimal"
+PREVIEW = TrajectoryConfig().preview_ticks
+"""Setpoint ticks per message of the same-message chain: clarkeflow's default."""
 N_JOINTS = 5
 WARMUP_TICKS = 50
 
@@ -77,7 +82,8 @@ def _forward(session: zenoh.Session, k: int, inp: str, out: str, n: int) -> None
 
 
 def _controller(session: zenoh.Session, k: int) -> None:
-    """``--same-messages``: wait for the measurement and the setpoint of a tick, publish two messages."""
+    """``--same-messages``: wait for the measurement and the setpoint of a tick (its own message or a
+    preview row), publish two messages."""
     measured = session.declare_subscriber(f"{ROOT_KEY}/{k}/measured", zenoh.handlers.FifoChannel(64))
     setpoints = session.declare_subscriber(f"{ROOT_KEY}/{k}/setpoint", zenoh.handlers.FifoChannel(64))
     joints, clarke = (_publisher(session, f"{ROOT_KEY}/{k}/{out}") for out in ("command", "clarke_command"))
@@ -86,22 +92,37 @@ def _controller(session: zenoh.Session, k: int) -> None:
     while True:
         m = msgpack.unpackb(measured.recv().payload.to_bytes())
         while m["seq"] not in ready:
-            ready.add(msgpack.unpackb(setpoints.recv().payload.to_bytes())["seq"])
+            sp = msgpack.unpackb(setpoints.recv().payload.to_bytes())
+            ready.update(range(sp["seq"], sp["seq"] + 1 + len(sp.get("preview", ()))))
         ready = {s for s in ready if s > m["seq"]}
         joints.put(_message(m["seq"], m["t"], N_JOINTS))
         clarke.put(_message(m["seq"], m["t"], 2))
 
 
-def _trajectory(session: zenoh.Session, segments: int) -> None:
-    """``--same-messages``: on tick k, one setpoint per segment for tick k + 1 (tick 0: for 0 as well)."""
+def _trajectory(session: zenoh.Session, segments: int, preview: int) -> None:
+    """``--same-messages``: on tick k, when tick k + 1 has no setpoint yet, one setpoint per segment
+    for the ``preview`` ticks from k + 1 (tick 0: from 0)."""
     clock = session.declare_subscriber(f"{ROOT_KEY}/clock", zenoh.handlers.FifoChannel(64))
     pubs = [_publisher(session, f"{ROOT_KEY}/{k}/setpoint") for k in range(segments)]
     token = session.liveliness().declare_token(f"{ROOT_KEY}/@alive/clock-setpoint/0")  # noqa: F841
+    committed = -1
     while True:
         m = msgpack.unpackb(clock.recv().payload.to_bytes())
-        for seq in ((0, 1) if m["seq"] == 0 else (m["seq"] + 1,)):
+        while committed < m["seq"] + 1:
+            first = max(committed + 1, m["seq"])
+            rows = [[j * 0.01] + [0.001] * 6 for j in range(first + 1, first + preview)]
             for pub in pubs:
-                pub.put(_message(seq, seq * 0.01, 2))
+                pub.put(_setpoint(first, rows))
+            committed = first + preview - 1
+
+
+def _setpoint(seq: int, rows: list[list[float]]) -> bytes:
+    """A Setpoint-sized map: three Clarke vectors, a source, and the preview rows (if any)."""
+    m = {"v": 1, "seq": seq, "t": seq * 0.01, "stamp_ns": time.time_ns(), "rho": [0.001, 0.002],
+         "rho_dot": [0.0, 0.0], "rho_ddot": [0.0, 0.0], "source": "trajectory"}
+    if rows:
+        m["preview"] = rows
+    return msgpack.packb(m)
 
 
 def _sim(session: zenoh.Session, segments: int, ticks: int, out: Path, same_messages: bool = False,
@@ -145,14 +166,15 @@ def _sim(session: zenoh.Session, segments: int, ticks: int, out: Path, same_mess
 
 
 def run(segments: int = 4, ticks: int = 3000, log_dir: Path | None = None, same_messages: bool = False,
-        instructions: bool = False, rate_hz: float | None = None) -> dict:
+        instructions: bool = False, rate_hz: float | None = None, preview: int = PREVIEW) -> dict:
     """Start the minimal chain (own router), run ``ticks`` lockstep ticks; ticks/s and CPU ms per tick,
     also per role and thread group as the chain's (``same_messages``: the variant with clarkeflow's
     messages per tick, see the module docstring). ``instructions``: also count each process's
     user-space instructions (:mod:`services.tools.bench.instructions`; slows the run). ``rate_hz``:
     realtime at that rate under ``SCHED_FIFO`` instead (module docstring); then also ``missed``
     (commands after their tick's deadline), ``latency_us`` (its summary) and ``cpu_percent`` (all processes but
-    the router, 100 = one core), each over the ticks after the first :data:`WARMUP_TICKS`."""
+    the router, 100 = one core), each over the ticks after the first :data:`WARMUP_TICKS`. ``preview``:
+    setpoint ticks per message (``same_messages``)."""
     with tempfile.TemporaryDirectory(prefix="bench-minimal-") as tmp:
         base = Path(log_dir) if log_dir else Path(tmp)
         out = base / "minimal.json"
@@ -169,7 +191,7 @@ def run(segments: int = 4, ticks: int = 3000, log_dir: Path | None = None, same_
                                     "--segment", str(k), *same, *rt)
             if same_messages:
                 system.start_module("trajectory", me, "trajectory", "--connect", system.endpoint,
-                                    "--segments", str(segments), *rt)
+                                    "--segments", str(segments), "--preview", str(preview), *rt)
             system.start_module("sim", me, "sim", "--connect", system.endpoint, "--segments", str(segments),
                                 "--ticks", str(ticks), "--out", str(out), *same,
                                 *(("--rate", repr(rate_hz)) if rate_hz else ()))
@@ -190,6 +212,7 @@ def run(segments: int = 4, ticks: int = 3000, log_dir: Path | None = None, same_
         total_cpu = sum(v for name, v in cpu.seconds.items() if name != "router")
         threads = {name: groups for name, groups in cpu.thread_seconds.items() if name != "router"}
         result = {"segments": segments, "ticks": ticks, "same_messages": same_messages,
+                  **({"preview": preview} if same_messages else {}),
                   "ticks_per_s": round(data["ticks_per_s"], 1), "cpu_ms_per_tick": round(1e3 * total_cpu / ticks, 3),
                   "cpu_ms_per_tick_by_role": by_role_ms_per_tick(threads, ticks),
                   "cpu_ms_per_tick_by_group": by_group_ms_per_tick(threads, ticks),
@@ -209,6 +232,7 @@ def main(argv: list[str]) -> int:
     p.add_argument("--ticks", type=int, default=3000)
     p.add_argument("--out", type=Path)
     p.add_argument("--same-messages", action="store_true", help="clarkeflow's messages per tick (module docstring)")
+    p.add_argument("--preview", type=int, default=PREVIEW, help="trajectory: setpoint ticks per message")
     p.add_argument("--rate", type=float, help="sim: tick on wall time at this rate, Hz (default: lockstep)")
     p.add_argument("--realtime", action="store_true", help="run SCHED_FIFO as the chain does in realtime runs")
     args = p.parse_args(argv)
@@ -225,7 +249,7 @@ def main(argv: list[str]) -> int:
         elif args.role == "encoder":
             _forward(session, args.segment, "joints", "measured", 2)
         elif args.role == "trajectory":
-            _trajectory(session, args.segments)
+            _trajectory(session, args.segments, args.preview)
         elif args.same_messages:
             _controller(session, args.segment)
         else:
