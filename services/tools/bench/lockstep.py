@@ -24,8 +24,8 @@ config copy (``[robot] segments``/``n``) run with ``sim --lockstep --max-ticks N
   and CPU ms per tick of :mod:`services.tools.bench.minimal_chain`, the same 3 hops with nothing
   but msgpack and Zenoh) and ``vs_minimal`` = its ticks/s / the chain's (the issue's target: <= 1.5);
   ``minimal_chain_same_messages`` / ``vs_minimal_same_messages``: the same with the chain's other
-  messages (clock, the trajectory's setpoints, the controllers' ``command``), 21 puts and 17
-  deliveries per tick like the chain's: the part of ``vs_minimal`` that is clarkeflow's code, not
+  messages (clock, the trajectory's setpoints ``preview_ticks`` ticks per message, the controllers'
+  ``command``), 17.8 puts and 13.8 deliveries per tick like the chain's with P = 5: the part of ``vs_minimal`` that is clarkeflow's code, not
   its message pattern;
 - for 4 x 5, where ``perf`` can count (:mod:`services.tools.bench.instructions`; not with
   ``--quick``): ``instructions``, millions of user-space instructions per tick per role for the

@@ -19,7 +19,7 @@ a probe in its own process (:mod:`services.tools.bench.sim_probe`). Figures per 
   (``transport``), ``latency_over_rtt_p99`` the same for p99;
 - ``minimal_chain_same_messages`` (the runs at :data:`BASELINE_RATES`): the baseline of the row, run
   right after it for as long: :mod:`services.tools.bench.minimal_chain` with clarkeflow's messages
-  per tick (21 puts, 17 deliveries for 4 segments), on wall time at the same rate and under
+  per tick (17.8 puts, 13.8 deliveries for 4 segments with ``preview_ticks`` = 5), on wall time at the same rate and under
   ``SCHED_FIFO`` like the chain, its missed commands, tick latency and CPU (all its processes, %
   of one core) measured the same way; what the transport and Python's hand-offs cost on this
   machine at that moment with no validation, control or planning. ``chain_cpu_vs_minimal``: the
