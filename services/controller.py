@@ -109,18 +109,12 @@ class ControllerCore:
     # ---- inputs
     def add_setpoint(self, sp: msg.Setpoint) -> None:
         """Store a trajectory setpoint, and each tick of its preview as the setpoint of that tick."""
-        if sp.preview:
-            for tick in sp.ticks():
-                self._add(tick)
-        else:
-            self._add(sp)
-
-    def _add(self, sp: msg.Setpoint) -> None:
-        self.setpoints[sp.seq] = sp
-        if len(self.setpoints) > SETPOINT_CACHE:
-            del self.setpoints[min(self.setpoints)]
-        if self.newest is None or sp.seq >= self.newest.seq:
-            self.newest = sp
+        for tick in sp.ticks():
+            self.setpoints[tick.seq] = tick
+            if len(self.setpoints) > SETPOINT_CACHE:
+                del self.setpoints[min(self.setpoints)]
+            if self.newest is None or tick.seq >= self.newest.seq:
+                self.newest = tick
 
     def add_external(self, sp: msg.Setpoint, now: float) -> None:
         """The newest external setpoint (arrival order: one encoder, Zenoh keeps its order)."""

@@ -387,6 +387,7 @@ def test_preview_round_trips_and_expands_to_one_setpoint_per_tick():
     assert ticks[2].rho == (1.2e-3, 2.2e-3) and ticks[2].rho_dot == (3.2e-4, -4.2e-4)
     assert ticks[2].rho_ddot == (-5.2e-5, 6.2e-5) and ticks[2].source is PREVIEWED.source
     assert "preview" not in EXAMPLES["Setpoint"].to_wire()  # a message without one is as before
+    assert EXAMPLES["Setpoint"].ticks() == [EXAMPLES["Setpoint"]]
 
 
 _ROW = [0.05, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0]

@@ -371,7 +371,10 @@ class Setpoint(Message):
         return wire
 
     def ticks(self) -> list[Setpoint]:
-        """This setpoint (without its preview) and one Setpoint per preview row, for ticks seq, seq + 1, ..."""
+        """This setpoint (without its preview) and one Setpoint per preview row, for ticks seq, seq + 1, ...
+        (just this one without a preview)."""
+        if not self.preview:
+            return [self]
         first = Setpoint(self.seq, self.t, self.stamp_ns, self.rho, self.rho_dot, self.rho_ddot, self.source)
         return [first] + [Setpoint(self.seq + i, row[0], self.stamp_ns, row[1:3], row[3:5], row[5:7], self.source)
                           for i, row in enumerate(self.preview, 1)]

@@ -238,7 +238,7 @@ class LogModel:
         if kind == "clock":
             self._clock(m, tick)
         elif kind == "setpoint":
-            for sp in m.ticks() if m.preview else (m,):  # a preview: the setpoints of the next ticks
+            for sp in m.ticks():  # with a preview, the setpoints of the ticks after it too
                 self._sp[k].append((sp.seq, sp.t, sp.rho, sp.rho_dot, sp.rho_ddot))
                 self._pair(k, sp.seq, sp.t, sp=sp.rho)
                 self.desired.add(k, sp.seq, sp.t, sp.rho)

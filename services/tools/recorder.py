@@ -50,7 +50,7 @@ DRAINER_NICE = 10
 
 def _per_tick(m: msg.Message) -> list[msg.Message]:
     """A message as the store files it: a Setpoint with a preview as one Setpoint per tick."""
-    return m.ticks() if isinstance(m, msg.Setpoint) and m.preview else [m]
+    return m.ticks() if isinstance(m, msg.Setpoint) else [m]
 
 
 class MessageStore:
