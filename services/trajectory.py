@@ -292,7 +292,8 @@ def run(node: Node, config: Config) -> None:
                 plan_pub.put(p)
                 node.log(f"plan {p.seq}: goal set {p.goal_seq}, T = {p.T:.3f} s from t = {p.t0:.2f} s")
             first = setpoints[0].seq
-            sent.append((first, first + windows.preview - 1, [pub.put(sp) for pub, sp in zip(setpoint_pubs, setpoints)]))
+            payloads = [pub.put(sp) for pub, sp in zip(setpoint_pubs, setpoints)]
+            sent.append((first, first + windows.preview - 1, payloads))
             del sent[:-2]
         node.sim_time = tick.t
         node.rate.mark()
