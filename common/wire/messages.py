@@ -381,13 +381,14 @@ class Setpoint(Message):
 
     @classmethod
     def _body(cls, m):
+        rows = m.get("preview")  # absent or nil: no preview
         return {
             "rho": _vector("rho", m["rho"], 2),
             "rho_dot": _vector("rho_dot", m["rho_dot"], 2),
             "rho_ddot": _vector("rho_ddot", m["rho_ddot"], 2),
             "source": _choice("source", m["source"], SetpointSource),
-            "preview": _preview(m.get("preview", []), _finite("t", m["t"], MAX_TIME_S),
-                                _int("seq", m["seq"], 0, MAX_SEQ)),
+            "preview": () if rows is None else _preview(rows, _finite("t", m["t"], MAX_TIME_S),
+                                                          _int("seq", m["seq"], 0, MAX_SEQ)),
         }
 
     @classmethod
