@@ -245,7 +245,7 @@ class SetpointWindows:
         stamp = msg.now_ns()
         t0, first_row = rows[0]
         setpoints = [msg.Setpoint(seq=first, t=t0, stamp_ns=stamp, rho=pos, rho_dot=vel, rho_ddot=acc,
-                                  preview=tuple((t, *sps[k][0], *sps[k][1], *sps[k][2]) for t, sps in rows[1:]))
+                                  preview=tuple(msg.preview_row(t, *sps[k]) for t, sps in rows[1:]))
                      for k, (pos, vel, acc) in enumerate(first_row)]
         return plans, setpoints
 

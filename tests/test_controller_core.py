@@ -276,10 +276,7 @@ def test_a_preview_gives_every_tick_the_setpoint_of_its_own_message():
     for k in range(250):
         one.core.add_setpoint(traj_setpoint(k, traj))
         if k % 5 == 0:
-            rows = [traj_setpoint(j, traj) for j in range(k, k + 5)]
-            preview = tuple((s.t, *s.rho, *s.rho_dot, *s.rho_ddot) for s in rows[1:])
-            five.core.add_setpoint(msg.Setpoint(seq=k, t=rows[0].t, rho=rows[0].rho, rho_dot=rows[0].rho_dot,
-                                                rho_ddot=rows[0].rho_ddot, preview=preview))
+            five.core.add_setpoint(msg.Setpoint.of_ticks([traj_setpoint(j, traj) for j in range(k, k + 5)]))
             assert five.core.ready(k + 4) and not five.core.ready(k + 5)
         rho_m = np.asarray(one.core.last.rho) + rng.uniform(-1e-4, 1e-4, 2)
         assert one.tick(rho_m)[:2] == five.tick(rho_m)[:2]

@@ -160,24 +160,15 @@ def rows_of(cols):
 
 def previewed(run, preview=5):
     """The same run with each segment's setpoints sent ``preview`` ticks per message (Setpoint
-    ``preview``), the message at the first tick of its window."""
-    out, window = [], {}
+    ``preview``), the message in the place of its first tick."""
+    series: dict[str, list] = {}
     for key, m in run:
-        if not isinstance(m, msg.Setpoint):
-            out.append((key, m))
-            continue
-        rows = window.setdefault(key, [])
-        rows.append(m)
-        if len(rows) == 1:
-            out.append((key, None))  # its place in the stream, filled when the window is complete
-            window[key + "/at"] = len(out) - 1
-        if len(rows) == preview or m.seq == max(x.seq for k, x in run if k == key):
-            first = rows[0]
-            out[window.pop(key + "/at")] = (key, msg.Setpoint(
-                seq=first.seq, t=first.t, stamp_ns=first.stamp_ns, rho=first.rho, rho_dot=first.rho_dot,
-                rho_ddot=first.rho_ddot, preview=tuple((r.t, *r.rho, *r.rho_dot, *r.rho_ddot) for r in rows[1:])))
-            del window[key]
-    return out
+        if isinstance(m, msg.Setpoint):
+            series.setdefault(key, []).append(m)
+    windows = {(key, sps[i].seq): msg.Setpoint.of_ticks(sps[i:i + preview])
+               for key, sps in series.items() for i in range(0, len(sps), preview)}
+    return [(key, windows[(key, m.seq)] if isinstance(m, msg.Setpoint) else m) for key, m in run
+            if not isinstance(m, msg.Setpoint) or (key, m.seq) in windows]
 
 
 def test_setpoints_with_a_preview_become_the_same_columns():

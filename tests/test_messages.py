@@ -388,6 +388,7 @@ def test_preview_round_trips_and_expands_to_one_setpoint_per_tick():
     assert ticks[2].rho_ddot == (-5.2e-5, 6.2e-5) and ticks[2].source is PREVIEWED.source
     assert "preview" not in EXAMPLES["Setpoint"].to_wire()  # a message without one is as before
     assert EXAMPLES["Setpoint"].ticks() == [EXAMPLES["Setpoint"]]
+    assert msg.Setpoint.of_ticks(ticks) == PREVIEWED and msg.Setpoint.of_ticks(ticks[:1]) == ticks[0]
     nil = pack({**wire("Setpoint"), "preview": None})  # nil, as an absent optional field
     assert decode(msg.Setpoint, nil) == msg.Setpoint._fast(msgpack.unpackb(nil)) == EXAMPLES["Setpoint"]
 

@@ -370,6 +370,13 @@ class Setpoint(Message):
             wire["preview"] = [_plain(row) for row in self.preview]
         return wire
 
+    @classmethod
+    def of_ticks(cls, setpoints: list[Setpoint]) -> Setpoint:
+        """The inverse of :meth:`ticks`: the first of consecutive ticks' setpoints, the rest as its preview."""
+        first = setpoints[0]
+        return cls(first.seq, first.t, first.stamp_ns, first.rho, first.rho_dot, first.rho_ddot, first.source,
+                   tuple(preview_row(s.t, s.rho, s.rho_dot, s.rho_ddot) for s in setpoints[1:]))
+
     def ticks(self) -> list[Setpoint]:
         """This setpoint (without its preview) and one Setpoint per preview row, for ticks seq, seq + 1, ...
         (just this one without a preview)."""
@@ -409,6 +416,12 @@ class Setpoint(Message):
             return None
         return cls(m["seq"], m["t"], m.get("stamp_ns", 0), tuple(rho), tuple(rho_dot), tuple(rho_ddot), member,
                    preview)
+
+
+def preview_row(t: float, rho: tuple[float, float], rho_dot: tuple[float, float],
+                rho_ddot: tuple[float, float]) -> tuple[float, ...]:
+    """One row of a Setpoint's ``preview``: ``(t, rho_re, rho_im, rho_dot_re, rho_dot_im, rho_ddot_re, rho_ddot_im)``."""
+    return (t, *rho, *rho_dot, *rho_ddot)
 
 
 def _preview_ok(rows: Any, t: float) -> bool:
