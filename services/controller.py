@@ -103,6 +103,7 @@ class ControllerCore:
         self.hold_at: tuple[float, float] | None = None
         self.holding = ""
         self.limited_ticks = 0
+        self.late_setpoint_ticks = 0  # ticks commanded from the newest setpoint, theirs not yet in
         self._first_tick = True   # the limiter starts where the robot is measured
         self._adopt = True        # the first live trajectory setpoint is taken as is (restart: no jump)
 
@@ -169,6 +170,7 @@ class ControllerCore:
             return self._hold("no setpoint yet")
         if t - self.newest.t > self.stale_s:
             return self._hold(f"setpoint stale since t = {self.newest.t:.2f} s")
+        self.late_setpoint_ticks += 1
         return self._live(extrapolate(self.newest, t))
 
     def command(self, tick: int, t: float, rho_m: tuple[float, float],
@@ -202,14 +204,17 @@ class ControllerCore:
                 "source": self.source, "locked": bool(self.limiter.locked), "held": bool(d.held)}
 
     def status_detail(self, now: float) -> dict:
-        """Status detail: source, hold reason ("" = not holding), limiter state, external age (s), and
-        the last command's tracking error |rho_d - rho_m| (m; None before the first)."""
+        """Status detail: source, hold reason ("" = not holding), limiter state, the ticks commanded
+        from the newest trajectory setpoint extrapolated because the tick's own was not in yet
+        (realtime, after ``setpoint_wait_s``), external age (s), and the last command's tracking
+        error |rho_d - rho_m| (m; None before the first)."""
         age = round(now - self.external_at, 3) if self.external is not None else None
         error = None
         if self.last_measured is not None:
             error = math.hypot(self.last.rho[0] - self.last_measured[0], self.last.rho[1] - self.last_measured[1])
         return {"source": self.source, "holding": self.holding, "locked": bool(self.limiter.locked),
-                "limited_ticks": self.limited_ticks, "external_age_s": age, "error_m": error}
+                "limited_ticks": self.limited_ticks, "late_setpoint_ticks": self.late_setpoint_ticks,
+                "external_age_s": age, "error_m": error}
 
 
 class ControllerService:

@@ -208,7 +208,8 @@ def test_command_extras_report_what_was_tracked():
     assert extras == {"desired": {"rho": (0.0, 0.0), "rho_dot": (0.0, 0.0), "rho_ddot": (0.0, 0.0)},
                       "source": msg.SetpointSource.TRAJECTORY, "locked": True, "held": False}
     detail = run.core.status_detail(now=0.0)
-    assert set(detail) == {"source", "holding", "locked", "limited_ticks", "external_age_s", "error_m"}
+    assert set(detail) == {"source", "holding", "locked", "limited_ticks", "late_setpoint_ticks",
+                           "external_age_s", "error_m"}
     run.tick(rho_m=(0.003, -0.004))  # 5 mm from where it is told to be
     detail = run.core.status_detail(now=0.0)
     d = run.core.last.rho
@@ -286,3 +287,28 @@ def test_a_preview_gives_every_tick_the_setpoint_of_its_own_message():
     big.add_setpoint(msg.Setpoint(seq=0, t=0.0, preview=rows))
     big.add_setpoint(msg.Setpoint(seq=msg.MAX_PREVIEW + 1, t=(msg.MAX_PREVIEW + 1) * DT, preview=rows[:0]))
     assert all(big.ready(j) for j in range(msg.MAX_PREVIEW + 2))
+
+
+def test_ticks_commanded_without_their_own_setpoint_are_counted():
+    """Status ``late_setpoint_ticks``: the ticks served by extrapolating the newest setpoint because
+    their own had not arrived; not the ticks before the first setpoint, nor a stale hold."""
+    traj = PointToPoint(np.zeros(2), np.array([0.004, -0.002]), 2.0)
+    run = Run()
+    for _ in range(3):
+        run.tick()  # no setpoint yet: held, not late
+    run.core.add_setpoint(msg.Setpoint.of_ticks([traj_setpoint(j, traj) for j in range(3, 8)]))
+    for _ in range(5):
+        run.tick()  # ticks 3..7: their own
+    assert run.core.status_detail(now=0.0)["late_setpoint_ticks"] == 0
+    for _ in range(2):
+        run.tick()  # ticks 8, 9: the newest (tick 7) extrapolated
+    assert run.core.status_detail(now=0.0)["late_setpoint_ticks"] == 2
+    run.core.add_setpoint(msg.Setpoint.of_ticks([traj_setpoint(j, traj) for j in range(10, 15)]))
+    for _ in range(5):
+        run.tick()
+    stale = int(CONFIG.controller.stale_s / DT) + 5
+    for _ in range(stale):
+        run.tick()
+    detail = run.core.status_detail(now=0.0)
+    assert run.core.holding.startswith("setpoint stale")
+    assert detail["late_setpoint_ticks"] == 2 + int(CONFIG.controller.stale_s / DT)  # until stale, then a hold

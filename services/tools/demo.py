@@ -271,6 +271,10 @@ def print_summary(summary: dict, out: Path) -> None:
             print(f"  {by_tick['missed_ticks_with_steal']} of the {by_tick['missed_ticks']} ticks with a missed deadline "
                   f"had host steal around them (ticks k-1..k+1), against "
                   f"{100.0 * by_tick['ticks_with_steal'] / max(1, by_tick['ticks']):.1f} % of all ticks")
+        late_setpoints = sum((summary.get("late_setpoint_ticks") or {}).values())
+        if late_setpoints:
+            print(f"  {late_setpoints} segment-tick(s) commanded before their setpoint arrived (the newest extrapolated; "
+                  f"summary.json late_setpoint_ticks)")
         late = summary.get("late_commands") or []
         if late:
             total = sorted(c[2] for c in late)

@@ -105,6 +105,18 @@ def chain_scheduling(rec, config: Config) -> dict[str, str]:
     return out
 
 
+def late_setpoints(rec, config: Config) -> dict[str, int]:
+    """Per controller, the ticks it commanded before that tick's trajectory setpoint had arrived
+    (Status ``detail.late_setpoint_ticks``: the newest setpoint extrapolated; realtime only, a
+    lockstep controller waits for it)."""
+    out = {}
+    for k in range(config.K):
+        status = rec.latest_status("controller", k)
+        if status is not None and isinstance(n := (status.detail or {}).get("late_setpoint_ticks"), int):
+            out[f"controller/{k}"] = n
+    return out
+
+
 def synchronised(per: list[dict], plans, dt: float) -> bool:
     """Every segment's trajectory lasts the plan's T and the moving ones stop at the same tick."""
     if not plans or len({p["T"] for p in per}) != 1:
@@ -168,5 +180,6 @@ def summarize(rec, config: Config, *, mode: ClockMode, seed: int, moves: int, wa
         "recorded_ticks_missing": missing,
         "processes": processes,
         "chain_scheduling": scheduling,
+        "late_setpoint_ticks": late_setpoints(rec, config),
         "per_segment": per,
     }
