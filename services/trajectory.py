@@ -8,6 +8,8 @@ and tick k + 1 has no setpoint yet, one message per segment with the setpoints o
 ``[trajectory] preview_ticks`` ticks P from k + 1 (Setpoint ``preview``), so the controllers never
 wait for them (the path planner -> trajectory -> controller is off the chain's critical path
 sim -> encoder -> controller -> sim) and the generator sends one message per segment every P ticks.
+In realtime it sleeps between windows, until half a tick before the tick that needs the next one
+(the ticks in between queue in Zenoh), so it wakes about twice per window instead of every tick.
 The rows are a commitment: a window is planned and sampled tick by tick when it is sent, so a goal
 set that is in before its window starts at its own tick, as with P = 1; one that arrives later
 starts at the first tick not yet sent (up to P - 1 ticks late).
@@ -234,6 +236,16 @@ class SetpointWindows:
             self.committed = first + self.preview - 1
         return out
 
+    def idle_s(self, arrival: float, dt: float, now: float) -> float:
+        """Realtime: how long (s) the generator may sleep at ``now`` without missing a tick that needs
+        a window, when tick :attr:`served` arrived at ``arrival`` (both ``time.perf_counter()`` s) and
+        the sim ticks every ``dt`` s: until half a tick before tick :attr:`committed` is due (tick
+        ``served + j`` arrives about ``j dt`` after it). 0 when the next tick needs a window."""
+        ahead = self.committed - self.served
+        if ahead < 2:
+            return 0.0
+        return max(0.0, arrival + (ahead - 0.5) * dt - now)
+
     def _window(self, first: int, t_first: float, dt: float) -> tuple[list[msg.Plan], list[msg.Setpoint]]:
         plans, rows = [], []
         for j in range(first, first + self.preview):
@@ -252,7 +264,8 @@ class SetpointWindows:
 
 def run(node: Node, config: Config) -> None:
     """Plans from the goals and publishes the setpoints ahead of the ticks (:class:`SetpointWindows`):
-    a controller finds its setpoint already there."""
+    a controller finds its setpoint already there. Realtime: between windows the loop sleeps
+    (:meth:`SetpointWindows.idle_s`; a stop ends the sleep)."""
     keys = node.keys
     core = TrajectoryCore(config)
     windows = SetpointWindows(core, config.trajectory.preview_ticks)
@@ -277,6 +290,9 @@ def run(node: Node, config: Config) -> None:
         if why:
             node.reject(key, why, g.seq)
 
+    newest: msg.Tick | None = None  # the newest tick served, and when it was taken (perf_counter s)
+    newest_at = 0.0
+
     def on_tick(tick: msg.Tick, key: str) -> None:
         if tick.seq < windows.served:
             return  # older than what we serve
@@ -299,6 +315,8 @@ def run(node: Node, config: Config) -> None:
         node.rate.mark()
         node.clock_mode(tick.lockstep)
         node.detail["plan"] = core.plan_seq
+        nonlocal newest, newest_at
+        newest, newest_at = tick, clock.received_at
 
     # Drained in this order: plans first (a restart adopts the latched plan before serving a tick), then
     # goals, then ticks. At start-up the clock runs while the latched fetch is still out, so one batch
@@ -306,13 +324,15 @@ def run(node: Node, config: Config) -> None:
     # at tick 0, or a lockstep run would depend on that race.
     node.subscribe(keys.plan, msg.Plan, on_plan, latched=True)
     node.subscribe(keys.goal("*"), msg.Clarke, on_goal, depth=4 * core.K, latched=True)
-    node.subscribe(keys.clock, msg.Tick, on_tick, depth=8, trigger=True)
+    clock = node.subscribe(keys.clock, msg.Tick, on_tick, depth=8, trigger=True)
     node.set_state(msg.State.CATCHING_UP)
     node.wait_latched()
     node.ready()
     node.set_state(msg.State.RUNNING)
     while node.running:
         node.spin()
+        if newest is not None and not newest.lockstep:  # realtime: no wake-up for ticks already served
+            node.stop_event.wait(windows.idle_s(newest_at, newest.dt, time.perf_counter()))
 
 
 def main(argv: list[str], prog: str = "clarkeflow trajectory") -> int:

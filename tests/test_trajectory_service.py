@@ -443,3 +443,20 @@ def test_windows_start_at_the_first_tick_seen_and_after_a_gap():
     ahead = SetpointWindows(TrajectoryCore(CONFIG), 3).advance(7, 8.5 * DT, DT)  # a sim whose t runs ahead
     rows = ahead[0][1][0]
     assert rows.t == 7 * DT and [r[0] for r in rows.preview] == [8 * DT, 9 * DT]
+
+
+def test_a_realtime_generator_sleeps_until_the_tick_that_needs_the_next_window():
+    """``idle_s``: after the window of ticks 35-39 went out at tick 34 (arrived at 2.0 s), the next
+    one is due when tick 39 arrives, about 5 dt later: sleep until half a tick before it, and not at
+    all when the next tick needs a window (ticks 38, then 39 wake the loop as before)."""
+    windows = SetpointWindows(TrajectoryCore(CONFIG), 5)
+    windows.advance(30, 30 * DT, DT)
+    windows.advance(34, 34 * DT, DT)
+    assert windows.idle_s(2.0, DT, 2.0) == pytest.approx(4.5 * DT)
+    assert windows.idle_s(2.0, DT, 2.0 + 0.002) == pytest.approx(4.5 * DT - 0.002)  # its own work counts
+    assert windows.idle_s(2.0, DT, 2.0 + 10 * DT) == 0.0  # woke late: no sleep
+    windows.advance(38, 38 * DT, DT)
+    assert windows.idle_s(2.0 + 4 * DT, DT, 2.0 + 4 * DT) == 0.0  # tick 39 needs the next window
+    one = SetpointWindows(TrajectoryCore(CONFIG), 1)
+    one.advance(0, 0.0, DT)
+    assert one.idle_s(0.0, DT, 0.0) == 0.0  # one tick per message: every tick wakes it
