@@ -52,6 +52,8 @@ from common.runtime.cli import load, service_parser
 
 SETPOINT_CACHE = 8 + msg.MAX_PREVIEW
 """Trajectory setpoints kept (ticks), the newest ones: a whole preview and a few ticks before it."""
+LATE_SETPOINT_AT_KEPT = 20
+"""Ticks kept of those commanded before their setpoint arrived (the first ones, Status detail)."""
 _ZERO = (0.0, 0.0)
 
 
@@ -104,6 +106,7 @@ class ControllerCore:
         self.holding = ""
         self.limited_ticks = 0
         self.late_setpoint_ticks = 0  # ticks commanded from the newest setpoint, theirs not yet in
+        self.late_setpoint_at: list[int] = []  # the first of them
         self._first_tick = True   # the limiter starts where the robot is measured
         self._adopt = True        # the first live trajectory setpoint is taken as is (restart: no jump)
 
@@ -171,6 +174,8 @@ class ControllerCore:
         if t - self.newest.t > self.stale_s:
             return self._hold(f"setpoint stale since t = {self.newest.t:.2f} s")
         self.late_setpoint_ticks += 1
+        if len(self.late_setpoint_at) < LATE_SETPOINT_AT_KEPT:
+            self.late_setpoint_at.append(tick)
         return self._live(extrapolate(self.newest, t))
 
     def command(self, tick: int, t: float, rho_m: tuple[float, float],
@@ -206,7 +211,8 @@ class ControllerCore:
     def status_detail(self, now: float) -> dict:
         """Status detail: source, hold reason ("" = not holding), limiter state, the ticks commanded
         from the newest trajectory setpoint extrapolated because the tick's own was not in yet
-        (realtime, after ``setpoint_wait_s``), external age (s), and the last command's tracking
+        (realtime, after ``setpoint_wait_s``; the first :data:`LATE_SETPOINT_AT_KEPT` of them in
+        ``late_setpoint_at``), external age (s), and the last command's tracking
         error |rho_d - rho_m| (m; None before the first)."""
         age = round(now - self.external_at, 3) if self.external is not None else None
         error = None
@@ -214,6 +220,7 @@ class ControllerCore:
             error = math.hypot(self.last.rho[0] - self.last_measured[0], self.last.rho[1] - self.last_measured[1])
         return {"source": self.source, "holding": self.holding, "locked": bool(self.limiter.locked),
                 "limited_ticks": self.limited_ticks, "late_setpoint_ticks": self.late_setpoint_ticks,
+                "late_setpoint_at": list(self.late_setpoint_at),
                 "external_age_s": age, "error_m": error}
 
 

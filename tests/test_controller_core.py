@@ -13,7 +13,7 @@ from common.wire.config import load_config
 from common.control import ClarkeController
 from common.switching import GUARD_REL_TOL
 from common.trajectory import PointToPoint
-from services.controller import ControllerCore
+from services.controller import LATE_SETPOINT_AT_KEPT, ControllerCore
 CONFIG = load_config(Path(__file__).resolve().parents[1] / "deploy" / "external.toml")
 DT = CONFIG.sim.dt
 V_MAX, A_MAX = CONFIG.limits.v_max, CONFIG.limits.a_max
@@ -209,7 +209,7 @@ def test_command_extras_report_what_was_tracked():
                       "source": msg.SetpointSource.TRAJECTORY, "locked": True, "held": False}
     detail = run.core.status_detail(now=0.0)
     assert set(detail) == {"source", "holding", "locked", "limited_ticks", "late_setpoint_ticks",
-                           "external_age_s", "error_m"}
+                           "late_setpoint_at", "external_age_s", "error_m"}
     run.tick(rho_m=(0.003, -0.004))  # 5 mm from where it is told to be
     detail = run.core.status_detail(now=0.0)
     d = run.core.last.rho
@@ -303,6 +303,7 @@ def test_ticks_commanded_without_their_own_setpoint_are_counted():
     for _ in range(2):
         run.tick()  # ticks 8, 9: the newest (tick 7) extrapolated
     assert run.core.status_detail(now=0.0)["late_setpoint_ticks"] == 2
+    assert run.core.status_detail(now=0.0)["late_setpoint_at"] == [8, 9]
     run.core.add_setpoint(msg.Setpoint.of_ticks([traj_setpoint(j, traj) for j in range(10, 15)]))
     for _ in range(5):
         run.tick()
@@ -312,3 +313,4 @@ def test_ticks_commanded_without_their_own_setpoint_are_counted():
     detail = run.core.status_detail(now=0.0)
     assert run.core.holding.startswith("setpoint stale")
     assert detail["late_setpoint_ticks"] == 2 + int(CONFIG.controller.stale_s / DT)  # until stale, then a hold
+    assert detail["late_setpoint_at"] == [8, 9] + list(range(15, 15 + LATE_SETPOINT_AT_KEPT - 2))  # the first ones

@@ -105,15 +105,15 @@ def chain_scheduling(rec, config: Config) -> dict[str, str]:
     return out
 
 
-def late_setpoints(rec, config: Config) -> dict[str, int]:
-    """Per controller, the ticks it commanded before that tick's trajectory setpoint had arrived
-    (Status ``detail.late_setpoint_ticks``: the newest setpoint extrapolated; realtime only, a
-    lockstep controller waits for it)."""
+def late_setpoints(rec, config: Config, field: str) -> dict[str, object]:
+    """Per controller, its Status ``detail[field]``: ``late_setpoint_ticks``, how many ticks it
+    commanded before that tick's trajectory setpoint had arrived (the newest extrapolated;
+    realtime only, a lockstep controller waits for it), or ``late_setpoint_at``, the first of them."""
     out = {}
     for k in range(config.K):
         status = rec.latest_status("controller", k)
-        if status is not None and isinstance(n := (status.detail or {}).get("late_setpoint_ticks"), int):
-            out[f"controller/{k}"] = n
+        if status is not None and (value := (status.detail or {}).get(field)) is not None:
+            out[f"controller/{k}"] = value
     return out
 
 
@@ -180,6 +180,7 @@ def summarize(rec, config: Config, *, mode: ClockMode, seed: int, moves: int, wa
         "recorded_ticks_missing": missing,
         "processes": processes,
         "chain_scheduling": scheduling,
-        "late_setpoint_ticks": late_setpoints(rec, config),
+        "late_setpoint_ticks": late_setpoints(rec, config, "late_setpoint_ticks"),
+        "late_setpoint_at": late_setpoints(rec, config, "late_setpoint_at"),
         "per_segment": per,
     }

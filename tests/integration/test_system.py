@@ -150,6 +150,7 @@ def test_demo_summary(demo_runs):
     assert s["chain_scheduling"] == {name: "other" for name in ["sim", "trajectory"] + [
         f"{n}/{k}" for k in range(K) for n in ("encoder", "controller")]}
     assert s["late_setpoint_ticks"] == {f"controller/{k}": 0 for k in range(K)}  # lockstep: each waits for its own
+    assert s["late_setpoint_at"] == {f"controller/{k}": [] for k in range(K)}
     assert s["machine"]["cpus"] >= 1 and len(s["machine"]["load_avg_1min"]) == 2
     assert s["machine"]["steal_percent"] is None or s["machine"]["steal_percent"] >= 0.0
     services = {(p["service"], p["segment"]) for p in s["processes"]}
