@@ -324,7 +324,8 @@ def run(node: Node, config: Config) -> None:
     # at tick 0, or a lockstep run would depend on that race.
     node.subscribe(keys.plan, msg.Plan, on_plan, latched=True)
     node.subscribe(keys.goal("*"), msg.Clarke, on_goal, depth=4 * core.K, latched=True)
-    clock = node.subscribe(keys.clock, msg.Tick, on_tick, depth=8, trigger=True)
+    # deep enough for the ticks that queue while the loop sleeps between windows (each is still counted)
+    clock = node.subscribe(keys.clock, msg.Tick, on_tick, depth=max(8, windows.preview + 2), trigger=True)
     node.set_state(msg.State.CATCHING_UP)
     node.wait_latched()
     node.ready()
