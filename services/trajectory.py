@@ -9,7 +9,8 @@ and tick k + 1 has no setpoint yet, one message per segment with the setpoints o
 wait for them (the path planner -> trajectory -> controller is off the chain's critical path
 sim -> encoder -> controller -> sim) and the generator sends one message per segment every P ticks.
 In realtime it sleeps between windows, until half a tick before the tick that needs the next one
-(the ticks in between queue in Zenoh), so it wakes about twice per window instead of every tick.
+is due (the ticks in between queue in Zenoh), so it wakes about twice per window instead of every
+tick; not while the sim is behind its schedule and catching up (``TickSchedule``).
 The rows are a commitment: a window is planned and sampled tick by tick when it is sent, so a goal
 set that is in before its window starts at its own tick, as with P = 1; one that arrives later
 starts at the first tick not yet sent (up to P - 1 ticks late).
@@ -29,6 +30,7 @@ plan's author, and a newer plan from anybody else is rejected on ``@errors``.
 
 from __future__ import annotations
 
+import collections
 import math
 import time
 
@@ -236,15 +238,14 @@ class SetpointWindows:
             self.committed = first + self.preview - 1
         return out
 
-    def idle_s(self, arrival: float, dt: float, now: float) -> float:
-        """Realtime: how long (s) the generator may sleep at ``now`` without missing a tick that needs
-        a window, when tick :attr:`served` arrived at ``arrival`` (both ``time.perf_counter()`` s) and
-        the sim ticks every ``dt`` s: until half a tick before tick :attr:`committed` is due (tick
-        ``served + j`` arrives about ``j dt`` after it). 0 when the next tick needs a window."""
-        ahead = self.committed - self.served
-        if ahead < 2:
+    def idle_s(self, schedule: TickSchedule, dt: float, now: float) -> float:
+        """Realtime: how long (s) the generator may sleep at ``now`` (``time.perf_counter()`` s)
+        without missing a tick that needs a window: until half a tick before tick :attr:`committed`
+        is due on the sim's ``schedule``. 0 when the next tick needs a window, and while the sim is
+        behind its schedule (it then catches up with ticks closer than ``dt``)."""
+        if self.committed - self.served < 2 or schedule.behind(dt):
             return 0.0
-        return max(0.0, arrival + (ahead - 0.5) * dt - now)
+        return max(0.0, schedule.due(self.committed, dt) - 0.5 * dt - now)
 
     def _window(self, first: int, t_first: float, dt: float) -> tuple[list[msg.Plan], list[msg.Setpoint]]:
         plans, rows = [], []
@@ -260,6 +261,30 @@ class SetpointWindows:
                                   preview=tuple(msg.preview_row(t, *sps[k]) for t, sps in rows[1:]))
                      for k, (pos, vel, acc) in enumerate(first_row)]
         return plans, setpoints
+
+
+class TickSchedule:
+    """When the sim's ticks arrive here in realtime: tick k at about ``origin + k dt``, ``origin``
+    being the earliest ``arrival - k dt`` of the last ``window`` ticks noted (local
+    ``time.perf_counter()`` s). A tick taken late (queued while the loop slept) only looks later, so
+    the earliest one of a few windows is the sim's schedule plus the transport's latency. A sim that
+    fell behind (a stall, the warm-up) publishes the next ticks as fast as the chain answers them
+    until it has caught up: the newest tick is then later than its due time."""
+
+    def __init__(self, window: int) -> None:
+        self._offsets: collections.deque[float] = collections.deque(maxlen=window)
+
+    def note(self, seq: int, dt: float, arrival: float) -> None:
+        """Tick ``seq`` (period ``dt`` s) arrived, or was taken, at ``arrival``."""
+        self._offsets.append(arrival - seq * dt)
+
+    def due(self, seq: int, dt: float) -> float:
+        """When tick ``seq`` arrives on schedule (perf_counter s)."""
+        return min(self._offsets) + seq * dt
+
+    def behind(self, dt: float) -> bool:
+        """The newest tick came more than half a tick after its due time (or none came yet)."""
+        return not self._offsets or self._offsets[-1] > min(self._offsets) + 0.5 * dt
 
 
 def run(node: Node, config: Config) -> None:
@@ -290,8 +315,8 @@ def run(node: Node, config: Config) -> None:
         if why:
             node.reject(key, why, g.seq)
 
-    newest: msg.Tick | None = None  # the newest tick served, and when it was taken (perf_counter s)
-    newest_at = 0.0
+    newest: msg.Tick | None = None  # the newest tick served
+    schedule = TickSchedule(2 * windows.preview + 2)  # two windows: each has one tick taken as it arrived
 
     def on_tick(tick: msg.Tick, key: str) -> None:
         if tick.seq < windows.served:
@@ -315,8 +340,9 @@ def run(node: Node, config: Config) -> None:
         node.rate.mark()
         node.clock_mode(tick.lockstep)
         node.detail["plan"] = core.plan_seq
-        nonlocal newest, newest_at
-        newest, newest_at = tick, clock.received_at
+        nonlocal newest
+        newest = tick
+        schedule.note(tick.seq, tick.dt, clock.received_at)
 
     # Drained in this order: plans first (a restart adopts the latched plan before serving a tick), then
     # goals, then ticks. At start-up the clock runs while the latched fetch is still out, so one batch
@@ -333,7 +359,7 @@ def run(node: Node, config: Config) -> None:
     while node.running:
         node.spin()
         if newest is not None and not newest.lockstep:  # realtime: no wake-up for ticks already served
-            node.stop_event.wait(windows.idle_s(newest_at, newest.dt, time.perf_counter()))
+            node.stop_event.wait(windows.idle_s(schedule, newest.dt, time.perf_counter()))
 
 
 def main(argv: list[str], prog: str = "clarkeflow trajectory") -> int:

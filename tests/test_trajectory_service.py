@@ -365,7 +365,7 @@ def test_a_backlog_of_one_re_sent_tick_is_answered_once_per_gap():
 
 
 # ---------------------------------------------------------------- setpoint windows (preview)
-from services.trajectory import SetpointWindows  # noqa: E402
+from services.trajectory import SetpointWindows, TickSchedule  # noqa: E402
 
 DT = CONFIG.sim.dt
 
@@ -446,17 +446,49 @@ def test_windows_start_at_the_first_tick_seen_and_after_a_gap():
 
 
 def test_a_realtime_generator_sleeps_until_the_tick_that_needs_the_next_window():
-    """``idle_s``: after the window of ticks 35-39 went out at tick 34 (arrived at 2.0 s), the next
-    one is due when tick 39 arrives, about 5 dt later: sleep until half a tick before it, and not at
-    all when the next tick needs a window (ticks 38, then 39 wake the loop as before)."""
-    windows = SetpointWindows(TrajectoryCore(CONFIG), 5)
-    windows.advance(30, 30 * DT, DT)
-    windows.advance(34, 34 * DT, DT)
-    assert windows.idle_s(2.0, DT, 2.0) == pytest.approx(4.5 * DT)
-    assert windows.idle_s(2.0, DT, 2.0 + 0.002) == pytest.approx(4.5 * DT - 0.002)  # its own work counts
-    assert windows.idle_s(2.0, DT, 2.0 + 10 * DT) == 0.0  # woke late: no sleep
+    """``idle_s``: the window of ticks 35-39 went out at tick 34, which arrived on schedule at
+    2.0 s; the next one is due when tick 39 arrives, 5 dt later: sleep until half a tick before it,
+    and not at all when the next tick needs a window (ticks 38, then 39 wake the loop as before)."""
+    windows, schedule = SetpointWindows(TrajectoryCore(CONFIG), 5), TickSchedule(12)
+    at = lambda k: 2.0 + (k - 34) * DT  # noqa: E731 (tick k's time on the sim's schedule)
+    for k in (30, 34):
+        windows.advance(k, k * DT, DT)
+        schedule.note(k, DT, at(k))
+    assert schedule.due(39, DT) == pytest.approx(at(39))
+    assert windows.idle_s(schedule, DT, at(34)) == pytest.approx(4.5 * DT)
+    assert windows.idle_s(schedule, DT, at(34) + 0.002) == pytest.approx(4.5 * DT - 0.002)  # its own work counts
+    assert windows.idle_s(schedule, DT, at(34) + 10 * DT) == 0.0  # woke late: no sleep
+    for k in (35, 36, 37):
+        schedule.note(k, DT, at(38.5))  # queued while it slept: taken at the wake, later than due
+        windows.advance(k, k * DT, DT)
+    assert schedule.due(39, DT) == pytest.approx(at(39))  # a tick taken late does not move the schedule
     windows.advance(38, 38 * DT, DT)
-    assert windows.idle_s(2.0 + 4 * DT, DT, 2.0 + 4 * DT) == 0.0  # tick 39 needs the next window
+    schedule.note(38, DT, at(38))
+    assert windows.idle_s(schedule, DT, at(38)) == 0.0  # tick 39 needs the next window
     one = SetpointWindows(TrajectoryCore(CONFIG), 1)
     one.advance(0, 0.0, DT)
-    assert one.idle_s(0.0, DT, 0.0) == 0.0  # one tick per message: every tick wakes it
+    assert one.idle_s(schedule, DT, 0.0) == 0.0  # one tick per message: every tick wakes it
+
+
+def test_a_realtime_generator_does_not_sleep_while_the_sim_catches_up():
+    """A sim that stalled publishes the ticks it owes as fast as the chain answers them: from the
+    late tick 40 (three ticks behind its schedule) the generator wakes on every tick until one is
+    on time again. A schedule that moves later (the warm-up's end starts the realtime clock anew)
+    reads as behind until the old one has left the window: the generator then sleeps again."""
+    windows, schedule = SetpointWindows(TrajectoryCore(CONFIG), 5), TickSchedule(12)
+    for k in range(35):
+        schedule.note(k, DT, 1.0 + k * DT)
+        windows.advance(k, k * DT, DT)
+    assert windows.idle_s(schedule, DT, 1.0 + 34 * DT) > 0.0  # on schedule, windows out to tick 39
+    behind = []
+    for k, arrival in ((40, 1.43), (41, 1.431), (42, 1.432), (43, 1.433), (44, 1.44)):
+        windows.advance(k, k * DT, DT)
+        schedule.note(k, DT, arrival)
+        behind.append(schedule.behind(DT))
+    assert behind == [True, True, True, False, False]  # 30, 21 and 12 ms late; 3 ms is on time
+    assert schedule.due(49, DT) == pytest.approx(1.49)
+    later = [schedule.note(k, DT, 1.025 + k * DT) or schedule.behind(DT) for k in range(45, 60)]
+    assert later == [True] * 11 + [False] * 4  # behind until tick 44's on-time arrival leaves the 12
+    assert schedule.due(64, DT) == pytest.approx(1.025 + 64 * DT)
+
+
