@@ -10,7 +10,7 @@ wait for them (the path planner -> trajectory -> controller is off the chain's c
 sim -> encoder -> controller -> sim) and the generator sends one message per segment every P ticks.
 In realtime it sleeps between windows, until half a tick before the tick that needs the next one
 is due (the ticks in between queue in Zenoh), so it wakes about twice per window instead of every
-tick; not while the sim is behind its schedule and catching up (``TickSchedule``).
+tick; not while the ticks are off the sim's schedule, as when it catches up (``TickSchedule``).
 The rows are a commitment: a window is planned and sampled tick by tick when it is sent, so a goal
 set that is in before its window starts at its own tick, as with P = 1; one that arrives later
 starts at the first tick not yet sent (up to P - 1 ticks late).
@@ -241,9 +241,9 @@ class SetpointWindows:
     def idle_s(self, schedule: TickSchedule, dt: float, now: float) -> float:
         """Realtime: how long (s) the generator may sleep at ``now`` (``time.perf_counter()`` s)
         without missing a tick that needs a window: until half a tick before tick :attr:`committed`
-        is due on the sim's ``schedule``. 0 when the next tick needs a window, and while the sim is
-        behind its schedule (it then catches up with ticks closer than ``dt``)."""
-        if self.committed - self.served < 2 or schedule.behind(dt):
+        is due on the sim's ``schedule``. 0 when the next tick needs a window, and while the ticks
+        are off the schedule (:meth:`TickSchedule.steady`: they may come closer than ``dt``)."""
+        if self.committed - self.served < 2 or not schedule.steady(dt):
             return 0.0
         return max(0.0, schedule.due(self.committed, dt) - 0.5 * dt - now)
 
@@ -268,8 +268,9 @@ class TickSchedule:
     being the earliest ``arrival - k dt`` of the last ``window`` ticks noted (local
     ``time.perf_counter()`` s). A tick taken late (queued while the loop slept) only looks later, so
     the earliest one of a few windows is the sim's schedule plus the transport's latency. A sim that
-    fell behind (a stall, the warm-up) publishes the next ticks as fast as the chain answers them
-    until it has caught up: the newest tick is then later than its due time."""
+    fell behind (a stall) or is ahead of the wall clock (the warm-up after a slow start) publishes
+    its ticks as fast as the chain answers them until it is on time: the newest tick is then
+    later, or earlier, than its due time."""
 
     def __init__(self, window: int) -> None:
         self._offsets: collections.deque[float] = collections.deque(maxlen=window)
@@ -282,9 +283,15 @@ class TickSchedule:
         """When tick ``seq`` arrives on schedule (perf_counter s)."""
         return min(self._offsets) + seq * dt
 
-    def behind(self, dt: float) -> bool:
-        """The newest tick came more than half a tick after its due time (or none came yet)."""
-        return not self._offsets or self._offsets[-1] > min(self._offsets) + 0.5 * dt
+    def steady(self, dt: float) -> bool:
+        """The newest tick came within half a tick of its due time by the ticks before it: not later
+        (a sim that fell behind, catching up) and not earlier (a sim ahead of the wall clock, as a
+        warm-up making up for a slow start, sends ticks as fast as the chain answers them)."""
+        if len(self._offsets) < 2:
+            return False
+        *before, newest = self._offsets
+        origin = min(before)
+        return origin - 0.5 * dt <= newest <= origin + 0.5 * dt
 
 
 def run(node: Node, config: Config) -> None:

@@ -480,15 +480,33 @@ def test_a_realtime_generator_does_not_sleep_while_the_sim_catches_up():
         schedule.note(k, DT, 1.0 + k * DT)
         windows.advance(k, k * DT, DT)
     assert windows.idle_s(schedule, DT, 1.0 + 34 * DT) > 0.0  # on schedule, windows out to tick 39
-    behind = []
+    steady = []
     for k, arrival in ((40, 1.43), (41, 1.431), (42, 1.432), (43, 1.433), (44, 1.44)):
         windows.advance(k, k * DT, DT)
         schedule.note(k, DT, arrival)
-        behind.append(schedule.behind(DT))
-    assert behind == [True, True, True, False, False]  # 30, 21 and 12 ms late; 3 ms is on time
+        steady.append(schedule.steady(DT))
+    assert steady == [False, False, False, True, True]  # 30, 21 and 12 ms late; 3 ms is on time
+    assert windows.idle_s(schedule, DT, 1.44) > 0.0
     assert schedule.due(49, DT) == pytest.approx(1.49)
-    later = [schedule.note(k, DT, 1.025 + k * DT) or schedule.behind(DT) for k in range(45, 60)]
-    assert later == [True] * 11 + [False] * 4  # behind until tick 44's on-time arrival leaves the 12
+    later = [schedule.note(k, DT, 1.025 + k * DT) or schedule.steady(DT) for k in range(45, 60)]
+    assert later == [False] * 11 + [True] * 4  # late until tick 44's on-time arrival leaves the 12
     assert schedule.due(64, DT) == pytest.approx(1.025 + 64 * DT)
+
+
+def test_a_realtime_generator_does_not_sleep_while_the_sim_runs_ahead_of_the_wall_clock():
+    """The warm-up after a slow start sends ticks as fast as the chain answers them (2 ms apart):
+    each comes earlier than the ticks before it say, so the generator wakes on every one; and when
+    they come every dt again, it sleeps."""
+    windows, schedule = SetpointWindows(TrajectoryCore(CONFIG), 5), TickSchedule(12)
+    assert not schedule.steady(DT)  # nothing known yet
+    for k in range(20):
+        schedule.note(k, DT, 5.0 + k * 0.002)
+        windows.advance(k, k * DT, DT)
+        if k:
+            assert not schedule.steady(DT) and windows.idle_s(schedule, DT, 5.0 + k * 0.002) == 0.0
+    for k in range(20, 35):
+        schedule.note(k, DT, 5.038 + (k - 19) * DT)
+        windows.advance(k, k * DT, DT)
+    assert schedule.steady(DT) and windows.idle_s(schedule, DT, 5.038 + 15 * DT) > 0.0
 
 
