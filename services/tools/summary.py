@@ -90,31 +90,33 @@ def segment_figures(rec, config: Config, k: int) -> dict:
             "max_constraint_residual": float(np.max(res))}
 
 
+def latest_details(rec, names: list[tuple[str, int | None]]) -> dict[str, dict]:
+    """The Status ``detail`` last heard from each (service, segment) of ``names``, by ``service[/k]``."""
+    out = {}
+    for service, k in names:
+        status = rec.latest_status(service, k)
+        if status is not None:
+            out[service if k is None else f"{service}/{k}"] = status.detail or {}
+    return out
+
+
 def chain_scheduling(rec, config: Config) -> dict[str, str]:
     """The CPU policy each service of the control chain reports (Status ``detail.scheduling``;
     ``other`` where it applied none, as in lockstep): the sim, the trajectory generator, every encoder
     and controller. One policy for all is the healthy case: a chain service left at the default
     policy while the rest runs real-time waits behind them for a core."""
     names = [("sim", None), ("trajectory", None)] + [(s, k) for k in range(config.K) for s in ("encoder", "controller")]
-    out = {}
-    for service, k in names:
-        status = rec.latest_status(service, k)
-        if status is not None:
-            applied = (status.detail or {}).get("scheduling") or {}
-            out[service if k is None else f"{service}/{k}"] = applied.get("policy", "other")
-    return out
+    return {name: (d.get("scheduling") or {}).get("policy", "other") for name, d in latest_details(rec, names).items()}
 
 
-def late_setpoints(rec, config: Config, field: str) -> dict[str, object]:
-    """Per controller, its Status ``detail[field]``: ``late_setpoint_ticks``, how many ticks it
-    commanded before that tick's trajectory setpoint had arrived (the newest extrapolated;
-    realtime only, a lockstep controller waits for it), or ``late_setpoint_at``, the first of them."""
-    out = {}
-    for k in range(config.K):
-        status = rec.latest_status("controller", k)
-        if status is not None and (value := (status.detail or {}).get(field)) is not None:
-            out[f"controller/{k}"] = value
-    return out
+def late_setpoints(rec, config: Config) -> dict[str, dict]:
+    """Per controller, from its Status: ``late_setpoint_ticks``, how many ticks it commanded before
+    that tick's trajectory setpoint had arrived (the newest extrapolated; realtime only, a lockstep
+    controller waits for it), and ``late_setpoint_at``, the first of them (summary fields of the
+    same names)."""
+    details = latest_details(rec, [("controller", k) for k in range(config.K)])
+    return {field: {name: d[field] for name, d in details.items() if d.get(field) is not None}
+            for field in ("late_setpoint_ticks", "late_setpoint_at")}
 
 
 def synchronised(per: list[dict], plans, dt: float) -> bool:
@@ -180,7 +182,6 @@ def summarize(rec, config: Config, *, mode: ClockMode, seed: int, moves: int, wa
         "recorded_ticks_missing": missing,
         "processes": processes,
         "chain_scheduling": scheduling,
-        "late_setpoint_ticks": late_setpoints(rec, config, "late_setpoint_ticks"),
-        "late_setpoint_at": late_setpoints(rec, config, "late_setpoint_at"),
+        **late_setpoints(rec, config),
         "per_segment": per,
     }
