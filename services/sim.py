@@ -418,17 +418,23 @@ class Sim:
         """Publish tick 0 (again every ``resend_s``) until every segment has answered it, then run
         ``[sim] warmup_ticks`` ticks at the real rate but stepping only once every command is in
         (as in lockstep; not deadlines yet), so the chain's code paths, caches and links are warm
-        when the wall clock starts."""
+        when the wall clock starts.
+
+        A warm-up tick is stepped ``dt`` after the previous one, or when its commands are in if
+        that is later: the schedule starts when tick 0 is answered and restarts after a slow tick,
+        so neither a slow handshake nor a slow tick is followed by a burst of ticks closer than
+        ``dt`` (which the chain would take as a sim catching up)."""
         self.publish_tick()
         sent = time.monotonic()
         warm_until = self.config.sim.warmup_ticks
-        due = time.perf_counter()
+        due: float | None = None  # perf_counter s at which the current tick is stepped
         while self.node.running:
             self.node.spin(self.config.sim.resend_s / 5)
             if self.commands_complete():
                 if self.tick >= warm_until:
                     return True
-                due += self.dt
+                now = time.perf_counter()
+                due = now + self.dt if due is None else max(due + self.dt, now)
                 time.sleep(max(0.0, due - time.perf_counter()))
                 self.step()
                 self.publish_tick()

@@ -494,9 +494,10 @@ def test_a_realtime_generator_does_not_sleep_while_the_sim_catches_up():
 
 
 def test_a_realtime_generator_does_not_sleep_while_the_sim_runs_ahead_of_the_wall_clock():
-    """The warm-up after a slow start sends ticks as fast as the chain answers them (2 ms apart):
-    each comes earlier than the ticks before it say, so the generator wakes on every one; and when
-    they come every dt again, it sleeps."""
+    """A sim that runs ahead of the wall clock sends ticks as fast as the chain answers them (2 ms
+    apart; clarkeflow's warm-up did after a slow start before it was paced from the handshake's
+    end, another framework's sim may): each comes earlier than the ticks before it say, so the
+    generator wakes on every one; and when they come every dt again, it sleeps."""
     windows, schedule = SetpointWindows(TrajectoryCore(CONFIG), 5), TickSchedule(12)
     assert not schedule.steady(DT)  # nothing known yet
     for k in range(20):
