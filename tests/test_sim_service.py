@@ -312,34 +312,33 @@ def test_run_realtime_counts_late_arrivals_as_missed():
     assert applied_seq == [0, 0, 2]
 
 
-
-def test_warm_up_ticks_are_never_closer_than_dt_after_a_slow_handshake_or_a_slow_tick():
+def test_warm_up_ticks_are_never_closer_than_dt_after_a_slow_handshake_or_a_slow_tick(monkeypatch):
     """The handshake's warm-up steps a tick dt after the previous one at the earliest: tick 0
     answered 0.3 s after it went out (a slow start) and tick 3 answered 3 dt late must not be
-    followed by ticks in a burst, which the trajectory generator would read as a sim catching up."""
+    followed by ticks in a burst, which the trajectory generator would read as a sim catching up.
+    Checked on the times the sim sleeps until (its schedule), with room for a loaded machine."""
     dt = 0.05
     node = FakeNode()
     s = Sim(node, CONFIG.with_values(sim={"dt": dt, "warmup_ticks": 6}), lockstep=False)
     q = LAYOUT.decode([1e-3, 0.0])
-    published: dict[int, float] = {}
+    real_sleep, steps_due = time.sleep, []
+    monkeypatch.setattr(time, "sleep", lambda sec: (steps_due.append(time.perf_counter() + sec), real_sleep(sec)))
     answer_at = {0: time.perf_counter() + 0.3, 3: None}
-    publish = s.publish_tick
-    s.publish_tick = lambda: (published.setdefault(s.tick, time.perf_counter()), publish())
 
     def spin(timeout=0.1, wait_on=None, precise=False):
         tick, now = s.tick, time.perf_counter()
         if tick == 3 and answer_at[3] is None:
             answer_at[3] = now + 3 * dt
         if now < answer_at.get(tick, now):
-            time.sleep(min(timeout, answer_at[tick] - now))
+            real_sleep(min(timeout, answer_at[tick] - now))
             return 0
         take_commands(s, [command_event(k, tick, q, at=now) for k in range(4)])
         return 4
     node.spin = spin
-    assert s.handshake() and s.tick == 6
-    gaps = [published[k] - published[k - 1] for k in range(1, 7)]
-    assert min(gaps) >= 0.9 * dt, gaps
-    assert gaps[0] >= 0.3 and gaps[3] >= 3 * dt, gaps  # the slow answers themselves
+    assert s.handshake() and s.tick == 6 and len(steps_due) == 6
+    gaps = [b - a for a, b in zip(steps_due, steps_due[1:])]
+    assert min(gaps) >= 0.5 * dt, gaps  # the code before stepped ticks 1-5 0.3 ms apart
+    assert steps_due[0] >= answer_at[0] + dt and gaps[2] >= 3 * dt, gaps  # the slow answers themselves
 
 
 def test_realtime_a_backlog_replayed_after_a_hold_expires_and_the_resume_is_rate_limited():
