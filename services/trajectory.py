@@ -268,9 +268,9 @@ class TickSchedule:
     being the earliest ``arrival - k dt`` of the last ``window`` ticks noted (local
     ``time.perf_counter()`` s). A tick taken late (queued while the loop slept) only looks later, so
     the earliest one of a few windows is the sim's schedule plus the transport's latency. A sim that
-    fell behind (a stall) or is ahead of the wall clock (the warm-up after a slow start) publishes
-    its ticks as fast as the chain answers them until it is on time: the newest tick is then
-    later, or earlier, than its due time."""
+    fell behind (a stall) or is ahead of the wall clock (another framework's sim, or a warm-up not
+    paced as clarkeflow's) publishes its ticks as fast as the chain answers them until it is on
+    time: the newest tick is then later, or earlier, than its due time."""
 
     def __init__(self, window: int) -> None:
         self._offsets: collections.deque[float] = collections.deque(maxlen=window)
@@ -285,8 +285,8 @@ class TickSchedule:
 
     def steady(self, dt: float) -> bool:
         """The newest tick came within half a tick of its due time by the ticks before it: not later
-        (a sim that fell behind, catching up) and not earlier (a sim ahead of the wall clock, as a
-        warm-up making up for a slow start, sends ticks as fast as the chain answers them)."""
+        (a sim that fell behind, catching up) and not earlier (a sim ahead of the wall clock sends
+        ticks as fast as the chain answers them)."""
         if len(self._offsets) < 2:
             return False
         *before, newest = self._offsets

@@ -509,5 +509,3 @@ def test_a_realtime_generator_does_not_sleep_while_the_sim_runs_ahead_of_the_wal
         schedule.note(k, DT, 5.038 + (k - 19) * DT)
         windows.advance(k, k * DT, DT)
     assert schedule.steady(DT) and windows.idle_s(schedule, DT, 5.038 + 15 * DT) > 0.0
-
-
