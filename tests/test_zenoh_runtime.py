@@ -1,8 +1,10 @@
-"""Zenoh's runtimes in a clarkeflow process: one receive worker thread unless ``$ZENOH_RUNTIME`` says otherwise.
+"""Zenoh's runtimes in a clarkeflow process: receiving and accepting on the network runtime's one
+worker thread unless ``$ZENOH_RUNTIME`` says otherwise.
 
 Each variant runs in a fresh process (Zenoh reads ``$ZENOH_RUNTIME`` once, when the process opens
-its first session) with two sessions linked over loopback TCP, and counts the process's Zenoh
-receive threads (``rx-<i>``) by name.
+its first session) with two sessions linked over loopback TCP (one listens, one connects: both the
+accept and the connect path), and lists the process's Zenoh runtime threads by name (``rx-<i>``,
+``acc-<i>``, ``net-<i>``).
 """
 
 import json
@@ -29,7 +31,8 @@ PROBE = textwrap.dedent('''
         pub.put(b"x")
         time.sleep(0.05)
     names = [open(f"/proc/self/task/{t}/comm").read().strip() for t in os.listdir("/proc/self/task")]
-    print(json.dumps({"rx": sorted(n for n in names if n.startswith("rx-")), "env": os.environ.get("ZENOH_RUNTIME")}))
+    print(json.dumps({p: sorted(n for n in names if n.startswith(p + "-")) for p in ("rx", "acc", "net")}
+                     | {"env": os.environ.get("ZENOH_RUNTIME")}))
     sub.undeclare(); pub.undeclare(); b.close(); a.close()
 ''')
 
@@ -43,13 +46,15 @@ def probe(env_runtime: str | None) -> dict:
     return json.loads(out.strip().splitlines()[-1])
 
 
-def test_one_receive_worker_by_default():
+def test_samples_are_received_on_the_network_runtime_by_default():
     r = probe(None)
     assert r["env"] == RUNTIME
-    assert r["rx"] == ["rx-0"], r
+    assert r["rx"] == [] and r["acc"] == [], r  # handed over: no receive or accept runtime of their own
+    assert "net-0" in r["net"], r
 
 
 def test_the_environment_wins():
     r = probe("(rx: (worker_threads: 3))")
     assert r["env"] == "(rx: (worker_threads: 3))"
     assert r["rx"] == ["rx-0", "rx-1", "rx-2"], r
+    assert "acc-0" in r["acc"], r  # its own runtime again (acc-1...: its blocking threads)

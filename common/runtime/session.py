@@ -37,12 +37,17 @@ OBSERVER_TRANSPORT = {
 }
 """Transport settings of observers with deep receive queues (README, "Viewing a run in Rerun", soaks)."""
 
-RUNTIME = "(rx: (worker_threads: 1))"
+RUNTIME = "(rx: (handover: net), acc: (handover: net))"
 """Zenoh's runtimes in every clarkeflow process unless ``$ZENOH_RUNTIME`` sets them (Zenoh reads it
-when the process opens its first session): the receive runtime with one worker thread instead of
-Zenoh's two. On two cores the second worker's wake-ups cost more than its parallelism brings: the
-realtime chain took 0.95-0.97x the CPU per tick with one; the lockstep rate moved by between 0 and
--8 % (docs/realtime-chain.md, sixteenth session)."""
+when the process opens its first session): the receive and accept runtimes handed over to the
+network runtime (one worker thread). A link's socket is registered with the reactor of the runtime
+that opened or accepted it (net or acc), while Zenoh reads it in a task of the receive runtime: with
+separate runtimes every sample woke two threads, the reactor's and the receive worker's (1.2-1.4 and
+1.2-1.3 wake-ups per tick in every chain process at 100 Hz, counted). On one runtime the thread
+that sees the socket ready reads it. The realtime chain took 0.94x the CPU per tick, Zenoh's
+threads 0.78-0.88x in every role, the lockstep chain 0.95x at the same rate
+(docs/realtime-chain.md, twentieth session). Before it (sixteenth session): the receive runtime
+with one worker instead of Zenoh's two, 0.95-0.97x."""
 
 
 def zenoh_config(settings: BusSettings, transport: dict[str, str] | None = None) -> zenoh.Config:
