@@ -65,7 +65,7 @@ from common.actuator import FloatPT1, UniformNoise
 from common.runtime.latency import LatencyHistogram
 from common.runtime.node import Node, alive_services
 from common.runtime.scheduling import Scheduling
-from common.runtime.steal import StealClock, StealWindows
+from common.runtime.steal import StealClock, StealWindows, stride_for
 from common.wire.config import Config
 from common.runtime.cli import RESTART_ENV, load, service_parser
 
@@ -221,7 +221,7 @@ class Sim:
         self.latencies = LatencyHistogram()  # constant memory over hours (not every sample)
         self._published_at = 0.0
         self.missed_at: list[list[int]] = []  # [tick, segment] of the first missed deadlines
-        self.steal = StealWindows(MISSED_AT_KEPT)  # realtime: the host's steal around each tick
+        self.steal = StealWindows(MISSED_AT_KEPT, stride_for(self.dt))  # realtime: the host's steal around each tick
         self._late: list[tuple[msg.Joints, str, float]] = []  # realtime: arrived after their tick's deadline
         self._tick_stamps: dict[int, tuple[int, float]] = {}  # realtime: tick -> (stamp_ns, perf_counter s) published
         self.late_commands: list[list] = []  # the first late commands: [tick, segment, ms to arrival, ms to the stamp]
@@ -478,7 +478,8 @@ class Sim:
                 self.account_misses()
                 self.step()
                 self.publish_tick()
-                self.steal.boundary(self.tick, steal_clock.seconds())  # after the tick is out: off its path
+                if self.steal.due(self.tick):  # after the tick is out: off its path
+                    self.steal.boundary(self.tick, steal_clock.seconds())
         finally:
             steal_clock.close()
         self.deadline = math.inf

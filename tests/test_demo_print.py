@@ -1,4 +1,4 @@
-"""The demo's printed summary: the late-command line (where a late command's time went)."""
+"""The demo's printed summary: the late-command line (where a late command's time went), the steal line."""
 
 from pathlib import Path
 
@@ -10,7 +10,8 @@ def summary(late):
             "wall_time_s": 16.0, "ticks": 600, "missed_deadlines": 3, "per_segment": [], "v_max": 0.01,
             "a_max": 0.01, "max_constraint_residual": 1e-18, "checks": {"deadlines": False},
             "machine": {"cpus": 2, "load_avg_1min": [1.0, 2.0], "steal_percent": 0.0},
-            "steal_by_tick": {"ticks": 600, "ticks_with_steal": 0, "missed_ticks": 1, "missed_ticks_with_steal": 0},
+            "steal_by_tick": {"ticks": 600, "ticks_with_steal": 0, "missed_ticks": 1, "missed_ticks_with_steal": 0,
+                              "window_ticks": 3},
             "late_commands": late}
 
 
@@ -60,3 +61,13 @@ def test_the_machine_line_gives_the_core_speed_when_it_was_timed(capsys):
 def test_no_cpu_figures_no_line(capsys):
     demo.print_summary(summary([]), Path("out"))
     assert "CPU over the move" not in capsys.readouterr().out
+
+
+def test_the_steal_line_names_the_window_of_a_missed_tick(capsys):
+    s = summary([])
+    demo.print_summary(s, Path("out"))
+    assert ("0 of the 1 ticks with a missed deadline had host steal around them (ticks k-1..k+1), against 0.0 % "
+            "of all ticks") in capsys.readouterr().out
+    s["steal_by_tick"]["window_ticks"] = 15  # 500 Hz: one reading per 10 ms, blocks of 5 ticks
+    demo.print_summary(s, Path("out"))
+    assert "had host steal around them (the 15 ticks around each), against" in capsys.readouterr().out

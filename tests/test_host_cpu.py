@@ -11,21 +11,15 @@ import pytest
 from common.runtime.steal import USER_HZ, steal_seconds
 from services.tools import host_cpu
 from services.tools.host_cpu import HostMeter, SpeedProbe, probe_ns_per_op, speed_text
-
-STAT = """cpu  75662 5682 31387 224319 156 0 3055 19749 0 0
-cpu0 34129 2683 14724 110369 21 0 1430 {s0} 0 0
-cpu1 37527 2598 15243 106436 122 0 1472 {s1} 0 0
-intr 123 4 5
-ctxt 999
-"""
+from tests.test_steal import stat_text
 
 
 def test_window_figures(monkeypatch, tmp_path: Path):
     stat = tmp_path / "stat"
-    stat.write_text(STAT.format(s0=0, s1=0))
+    stat.write_text(stat_text(0, 0))
     monkeypatch.setattr(host_cpu, "steal_seconds", lambda: steal_seconds(stat))
     meter = HostMeter()
-    stat.write_text(STAT.format(s0=USER_HZ, s1=USER_HZ))  # 1 s taken from each CPU
+    stat.write_text(stat_text(USER_HZ, USER_HZ))  # 1 s taken from each CPU
     f = meter.figures()
     assert f["cpus"] == (os.cpu_count() or 1) and len(f["load_avg_1min"]) == 2
     assert f["steal_s"] == pytest.approx(2.0)
@@ -61,7 +55,7 @@ def test_a_check_on_time_fails_on_a_quiet_machine_and_is_an_expected_failure_on_
     from tests.integration import harness
 
     stat = tmp_path / "stat"
-    stat.write_text(STAT.format(s0=0, s1=0))
+    stat.write_text(stat_text(0, 0))
     monkeypatch.setattr(host_cpu, "steal_seconds", lambda: steal_seconds(stat))
     monkeypatch.setattr(harness, "load_average_1min", lambda: 0.0)
     window = harness.HostWindow()
@@ -69,7 +63,7 @@ def test_a_check_on_time_fails_on_a_quiet_machine_and_is_an_expected_failure_on_
         pass
     with pytest.raises(AssertionError, match="late"), window.on_time("a bound"):
         raise AssertionError("late")       # quiet: no steal, no load before
-    stat.write_text(STAT.format(s0=USER_HZ * 10**4, s1=USER_HZ * 10**4))  # the hypervisor took most of the time
+    stat.write_text(stat_text(USER_HZ * 10**4, USER_HZ * 10**4))  # the hypervisor took most of the time
     with pytest.raises(pytest.xfail.Exception, match=r"a bound, a check that needs the CPU on time, failed on a busy "
                                                      r"machine \(the hypervisor took .* %.*\): late"), window.on_time("a bound"):
         raise AssertionError("late")

@@ -108,6 +108,12 @@ def logged_messages(out: Path, log_path: Path) -> MessageStore:
     return MessageStore.from_log(path)
 
 
+def _window(by_tick: dict) -> str:
+    """The ticks a steal window spans (``window_ticks``, :class:`~common.runtime.steal.StealWindows`), in words."""
+    span = by_tick["window_ticks"]
+    return "ticks k-1..k+1" if span == 3 else f"the {span} ticks around each"
+
+
 def run_demo(config_path: str, out: Path, lockstep: bool, seed: int | None, moves: int | None,
              launch_path: str, rrd: bool = True, timeout_s: float = 600.0, quiet: bool = False,
              secure_dir: str | None = None) -> dict:
@@ -269,7 +275,7 @@ def print_summary(summary: dict, out: Path) -> None:
         by_tick = summary.get("steal_by_tick")
         if summary["missed_deadlines"] and by_tick and by_tick["missed_ticks"]:
             print(f"  {by_tick['missed_ticks_with_steal']} of the {by_tick['missed_ticks']} ticks with a missed deadline "
-                  f"had host steal around them (ticks k-1..k+1), against "
+                  f"had host steal around them ({_window(by_tick)}), against "
                   f"{100.0 * by_tick['ticks_with_steal'] / max(1, by_tick['ticks']):.1f} % of all ticks")
         late_setpoints = sum((summary.get("late_setpoint_ticks") or {}).values())
         if late_setpoints:
