@@ -5,6 +5,9 @@ peers' locators so that peers on one host link directly. Where the control chain
 through the router (secure mode and client mode: every service is the router's client), run it
 with ``--realtime`` so that it relays at the chain's real-time priority. On several machines use ``zenohd``
 with ``deploy/zenoh-router.json5`` or this command with ``--connect`` to the other routers.
+
+SIGINT/SIGTERM close the session and exit 0; a close that hangs ends at the stop deadline of every
+service (:data:`~common.runtime.stop_deadline.STOP_DEADLINE_S`, exit 0, each thread's stack on stderr).
 """
 
 from __future__ import annotations
@@ -19,6 +22,7 @@ import zenoh
 
 from common.runtime.scheduling import Scheduling, apply_scheduling
 from common.runtime.session import zenoh_config
+from common.runtime.stop_deadline import STOP_DEADLINE_S, STOP_SIGNALS, StopDeadline, dump_stacks_on_signal
 from common.runtime.tls import SecureConfigError
 from common.wire.config import BusSettings
 from common.wire.config import ConfigError, default_config_path, load_config
@@ -71,8 +75,10 @@ def main(argv: list[str], prog: str = "clarkeflow router") -> int:
     settings = BusSettings(mode="router", connect=tuple(args.connect or ()), listen=listen,
                            config_file=args.zenoh_config, explicit=frozenset(explicit), secure_dir=args.secure)
     stop = threading.Event()
-    for sig in (signal.SIGINT, signal.SIGTERM):
+    for sig in STOP_SIGNALS:
         signal.signal(sig, lambda *_: stop.set())
+    StopDeadline(STOP_DEADLINE_S, "router")  # a close that hangs still ends (exit 0), as every service's
+    dump_stacks_on_signal()
     try:
         conf = zenoh_config(settings)
         if args.secure:

@@ -236,6 +236,38 @@ def test_an_input_dropped_from_its_own_handler_receives_nothing_more(node):
         node.unsubscribe(node._trigger)
 
 
+def start_and_stop(script: str, *args: str, ready: str = "ready", then: str | None = None,
+                   timeout: float = 10.0) -> tuple[int | None, float, str]:
+    """Run ``python -c script args`` in the checkout; once a line of its output contains ``ready``,
+    SIGTERM it (the next line must then be ``then``, if given) and wait up to ``timeout`` s. Returns
+    its exit code (None: still running, then killed), the seconds from the signal to the exit, and
+    the rest of its output (stderr included)."""
+    import signal
+    import subprocess
+    import sys
+    from pathlib import Path
+    p = subprocess.Popen([sys.executable, "-c", script, *args], cwd=Path(__file__).resolve().parents[1],
+                         stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    try:
+        assert ready in p.stdout.readline()
+        sent = time.monotonic()
+        p.send_signal(signal.SIGTERM)
+        if then is not None:
+            assert p.stdout.readline().strip() == then
+        try:
+            code = p.wait(timeout=timeout)
+        except subprocess.TimeoutExpired:
+            code = None
+        took = time.monotonic() - sent
+    finally:
+        if p.poll() is None:
+            p.kill()
+            p.wait()
+        rest = p.stdout.read()
+        p.stdout.close()
+    return code, took, rest
+
+
 HANGING_STOP = """
 import sys, time
 from common.runtime.node import Node
@@ -254,29 +286,8 @@ print("not reached", flush=True)
 def test_a_stop_that_hangs_ends_in_exit_0_at_the_deadline(deadline):
     """SIGTERM, then a stop path that never returns: the process exits 0 ``stop_deadline_s`` after
     the signal (``None``: no deadline, it is still running 3 s later, when the test kills it)."""
-    import signal
-    import subprocess
-    import sys
-    from pathlib import Path
-    p = subprocess.Popen([sys.executable, "-c", HANGING_STOP.format(deadline=deadline)],
-                         cwd=Path(__file__).resolve().parents[1], stdout=subprocess.PIPE,
-                         stderr=subprocess.STDOUT, text=True)
-    try:
-        assert p.stdout.readline().strip() == "ready"
-        sent = time.monotonic()
-        p.send_signal(signal.SIGTERM)
-        assert p.stdout.readline().strip() == "stopping"
-        try:
-            code = p.wait(timeout=deadline + 10.0 if deadline else 3.0)
-        except subprocess.TimeoutExpired:
-            code = None
-        took = time.monotonic() - sent
-        rest = p.stdout.read() if code is not None else ""
-    finally:
-        if p.poll() is None:
-            p.kill()
-            p.wait()
-        p.stdout.close()
+    code, took, rest = start_and_stop(HANGING_STOP.format(deadline=deadline), then="stopping",
+                                      timeout=deadline + 10.0 if deadline else 3.0)
     if deadline is None:
         assert code is None, (code, rest)
     else:
@@ -303,27 +314,7 @@ def test_a_signal_that_finds_the_main_thread_blocked_in_native_code_still_ends_i
     """The main thread is blocked for good inside a native call when SIGTERM comes, so no Python
     handler can run: the deadline hears the signal through the wakeup fd, exits 0 at the deadline
     and writes where each thread was (the blocked line of the script)."""
-    import signal
-    import subprocess
-    import sys
-    from pathlib import Path
-    p = subprocess.Popen([sys.executable, "-c", NATIVE_HANG], cwd=Path(__file__).resolve().parents[1],
-                         stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
-    try:
-        assert p.stdout.readline().strip() == "ready"
-        sent = time.monotonic()
-        p.send_signal(signal.SIGTERM)
-        try:
-            code = p.wait(timeout=10.0)
-        except subprocess.TimeoutExpired:
-            code = None
-        took = time.monotonic() - sent
-    finally:
-        if p.poll() is None:
-            p.kill()
-            p.wait()
-        rest = p.stdout.read()
-        p.stdout.close()
+    code, took, rest = start_and_stop(NATIVE_HANG)
     assert code == 0 and 0.5 <= took < 5.0, (code, took, rest)
     assert "the stop did not finish in time" in rest and 'File "<string>", line 11 in <module>' in rest, rest
 

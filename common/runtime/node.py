@@ -35,7 +35,7 @@ from common.runtime.owners import KeyOwners
 from common.runtime.publisher import Latch, Publisher
 from common.runtime.scheduling import Scheduling, apply_scheduling, renice
 from common.runtime.session import open_session
-from common.runtime.stop_deadline import STOP_SIGNALS, StopDeadline, dump_stacks_on_signal
+from common.runtime.stop_deadline import STOP_DEADLINE_S, STOP_SIGNALS, StopDeadline, dump_stacks_on_signal
 from common.wire import messages as msg
 from common.wire.config import BusSettings
 from common.wire.keys import Keys, is_shared, service_id
@@ -57,8 +57,6 @@ each call (microseconds apart), and each re-arm would wake that thread once more
 deadline may so be met up to this late."""
 FOREIGN_KEYS_KEPT = 32
 """Keys listed at most in Status ``detail["foreign"]`` (counts of second publishers' samples)."""
-STOP_DEADLINE_S = 3.0
-"""Longest a process takes from SIGINT/SIGTERM to its exit before it exits anyway (status 0), s."""
 LATCH_QUERY_TIMEOUT_S = 2.0
 STOPPED_GRACE_S = 0.05
 """Pause between the final Status and the token's removal, so watchers see a clean stop, s."""

@@ -24,6 +24,8 @@ import threading
 import time
 
 STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM)
+STOP_DEADLINE_S = 3.0
+"""Longest a process takes from SIGINT/SIGTERM to its exit before it exits anyway (status 0), s."""
 DUMP_SIGNAL = signal.SIGUSR1
 """The signal on which a service writes every thread's stack to stderr and runs on."""
 _CANCEL = b"\0"  # not a signal number: the byte :meth:`StopDeadline.cancel` writes
@@ -42,6 +44,7 @@ class StopDeadline:
         os.set_blocking(self._write, False)  # the C handler must never block (a full pipe drops bytes)
         self._previous = signal.set_wakeup_fd(self._write, warn_on_full_buffer=False)
         self._restored: bool | None = None  # None: not cancelled
+        self._name = name
         threading.Thread(target=self._watch, args=(after_s,), name=f"{name}:stop-deadline", daemon=True).start()
 
     def cancel(self) -> None:
@@ -64,7 +67,7 @@ class StopDeadline:
             for byte in os.read(self._read, 512):
                 if byte in stop_bytes:
                     time.sleep(after_s)
-                    _exit_now()
+                    _exit_now(self._name)
                 if byte == _CANCEL[0]:
                     if self._restored:
                         os.close(self._read)
@@ -76,14 +79,14 @@ def dump_stacks_on_signal() -> None:
     faulthandler.register(DUMP_SIGNAL, file=2, all_threads=True)  # fd 2: sys.stderr may be a capture
 
 
-def _exit_now() -> None:
+def _exit_now(name: str) -> None:
     """The end of a stop that hangs: say so and where, and exit 0 (the stop was asked for).
 
     Straight to file descriptor 2 and without flushing Python's stdio buffers: a hung stop may be
     one whose thread holds a stream's lock (blocked mid-write), and waiting for that lock here would
     hang the exit too. Services print with ``flush=True``, so nothing of theirs is lost."""
     try:
-        os.write(2, b"[node] the stop did not finish in time: exiting; where each thread was:\n")
+        os.write(2, f"[{name}] the stop did not finish in time: exiting; where each thread was:\n".encode())
         faulthandler.dump_traceback(2, all_threads=True)
     finally:
         os._exit(0)

@@ -27,8 +27,8 @@ from pathlib import Path
 from typing import Callable, ClassVar, Sequence
 
 from common.wire import messages as msg
-from common.runtime.node import STOP_DEADLINE_S, Node, alive_services
-from common.runtime.stop_deadline import DUMP_SIGNAL
+from common.runtime.node import Node, alive_services
+from common.runtime.stop_deadline import DUMP_SIGNAL, STOP_DEADLINE_S
 from common.wire.keys import service_id
 from common.wire.config import HEARTBEAT_TIMEOUT_S, ConfigError, read_toml
 from common.runtime.health import PeerHealth
